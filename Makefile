@@ -1,0 +1,32 @@
+# Two commands do everything on a fresh machine with Python 3.11 and make:
+#   make demo   - create .venv, install, run the default demo into out/
+#   make test   - create .venv, install with test extras, run the test suite on the CPU backend
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+
+.PHONY: demo test bench clean
+
+$(BIN)/activate:
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+
+$(VENV)/.installed: pyproject.toml | $(BIN)/activate
+	$(BIN)/python -m pip install --quiet -e .
+	touch $@
+
+$(VENV)/.installed-test: pyproject.toml | $(BIN)/activate
+	$(BIN)/python -m pip install --quiet -e '.[test]'
+	touch $@ $(VENV)/.installed
+
+demo: $(VENV)/.installed
+	$(BIN)/kltaichi bench cells --sizes 8x600,100x1024 --repeats 5 --no-reference
+
+test: $(VENV)/.installed-test
+	KLTAICHI_ARCH=cpu $(BIN)/python -m pytest -q
+
+bench: $(VENV)/.installed-test
+	$(BIN)/kltaichi bench cells
+
+clean:
+	rm -rf $(VENV) out .pytest_cache

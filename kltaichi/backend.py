@@ -1,0 +1,101 @@
+"""The one place that initialises Taichi.
+
+Taichi is never initialised at import time: :func:`init` is called explicitly (or lazily, with the
+defaults, by the first engine that needs it). ``ti.gpu`` is never used, because on a headless machine
+without a GPU driver it can crash instead of falling back; ``"auto"`` tries an explicit list of GPU
+backends and falls back to the CPU, and the arch really in use is reported.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+ARCHS = ("cpu", "cuda", "vulkan", "metal", "auto")
+PRECISIONS = ("f64", "f32")
+#: GPU backends tried by ``arch="auto"``, in this order, before the CPU.
+AUTO_ORDER = ("cuda", "vulkan", "metal")
+
+
+class BackendError(RuntimeError):
+    """The requested Taichi backend or precision cannot be used."""
+
+
+@dataclass(frozen=True)
+class Backend:
+    """What :func:`init` settled on: the arch name really running and the float precision."""
+
+    arch: str
+    precision: str
+
+    @property
+    def real(self):
+        import taichi as ti
+
+        return ti.f64 if self.precision == "f64" else ti.f32
+
+    @property
+    def numpy_real(self):
+        import numpy as np
+
+        return np.float64 if self.precision == "f64" else np.float32
+
+
+_current: Backend | None = None
+
+
+def _arch_name(ti_arch) -> str:
+    name = str(ti_arch).split(".")[-1]
+    return {"x64": "cpu", "arm64": "cpu"}.get(name, name)
+
+
+def _try_init(ti, arch_name: str, precision: str) -> str | None:
+    """Initialise on one arch without fallback; return the arch name in use or None if unavailable."""
+    real = ti.f64 if precision == "f64" else ti.f32
+    target = ti.cpu if arch_name == "cpu" else getattr(ti, arch_name)
+    try:
+        ti.init(arch=target, default_fp=real, default_ip=ti.i32, enable_fallback=False,
+                offline_cache=True, log_level=ti.ERROR)
+    except Exception:  # noqa: BLE001 - Taichi raises assorted errors for a missing backend
+        return None
+    used = _arch_name(ti.lang.impl.current_cfg().arch)
+    return used if (arch_name == "cpu" or used == arch_name) else None
+
+
+def init(arch: str = "cpu", precision: str = "f64") -> str:
+    """Initialise Taichi once and return the name of the arch in use (``"cpu"``, ``"cuda"``, ...).
+
+    ``arch`` is one of ``"cpu"``, ``"cuda"``, ``"vulkan"``, ``"metal"`` or ``"auto"`` (GPU backends in
+    the order :data:`AUTO_ORDER`, then the CPU). ``precision`` is ``"f64"`` (default) or ``"f32"``;
+    ``"auto"`` drops to f32 on a GPU backend that has no f64 (Metal). Calling it again with the same
+    request returns the arch in use; a different request after engines exist is refused, because a
+    second ``ti.init`` invalidates every field allocated before it.
+    """
+    global _current
+    if arch not in ARCHS:
+        raise BackendError(f"arch {arch!r} is not one of {', '.join(ARCHS)}")
+    if precision not in PRECISIONS:
+        raise BackendError(f"precision {precision!r} is not one of {', '.join(PRECISIONS)}")
+    if _current is not None:
+        if arch in ("auto", _current.arch) and precision == _current.precision:
+            return _current.arch
+        raise BackendError(
+            f"Taichi already runs on {_current.arch}/{_current.precision}; it cannot be re-initialised "
+            f"to {arch}/{precision} in the same process (start a new process)")
+    import taichi as ti
+
+    candidates = (*AUTO_ORDER, "cpu") if arch == "auto" else (arch,)
+    for name in candidates:
+        prec = "f32" if (arch == "auto" and name == "metal") else precision
+        used = _try_init(ti, name, prec)
+        if used is not None:
+            _current = Backend(arch=used, precision=prec)
+            return used
+    raise BackendError(f"the Taichi backend {arch!r} is not available on this machine; use arch='cpu' or 'auto'")
+
+
+def current(default_arch: str = "cpu") -> Backend:
+    """The backend in use, initialising with the defaults if nothing has initialised Taichi yet."""
+    if _current is None:
+        init(default_arch)
+    assert _current is not None
+    return _current

@@ -1,0 +1,540 @@
+"""The grid engine: Voronoi labelling of a fine grid and the per-cell integrals (MATH.md §2).
+
+One :class:`VoronoiGrid` owns every Taichi buffer it needs, allocated once and reused on every call.
+A call to :meth:`VoronoiGrid.integrate` does, per step:
+
+1. **Labelling.** Each pixel gets the index of the agent nearest to its centre, distances measured to
+   the agents' true (continuous) positions. Either an exact brute-force kernel (cheap for few agents)
+   or the jump-flooding algorithm (JFA, Rong & Tan 2006) with these accuracy fixes:
+
+   * *window seeding*: every agent seeds the (2r+1)² pixels around it, each pixel keeping the nearest
+     seeding agent (a deterministic integer ``atomic_min`` on a key made of the f32 squared distance and
+     the agent index). Two agents in one pixel therefore both enter the flood from the pixels on their
+     own side of their bisector; naive seeding (last write wins) would delete one of the two cells.
+     This plays the role of the "1+JFA" pre-pass;
+   * *JFA+2*: after the halving sequence N/2, ..., 1 two more passes with steps 2 and 1.
+
+   A **warm start** (dynamic JFA) reuses the previous labels as seeds everywhere and runs only the
+   short sequence s, s/2, ..., 1, where s is chosen from how far the agents moved (see
+   :meth:`VoronoiGrid.warm_start_reach`); otherwise a full pass is done.
+2. **Reduction.** One fused pass over the pixels evaluates the target density φ_d and ∂φ_d/∂t and
+   accumulates per cell the mass, the first moment, the coverage integral and its time derivative.
+   Rows are split into fixed blocks; one thread walks a block in row-major order, summing runs of
+   equal labels in registers and adding them into that block's partial sums; a second kernel adds the
+   blocks of each cell in increasing block order. No float atomics are involved, so the output is
+   bit-identical for a fixed input, whatever the thread schedule.
+
+Only integer atomics (counts, row ranges) and float min/max (order independent) are used.
+"""
+
+
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import backend
+
+#: Seeding window half-width in pixels (each agent seeds a (2r+1)² window around its pixel).
+SEED_RADIUS = 2
+#: Largest first step of a warm start; beyond that a full pass is cheaper and safer.
+WARM_MAX_STEP = 8
+#: Upper bound on blocks × agents partial-sum slots (memory: 5 reals + 1 int per slot).
+PARTIAL_SLOTS = 1 << 21
+#: Brute force costs ~n distance evaluations per pixel, JFA ~9 per pass; brute is chosen below this
+#: ratio of the two (it is exact and has no random memory access, so it wins even at equal counts).
+BRUTE_COST_RATIO = 1.5
+_KEY_EMPTY = np.iinfo(np.int64).max
+_LABEL_MODES = ("auto", "jfa", "brute")
+
+
+class GridInputError(ValueError):
+    """Invalid input to the grid engine (shapes, NaN, a covariance that is not SPD, ...)."""
+
+
+@dataclass(frozen=True)
+class CellIntegrals:
+    """Per-cell integrals of the target density over the Voronoi cells of n agents (MATH.md §2).
+
+    Attributes (n is the number of agents, (ny, nx) the grid shape):
+        mass: (n,) m_i = ∫_{V_i} φ_d dq.
+        centroid: (n, 2) c_i = (1/m_i) ∫_{V_i} q φ_d dq. For a cell that is empty (no pixel) or
+            massless (m_i underflows to 0) the centroid is defined as the agent's own position, so
+            that the coverage gradient −2 m_i (c_i − p_i) of that agent is exactly zero; see
+            ``degenerate``.
+        coverage: (n,) H_i = ∫_{V_i} ‖q − p_i‖² φ_d dq (eq. 4.8); H = coverage.sum().
+        coverage_rate: (n,) Ḣ_i = ∫_{V_i} ‖q − p_i‖² ∂φ_d/∂t dq (eq. 4.33); ∂H/∂t = coverage_rate.sum().
+        pixel_count: (n,) number of pixels labelled with each agent.
+        degenerate: (n,) bool, True where the cell is empty or massless.
+        labels: (ny, nx) int32, labels[j, i] = agent nearest the centre of pixel (i, j), or None when
+            ``integrate(..., with_labels=False)`` was asked for.
+        labelling: how the labels were made: "brute", "jfa-full" or "jfa-warm-<s>" (first step s).
+        first_moment: (n, 2) ∫_{V_i} q φ_d dq.
+    """
+
+    mass: np.ndarray
+    centroid: np.ndarray
+    coverage: np.ndarray
+    coverage_rate: np.ndarray
+    pixel_count: np.ndarray
+    degenerate: np.ndarray
+    labels: np.ndarray | None
+    labelling: str
+    first_moment: np.ndarray
+
+
+def gaussian_parameters(mean, cov, mean_rate=None, cov_rate=None) -> np.ndarray:
+    """Pack φ_d = N(μ_d, Σ_d) and its rates into the 13 reals the kernels take.
+
+    Layout: μx, μy, (Σ⁻¹)xx, (Σ⁻¹)xy, (Σ⁻¹)yy, 1/(2π√det Σ), μ̇x, μ̇y, Σ̇xx, Σ̇xy, Σ̇yy,
+    tr(Σ⁻¹Σ̇), 0. Raises :class:`GridInputError` for a covariance that is not symmetric positive
+    definite or for non-finite values.
+    """
+    mean = np.asarray(mean, dtype=np.float64).reshape(-1)
+    cov = np.asarray(cov, dtype=np.float64)
+    mean_rate = np.zeros(2) if mean_rate is None else np.asarray(mean_rate, dtype=np.float64).reshape(-1)
+    cov_rate = np.zeros((2, 2)) if cov_rate is None else np.asarray(cov_rate, dtype=np.float64)
+    for name, arr, shape in (("mean", mean, (2,)), ("cov", cov, (2, 2)),
+                             ("mean_rate", mean_rate, (2,)), ("cov_rate", cov_rate, (2, 2))):
+        if arr.shape != shape:
+            raise GridInputError(f"{name} must have shape {shape}, got {arr.shape}")
+        if not np.all(np.isfinite(arr)):
+            raise GridInputError(f"{name} contains NaN or infinity")
+    for name, mat in (("cov", cov), ("cov_rate", cov_rate)):
+        if abs(mat[0, 1] - mat[1, 0]) > 1e-12 * max(1.0, float(np.abs(mat).max())):
+            raise GridInputError(f"{name} must be symmetric, got {mat.tolist()}")
+    det = cov[0, 0] * cov[1, 1] - cov[0, 1] * cov[1, 0]
+    if not (cov[0, 0] > 0 and det > 0):
+        raise GridInputError(f"cov must be symmetric positive definite, got {cov.tolist()}")
+    inv = np.array([[cov[1, 1], -cov[0, 1]], [-cov[1, 0], cov[0, 0]]]) / det
+    trace_term = float(np.trace(inv @ cov_rate))
+    return np.array([mean[0], mean[1], inv[0, 0], inv[0, 1], inv[1, 1], 1.0 / (2.0 * math.pi * math.sqrt(det)),
+                     mean_rate[0], mean_rate[1], cov_rate[0, 0], cov_rate[0, 1], cov_rate[1, 1],
+                     trace_term, 0.0])
+
+
+_KERNELS: dict = {}
+
+
+def _kernels(real):
+    """Build (once per precision) the Taichi kernels; everything that changes is an argument."""
+    if real in _KERNELS:
+        return _KERNELS[real]
+    import taichi as ti
+
+    labels_t = ti.types.ndarray(dtype=ti.i32, ndim=2)
+    keys_t = ti.types.ndarray(dtype=ti.i64, ndim=2)
+    pos_t = ti.types.ndarray(dtype=real, ndim=2)
+    vec_t = ti.types.ndarray(dtype=real, ndim=1)
+    ivec_t = ti.types.ndarray(dtype=ti.i32, ndim=1)
+    imat_t = ti.types.ndarray(dtype=ti.i32, ndim=2)
+    sums_t = ti.types.ndarray(dtype=real, ndim=3)
+    big = 1e300 if real == ti.f64 else 1e38
+
+    @ti.func
+    def dist2(pos: ti.template(), a: ti.i32, x: real, y: real) -> real:
+        dx = x - pos[a, 0]
+        dy = y - pos[a, 1]
+        return dx * dx + dy * dy
+
+    @ti.kernel
+    def fill_labels(labels: labels_t, value: ti.i32):
+        for j, i in ti.ndrange(labels.shape[0], labels.shape[1]):
+            labels[j, i] = value
+
+    @ti.kernel
+    def seed_keys(keys: keys_t, pos: pos_t, n: ti.i32, x0: real, y0: real, h: real, r: ti.i32):
+        ny, nx = keys.shape[0], keys.shape[1]
+        for a, dj, di in ti.ndrange(n, (-r, r + 1), (-r, r + 1)):
+            ci = ti.cast(ti.floor((pos[a, 0] - x0) / h), ti.i32) + di
+            cj = ti.cast(ti.floor((pos[a, 1] - y0) / h), ti.i32) + dj
+            if 0 <= ci < nx and 0 <= cj < ny:
+                d = dist2(pos, a, x0 + (ci + 0.5) * h, y0 + (cj + 0.5) * h)
+                key = (ti.cast(ti.bit_cast(ti.cast(d, ti.f32), ti.i32), ti.i64) << 32) | ti.cast(a, ti.i64)
+                ti.atomic_min(keys[cj, ci], key)
+
+    @ti.kernel
+    def merge_seeds(keys: keys_t, labels: labels_t, pos: pos_t, n: ti.i32, x0: real, y0: real, h: real,
+                    r: ti.i32):
+        # Every thread touching a pixel computes the same winner (keys are not modified here), so the
+        # concurrent writes agree.
+        ny, nx = keys.shape[0], keys.shape[1]
+        for a, dj, di in ti.ndrange(n, (-r, r + 1), (-r, r + 1)):
+            ci = ti.cast(ti.floor((pos[a, 0] - x0) / h), ti.i32) + di
+            cj = ti.cast(ti.floor((pos[a, 1] - y0) / h), ti.i32) + dj
+            if 0 <= ci < nx and 0 <= cj < ny:
+                seeded = ti.cast(keys[cj, ci] & ti.i64(0xFFFFFFFF), ti.i32)
+                old = labels[cj, ci]
+                x = x0 + (ci + 0.5) * h
+                y = y0 + (cj + 0.5) * h
+                if old < 0:
+                    labels[cj, ci] = seeded
+                elif old != seeded:
+                    ds = dist2(pos, seeded, x, y)
+                    do = dist2(pos, old, x, y)
+                    if ds < do or (ds == do and seeded < old):
+                        labels[cj, ci] = seeded
+
+    @ti.kernel
+    def clear_keys(keys: keys_t, pos: pos_t, n: ti.i32, x0: real, y0: real, h: real, r: ti.i32):
+        ny, nx = keys.shape[0], keys.shape[1]
+        for a, dj, di in ti.ndrange(n, (-r, r + 1), (-r, r + 1)):
+            ci = ti.cast(ti.floor((pos[a, 0] - x0) / h), ti.i32) + di
+            cj = ti.cast(ti.floor((pos[a, 1] - y0) / h), ti.i32) + dj
+            if 0 <= ci < nx and 0 <= cj < ny:
+                keys[cj, ci] = ti.i64(0x7FFFFFFFFFFFFFFF)
+
+    @ti.kernel
+    def jfa_pass(src: labels_t, dst: labels_t, pos: pos_t, step: ti.i32, x0: real, y0: real, h: real):
+        ny, nx = src.shape[0], src.shape[1]
+        for j, i in ti.ndrange(ny, nx):
+            x = x0 + (i + 0.5) * h
+            y = y0 + (j + 0.5) * h
+            best = src[j, i]
+            bd = big
+            if best >= 0:
+                bd = dist2(pos, best, x, y)
+            for dj, di in ti.static(ti.ndrange((-1, 2), (-1, 2))):
+                if ti.static(dj != 0 or di != 0):
+                    jj = j + dj * step
+                    ii = i + di * step
+                    if 0 <= jj < ny and 0 <= ii < nx:
+                        c = src[jj, ii]
+                        if c >= 0 and c != best:
+                            d = dist2(pos, c, x, y)
+                            if d < bd or (d == bd and c < best):
+                                best = c
+                                bd = d
+            dst[j, i] = best
+
+    @ti.kernel
+    def brute_labels(labels: labels_t, pos: pos_t, n: ti.i32, x0: real, y0: real, h: real):
+        for j, i in ti.ndrange(labels.shape[0], labels.shape[1]):
+            x = x0 + (i + 0.5) * h
+            y = y0 + (j + 0.5) * h
+            best = 0
+            bd = dist2(pos, 0, x, y)
+            for a in range(1, n):
+                d = dist2(pos, a, x, y)
+                if d < bd:  # strict: ties go to the lowest index, as in the JFA kernels
+                    best = a
+                    bd = d
+            labels[j, i] = best
+
+    @ti.kernel
+    def reset_cells(count: ivec_t, rows: imat_t, radius2: vec_t, neighbour2: vec_t, n: ti.i32, nblocks: ti.i32):
+        for a in range(n):
+            count[a] = 0
+            rows[a, 0] = nblocks
+            rows[a, 1] = -1
+            radius2[a] = 0.0
+            neighbour2[a] = big
+
+    @ti.func
+    def flush_run(sums: ti.template(), stamps: ti.template(), count: ti.template(), rows: ti.template(),
+                  radius2: ti.template(), b: ti.i32, lab: ti.i32, stamp: ti.i32, run_len: ti.i32,
+                  s0: real, s1: real, s2: real, s3: real, s4: real, rmax: real):
+        if stamps[b, lab] != stamp:
+            stamps[b, lab] = stamp
+            sums[b, lab, 0] = s0
+            sums[b, lab, 1] = s1
+            sums[b, lab, 2] = s2
+            sums[b, lab, 3] = s3
+            sums[b, lab, 4] = s4
+        else:
+            sums[b, lab, 0] += s0
+            sums[b, lab, 1] += s1
+            sums[b, lab, 2] += s2
+            sums[b, lab, 3] += s3
+            sums[b, lab, 4] += s4
+        ti.atomic_add(count[lab], run_len)
+        ti.atomic_min(rows[lab, 0], b)
+        ti.atomic_max(rows[lab, 1], b)
+        ti.atomic_max(radius2[lab], rmax)
+
+    @ti.func
+    def note_neighbours(neighbour2: ti.template(), pos: ti.template(), a: ti.i32, c: ti.i32):
+        dx = pos[a, 0] - pos[c, 0]
+        dy = pos[a, 1] - pos[c, 1]
+        d2 = dx * dx + dy * dy
+        ti.atomic_min(neighbour2[a], d2)
+        ti.atomic_min(neighbour2[c], d2)
+
+    @ti.kernel
+    def reduce_blocks(labels: labels_t, pos: pos_t, g: vec_t, sums: sums_t, stamps: imat_t, count: ivec_t,
+                      rows: imat_t, radius2: vec_t, neighbour2: vec_t, stamp: ti.i32, rows_per_block: ti.i32,
+                      x0: real, y0: real, h: real):
+        """Fused per-cell sums, MATH.md §2 and eqs. 4.8, 4.33, 4.34–4.35, by the midpoint rule."""
+        ny, nx = labels.shape[0], labels.shape[1]
+        nblocks = (ny + rows_per_block - 1) // rows_per_block
+        mx, my, ixx, ixy, iyy, coef = g[0], g[1], g[2], g[3], g[4], g[5]
+        vx, vy, sxx, sxy, syy, tr = g[6], g[7], g[8], g[9], g[10], g[11]
+        area = h * h
+        for b in range(nblocks):
+            for j in range(b * rows_per_block, ti.min((b + 1) * rows_per_block, ny)):
+                y = y0 + (j + 0.5) * h
+                lab = labels[j, 0]
+                px, py = pos[lab, 0], pos[lab, 1]
+                s0, s1, s2, s3, s4, rmax = real(0.0), real(0.0), real(0.0), real(0.0), real(0.0), real(0.0)
+                run_len = 0
+                for i in range(nx):
+                    c = labels[j, i]
+                    if c != lab:
+                        flush_run(sums, stamps, count, rows, radius2, b, lab, stamp, run_len,
+                                  s0, s1, s2, s3, s4, rmax)
+                        note_neighbours(neighbour2, pos, lab, c)
+                        lab = c
+                        px, py = pos[lab, 0], pos[lab, 1]
+                        s0, s1, s2, s3, s4, rmax = real(0.0), real(0.0), real(0.0), real(0.0), real(0.0), real(0.0)
+                        run_len = 0
+                    if j > 0:
+                        below = labels[j - 1, i]
+                        if below != c:
+                            note_neighbours(neighbour2, pos, c, below)
+                    x = x0 + (i + 0.5) * h
+                    ex = x - mx
+                    ey = y - my
+                    ax = ixx * ex + ixy * ey  # a = Σ⁻¹ (q − μ_d)
+                    ay = ixy * ex + iyy * ey
+                    phi = coef * ti.exp(-0.5 * (ex * ax + ey * ay)) * area  # eq. 4.7, times the pixel area
+                    # ∂φ/∂t = φ [aᵀμ̇ + ½(aᵀΣ̇a − tr(Σ⁻¹Σ̇))], eqs. 4.34–4.35
+                    rate = ax * vx + ay * vy + 0.5 * (ax * (sxx * ax + sxy * ay) + ay * (sxy * ax + syy * ay) - tr)
+                    dx = x - px
+                    dy = y - py
+                    r2 = dx * dx + dy * dy
+                    s0 += phi
+                    s1 += phi * x
+                    s2 += phi * y
+                    s3 += phi * r2
+                    s4 += phi * rate * r2
+                    rmax = ti.max(rmax, r2)
+                    run_len += 1
+                flush_run(sums, stamps, count, rows, radius2, b, lab, stamp, run_len, s0, s1, s2, s3, s4, rmax)
+
+    @ti.kernel
+    def combine_blocks(sums: sums_t, stamps: imat_t, rows: imat_t, out: pos_t, n: ti.i32, stamp: ti.i32):
+        for a in range(n):
+            t0, t1, t2, t3, t4 = real(0.0), real(0.0), real(0.0), real(0.0), real(0.0)
+            for b in range(rows[a, 0], rows[a, 1] + 1):  # fixed, increasing block order
+                if stamps[b, a] == stamp:
+                    t0 += sums[b, a, 0]
+                    t1 += sums[b, a, 1]
+                    t2 += sums[b, a, 2]
+                    t3 += sums[b, a, 3]
+                    t4 += sums[b, a, 4]
+            out[a, 0] = t0
+            out[a, 1] = t1
+            out[a, 2] = t2
+            out[a, 3] = t3
+            out[a, 4] = t4
+
+    kernels = dict(fill_labels=fill_labels, seed_keys=seed_keys, merge_seeds=merge_seeds, clear_keys=clear_keys,
+                   jfa_pass=jfa_pass, brute_labels=brute_labels, reset_cells=reset_cells,
+                   reduce_blocks=reduce_blocks, combine_blocks=combine_blocks)
+    _KERNELS[real] = kernels
+    return kernels
+
+
+class VoronoiGrid:
+    """Voronoi cells of n agents on a fine grid over a rectangle, and their integrals (MATH.md §2).
+
+    Args:
+        extent: (xmin, xmax, ymin, ymax) of the workspace Ω, in workspace length units.
+        resolution: number of pixels along x. Pixels are square with side h = (xmax − xmin)/resolution;
+            ny = round((ymax − ymin)/h). Pixel (i, j) has centre (xmin + (i+½)h, ymin + (j+½)h) and
+            is integrated with the midpoint rule.
+        labelling: "auto" (brute force when it is cheaper than JFA, otherwise JFA), "jfa" or "brute".
+        warm_start: allow warm-started JFA when it is safe (see :meth:`warm_start_reach`).
+
+    Taichi is initialised with the defaults (CPU, f64) if :func:`kltaichi.init` was not called first.
+    """
+
+    def __init__(self, extent=(0.0, 150.0, 0.0, 150.0), resolution: int = 600, labelling: str = "auto",
+                 warm_start: bool = True):
+        xmin, xmax, ymin, ymax = (float(v) for v in extent)
+        if not (xmax > xmin and ymax > ymin) or not all(map(math.isfinite, (xmin, xmax, ymin, ymax))):
+            raise GridInputError(f"extent must be (xmin, xmax, ymin, ymax) with xmin < xmax and ymin < ymax, "
+                                 f"got {extent}")
+        if int(resolution) != resolution or resolution < 2:
+            raise GridInputError(f"resolution must be an integer ≥ 2, got {resolution}")
+        if labelling not in _LABEL_MODES:
+            raise GridInputError(f"labelling must be one of {_LABEL_MODES}, got {labelling!r}")
+        import taichi as ti
+
+        self.backend = backend.current()
+        self._real_np = self.backend.numpy_real
+        self.extent = (xmin, xmax, ymin, ymax)
+        self.nx = int(resolution)
+        self.h = (xmax - xmin) / self.nx
+        self.ny = max(1, int(round((ymax - ymin) / self.h)))
+        self.labelling = labelling
+        self.warm_start = warm_start
+        self._k = _kernels(self.backend.real)
+        self._labels = [ti.ndarray(ti.i32, (self.ny, self.nx)), ti.ndarray(ti.i32, (self.ny, self.nx))]
+        self._cur = 0
+        self._keys = ti.ndarray(ti.i64, (self.ny, self.nx))
+        self._keys.from_numpy(np.full((self.ny, self.nx), _KEY_EMPTY, dtype=np.int64))
+        self._n = 0
+        self._stamp = 0
+        self._prev_positions: np.ndarray | None = None
+        self._prev_reach_factor = math.inf
+        self._jfa_first_step = 1 << max(0, math.ceil(math.log2(max(self.nx, self.ny))) - 1)
+
+    # ------------------------------------------------------------------ per-n buffers
+    def _allocate_for(self, n: int) -> None:
+        import taichi as ti
+
+        real = self.backend.real
+        cpu = self.backend.arch == "cpu"
+        blocks = max(1, min(self.ny, PARTIAL_SLOTS // n, 128 if cpu else self.ny))
+        self._rows_per_block = -(-self.ny // blocks)
+        self._nblocks = -(-self.ny // self._rows_per_block)
+        self._sums = ti.ndarray(real, (self._nblocks, n, 5))
+        self._stamps = ti.ndarray(ti.i32, (self._nblocks, n))
+        self._stamps.from_numpy(np.full((self._nblocks, n), -1, dtype=np.int32))
+        self._count = ti.ndarray(ti.i32, n)
+        self._rows = ti.ndarray(ti.i32, (n, 2))
+        self._radius2 = ti.ndarray(real, n)
+        self._neighbour2 = ti.ndarray(real, n)
+        self._out = np.zeros((n, 5), dtype=self._real_np)
+        self._n = n
+        self._prev_positions = None
+
+    # ------------------------------------------------------------------ labelling
+    def jfa_steps(self, first_step: int | None = None) -> list[int]:
+        """JFA step sequence: first, first/2, ..., 1, then 2, 1 (JFA+2). Full pass: first = 2^⌈log₂N⌉/2."""
+        s = self._jfa_first_step if first_step is None else first_step
+        steps = []
+        while s >= 1:
+            steps.append(s)
+            s //= 2
+        return steps + [2, 1] if first_step is None else steps
+
+    def warm_start_reach(self, positions: np.ndarray) -> float:
+        """Pixels over which labels must propagate for a warm start to be exact, or inf if it is unsafe.
+
+        Why a short pass suffices: let δ be the largest agent displacement since the previous labels.
+        A pixel q can change from agent i to agent j only if, in the old configuration,
+        0 ≤ ‖q − p_j‖ − ‖q − p_i‖ ≤ 2δ. The gradient of that difference has norm ≳ d_ij/(R_i + d_ij),
+        where d_ij = ‖p_i − p_j‖ and R_i is the old cell's radius (the farthest pixel of V_i from p_i),
+        so q lies within 2δ(R_i + d_ij)/d_ij of the i–j bisector, i.e. of the old cell of j, and
+        the previous label j within that distance reaches q through passes whose steps sum past it.
+        The bound uses, per cell, its nearest Voronoi neighbour on the grid (the smallest d_ij) and
+        its radius, plus one pixel for the new seeds. It is conservative for spread-out agents
+        (CVT-like, R_i ≈ d_i) and forbids warm starts for nearly coincident agents with large cells,
+        whose bisector can swing far for a tiny move. It is inf for a first call, a new n, or a
+        previous step with an empty cell.
+        """
+        if self._prev_positions is None or not math.isfinite(self._prev_reach_factor):
+            return math.inf
+        delta = float(np.sqrt(np.max(np.sum((positions - self._prev_positions) ** 2, axis=1))))
+        return 2.0 * delta * self._prev_reach_factor / self.h + 1.0
+
+    def _choose(self, n: int, positions: np.ndarray) -> tuple[str, int]:
+        """Pick ("brute", 0), ("jfa-warm", s) or ("jfa-full", 0) for this call."""
+        if self.labelling == "brute":
+            return "brute", 0
+        first = 0
+        if self.warm_start:
+            reach = self.warm_start_reach(positions)
+            if reach <= 2 * WARM_MAX_STEP - 1:
+                first = 1 << max(0, math.ceil(math.log2((reach + 1) / 2)))
+        passes = len(self.jfa_steps(first)) if first else len(self.jfa_steps())
+        if self.labelling == "auto" and n <= BRUTE_COST_RATIO * 9 * passes:
+            return "brute", 0
+        return ("jfa-warm", first) if first else ("jfa-full", 0)
+
+    def _label(self, pos: np.ndarray, n: int, mode: str, first: int) -> None:
+        k = self._k
+        x0, y0, h = self.extent[0], self.extent[2], self.h
+        if mode == "brute":
+            k["brute_labels"](self._labels[self._cur], pos, n, x0, y0, h)
+            return
+        if mode == "jfa-full":
+            k["fill_labels"](self._labels[self._cur], -1)
+        k["seed_keys"](self._keys, pos, n, x0, y0, h, SEED_RADIUS)
+        k["merge_seeds"](self._keys, self._labels[self._cur], pos, n, x0, y0, h, SEED_RADIUS)
+        k["clear_keys"](self._keys, pos, n, x0, y0, h, SEED_RADIUS)
+        for step in (self.jfa_steps(first) if mode == "jfa-warm" else self.jfa_steps()):
+            k["jfa_pass"](self._labels[self._cur], self._labels[1 - self._cur], pos, step, x0, y0, h)
+            self._cur = 1 - self._cur
+
+    # ------------------------------------------------------------------ public
+    def integrate(self, positions, mean, cov, mean_rate=None, cov_rate=None, *, with_labels: bool = True,
+                  method: str | None = None) -> CellIntegrals:
+        """Label the grid by nearest agent and integrate φ_d over every cell (MATH.md §2, eqs. 4.8, 4.33).
+
+        Args:
+            positions: (n, 2) agent positions p_i (workspace units). Agents may lie anywhere; cells
+                are clipped to the grid.
+            mean, cov: μ_d (2,) and Σ_d (2, 2) of the target Gaussian φ_d (eq. 4.7); Σ_d must be SPD.
+            mean_rate, cov_rate: μ̇_d (2,) and Σ̇_d (2, 2) (default zero), for ∂φ_d/∂t (eqs. 4.34–4.35).
+            with_labels: copy the label image into the result (costs a copy of ny×nx int32).
+            method: force "brute", "jfa-full" or "jfa-warm-<s>" (for tests and benchmarks).
+
+        Returns:
+            :class:`CellIntegrals`.
+        """
+        pos = np.ascontiguousarray(positions, dtype=np.float64)
+        if pos.ndim != 2 or pos.shape[1] != 2 or pos.shape[0] < 1:
+            raise GridInputError(f"positions must have shape (n, 2) with n ≥ 1, got {pos.shape}")
+        if not np.all(np.isfinite(pos)):
+            raise GridInputError("positions contain NaN or infinity")
+        g = gaussian_parameters(mean, cov, mean_rate, cov_rate).astype(self._real_np)
+        n = pos.shape[0]
+        if n != self._n:
+            self._allocate_for(n)
+        if method is None:
+            mode, first = self._choose(n, pos)
+        elif method.startswith("jfa-warm-"):
+            mode, first = "jfa-warm", int(method.rsplit("-", 1)[1])
+            if self._prev_positions is None:
+                raise GridInputError("a warm start needs a previous call with the same number of agents")
+        elif method in ("brute", "jfa-full"):
+            mode, first = method, 0
+        else:
+            raise GridInputError(f"method must be 'brute', 'jfa-full' or 'jfa-warm-<s>', got {method!r}")
+        kpos = pos.astype(self._real_np, copy=False)
+        self._label(kpos, n, mode, first)
+
+        k = self._k
+        self._stamp += 1
+        k["reset_cells"](self._count, self._rows, self._radius2, self._neighbour2, n, self._nblocks)
+        k["reduce_blocks"](self._labels[self._cur], kpos, g, self._sums, self._stamps, self._count, self._rows,
+                           self._radius2, self._neighbour2, self._stamp, self._rows_per_block,
+                           self.extent[0], self.extent[2], self.h)
+        k["combine_blocks"](self._sums, self._stamps, self._rows, self._out, n, self._stamp)
+        out = self._out.astype(np.float64)
+        count = self._count.to_numpy().astype(np.int64)
+
+        # Remember what the next call's warm-start test needs (see warm_start_reach).
+        radius = np.sqrt(self._radius2.to_numpy().astype(np.float64))
+        neighbour = np.sqrt(self._neighbour2.to_numpy().astype(np.float64))
+        self._prev_positions = pos.copy()
+        if np.any(count == 0):
+            self._prev_reach_factor = math.inf
+        else:
+            with np.errstate(divide="ignore", invalid="ignore"):
+                factor = np.where(neighbour < 1e150, (radius + neighbour) / neighbour, 1.0)
+            self._prev_reach_factor = float(np.max(factor)) if n > 1 else 1.0
+
+        mass = out[:, 0]
+        moment = out[:, 1:3].copy()
+        degenerate = ~(mass > 0.0)
+        safe = np.where(degenerate, 1.0, mass)
+        centroid = np.where(degenerate[:, None], pos, moment / safe[:, None])
+        labels = self.labels() if with_labels else None
+        tag = {"brute": "brute", "jfa-full": "jfa-full"}.get(mode, f"jfa-warm-{first}")
+        return CellIntegrals(mass=mass.copy(), centroid=centroid, coverage=out[:, 3].copy(),
+                             coverage_rate=out[:, 4].copy(), pixel_count=count, degenerate=degenerate,
+                             labels=labels, labelling=tag, first_moment=moment)
+
+    def labels(self) -> np.ndarray:
+        """A copy of the current label image, shape (ny, nx), labels[j, i] for pixel (i, j)."""
+        return self._labels[self._cur].to_numpy()
+
+    def pixel_centres(self) -> tuple[np.ndarray, np.ndarray]:
+        """1-D arrays of pixel-centre x (nx,) and y (ny,) coordinates."""
+        xmin, _, ymin, _ = self.extent
+        return xmin + (np.arange(self.nx) + 0.5) * self.h, ymin + (np.arange(self.ny) + 0.5) * self.h
