@@ -42,9 +42,12 @@ SEED_RADIUS = 2
 WARM_MAX_STEP = 8
 #: Upper bound on blocks × agents partial-sum slots (memory: 5 reals + 1 int per slot).
 PARTIAL_SLOTS = 1 << 21
-#: Brute force costs ~n distance evaluations per pixel, JFA ~9 per pass; brute is chosen below this
-#: ratio of the two (it is exact and has no random memory access, so it wins even at equal counts).
-BRUTE_COST_RATIO = 1.5
+#: Cost model for choosing the exact row sweep or JFA (see VoronoiGrid._choose), ns per unit.
+SWEEP_PIXEL_NS = 2.0
+SWEEP_EVENT_NS = 1.5
+JFA_PASS_NS = 6.5
+#: Pixels between exact exp() restarts of the row recurrence for φ_d.
+CHUNK = 64
 _KEY_EMPTY = np.iinfo(np.int64).max
 _LABEL_MODES = ("auto", "jfa", "brute")
 
@@ -140,8 +143,9 @@ def _kernels(real):
 
     @ti.kernel
     def fill_labels(labels: labels_t, value: ti.i32):
-        for j, i in ti.ndrange(labels.shape[0], labels.shape[1]):
-            labels[j, i] = value
+        for j in range(labels.shape[0]):
+            for i in range(labels.shape[1]):
+                labels[j, i] = value
 
     @ti.kernel
     def seed_keys(keys: keys_t, pos: pos_t, n: ti.i32, x0: real, y0: real, h: real, r: ti.i32):
@@ -188,48 +192,60 @@ def _kernels(real):
     @ti.kernel
     def jfa_pass(src: labels_t, dst: labels_t, pos: pos_t, step: ti.i32, x0: real, y0: real, h: real):
         ny, nx = src.shape[0], src.shape[1]
-        for j, i in ti.ndrange(ny, nx):
-            x = x0 + (i + 0.5) * h
-            y = y0 + (j + 0.5) * h
-            best = src[j, i]
-            bd = big
-            if best >= 0:
-                bd = dist2(pos, best, x, y)
-            for dj, di in ti.static(ti.ndrange((-1, 2), (-1, 2))):
-                if ti.static(dj != 0 or di != 0):
-                    jj = j + dj * step
-                    ii = i + di * step
-                    if 0 <= jj < ny and 0 <= ii < nx:
-                        c = src[jj, ii]
-                        if c >= 0 and c != best:
-                            d = dist2(pos, c, x, y)
-                            if d < bd or (d == bd and c < best):
-                                best = c
-                                bd = d
-            dst[j, i] = best
+        for j in range(ny):
+            for i in range(nx):
+                x = x0 + (i + 0.5) * h
+                y = y0 + (j + 0.5) * h
+                best = src[j, i]
+                bd = big
+                if best >= 0:
+                    bd = dist2(pos, best, x, y)
+                inside = step <= j < ny - step and step <= i < nx - step
+                for dj, di in ti.static(ti.ndrange((-1, 2), (-1, 2))):
+                    if ti.static(dj != 0 or di != 0):
+                        jj = j + dj * step
+                        ii = i + di * step
+                        if inside or (0 <= jj < ny and 0 <= ii < nx):
+                            c = src[jj, ii]
+                            if c >= 0 and c != best:
+                                d = dist2(pos, c, x, y)
+                                if d < bd or (d == bd and c < best):
+                                    best = c
+                                    bd = d
+                dst[j, i] = best
 
     @ti.kernel
-    def brute_labels(labels: labels_t, pos: pos_t, n: ti.i32, x0: real, y0: real, h: real):
-        for j, i in ti.ndrange(labels.shape[0], labels.shape[1]):
-            x = x0 + (i + 0.5) * h
+    def brute_labels(labels: labels_t, pos: pos_t, n: ti.i32, x0: real, y0: real, h: real, margin: real):
+        """Exact nearest-agent labels by a sweep along each row.
+
+        At a pixel x an exact scan over all agents gives the nearest b. Along the row,
+        ‖q − p_a‖² − ‖q − p_b‖² is linear in x with slope −2(p_ax − p_bx), so b stays nearest until
+        the first crossing X = min over agents with p_ax > p_bx of x + (d_a − d_b)/(2(p_ax − p_bx)).
+        The next exact scan is done at the first pixel with x ≥ X − margin. Cost per row:
+        nx + O(n) per label change, instead of n·nx.
+        """
+        for j in range(labels.shape[0]):
             y = y0 + (j + 0.5) * h
+            next_scan = -big
             best = 0
-            bd = dist2(pos, 0, x, y)
-            for a in range(1, n):
-                d = dist2(pos, a, x, y)
-                if d < bd:  # strict: ties go to the lowest index, as in the JFA kernels
-                    best = a
-                    bd = d
-            labels[j, i] = best
-
-    @ti.kernel
-    def reset_cells(count: ivec_t, rows: imat_t, radius2: vec_t, neighbour2: vec_t, n: ti.i32, nblocks: ti.i32):
-        for a in range(n):
-            count[a] = 0
-            rows[a, 0] = nblocks
-            rows[a, 1] = -1
-            radius2[a] = 0.0
-            neighbour2[a] = big
+            for i in range(labels.shape[1]):
+                x = x0 + (i + 0.5) * h
+                if x >= next_scan:
+                    best = 0
+                    bd = dist2(pos, 0, x, y)
+                    for a in range(1, n):
+                        d = dist2(pos, a, x, y)
+                        if d < bd:  # strict: ties go to the lowest index, as in the JFA kernels
+                            best = a
+                            bd = d
+                    crossing = big
+                    bx = pos[best, 0]
+                    for a in range(n):
+                        gap = pos[a, 0] - bx
+                        if gap > 0.0:
+                            crossing = ti.min(crossing, x + (dist2(pos, a, x, y) - bd) / (2.0 * gap))
+                    next_scan = crossing - margin
+                labels[j, i] = best
 
     @ti.func
     def flush_run(sums: ti.template(), stamps: ti.template(), count: ti.template(), rows: ti.template(),
@@ -248,7 +264,8 @@ def _kernels(real):
             sums[b, lab, 2] += s2
             sums[b, lab, 3] += s3
             sums[b, lab, 4] += s4
-        ti.atomic_add(count[lab], run_len)
+        ti.atomic_add(count[lab, 0], run_len)
+        ti.atomic_add(count[lab, 1], 1)
         ti.atomic_min(rows[lab, 0], b)
         ti.atomic_max(rows[lab, 1], b)
         ti.atomic_max(radius2[lab], rmax)
@@ -258,65 +275,100 @@ def _kernels(real):
         dx = pos[a, 0] - pos[c, 0]
         dy = pos[a, 1] - pos[c, 1]
         d2 = dx * dx + dy * dy
-        ti.atomic_min(neighbour2[a], d2)
-        ti.atomic_min(neighbour2[c], d2)
+        if d2 < neighbour2[a]:  # a plain read first: the atomic (a CAS loop for floats) is rarely needed
+            ti.atomic_min(neighbour2[a], d2)
+        if d2 < neighbour2[c]:
+            ti.atomic_min(neighbour2[c], d2)
 
     @ti.kernel
-    def reduce_blocks(labels: labels_t, pos: pos_t, g: vec_t, sums: sums_t, stamps: imat_t, count: ivec_t,
+    def reduce_blocks(labels: labels_t, pos: pos_t, g: vec_t, sums: sums_t, stamps: imat_t, count: imat_t,
                       rows: imat_t, radius2: vec_t, neighbour2: vec_t, stamp: ti.i32, rows_per_block: ti.i32,
                       x0: real, y0: real, h: real):
-        """Fused per-cell sums, MATH.md §2 and eqs. 4.8, 4.33, 4.34–4.35, by the midpoint rule."""
+        """Fused per-cell sums of φ_d, qφ_d, ‖q−p_i‖²φ_d, ‖q−p_i‖²∂φ_d/∂t (MATH.md §2; eqs. 4.7, 4.8, 4.33,
+        4.34–4.35) by the midpoint rule.
+
+        Along a row the exponent of φ_d is quadratic in x, so φ at consecutive pixels follows the
+        exact recurrence φ_{k+1} = φ_k r_k, r_{k+1} = r_k e^{−(Σ⁻¹)xx h²}; it is restarted from a fresh
+        exp() every CHUNK pixels, which bounds the rounding drift to ~CHUNK ulps.
+        """
         ny, nx = labels.shape[0], labels.shape[1]
         nblocks = (ny + rows_per_block - 1) // rows_per_block
         mx, my, ixx, ixy, iyy, coef = g[0], g[1], g[2], g[3], g[4], g[5]
         vx, vy, sxx, sxy, syy, tr = g[6], g[7], g[8], g[9], g[10], g[11]
         area = h * h
+        ratio_step = ti.exp(-ixx * h * h)
         for b in range(nblocks):
             for j in range(b * rows_per_block, ti.min((b + 1) * rows_per_block, ny)):
                 y = y0 + (j + 0.5) * h
+                ey = y - my
                 lab = labels[j, 0]
                 px, py = pos[lab, 0], pos[lab, 1]
-                s0, s1, s2, s3, s4, rmax = real(0.0), real(0.0), real(0.0), real(0.0), real(0.0), real(0.0)
+                s0, s1, s3, s4 = real(0.0), real(0.0), real(0.0), real(0.0)
                 run_len = 0
+                run_first_r2 = real(0.0)
+                last_r2 = real(0.0)
+                seen_a, seen_c = -1, -1  # last neighbour pair recorded, to skip repeated atomics
+                phi = real(0.0)
+                ratio = real(0.0)
+                # ∂φ/∂t / φ = aᵀμ̇ + ½(aᵀΣ̇a − tr(Σ⁻¹Σ̇)) with a = Σ⁻¹(q − μ_d) (eqs. 4.34–4.35) is a
+                # quadratic in ex = x − μx along the row: rate = r2c ex² + r1c ex + r0c.
+                by, cy = ixy * ey, iyy * ey  # a = (ixx ex + by, ixy ex + cy)
+                r2c = 0.5 * (sxx * ixx * ixx + 2.0 * sxy * ixx * ixy + syy * ixy * ixy)
+                r1c = ixx * vx + ixy * vy + (sxx * ixx * by + sxy * (ixx * cy + ixy * by) + syy * ixy * cy)
+                r0c = by * vx + cy * vy + 0.5 * (sxx * by * by + 2.0 * sxy * by * cy + syy * cy * cy - tr)
+                chunk_left = 0
                 for i in range(nx):
+                    x = x0 + (i + 0.5) * h
+                    ex = x - mx
+                    if chunk_left == 0:
+                        chunk_left = CHUNK
+                        e0 = ex * (ixx * ex + 2.0 * ixy * ey) + iyy * ey * ey
+                        phi = coef * area * ti.exp(-0.5 * e0)  # eq. 4.7, times the pixel area
+                        # exponent difference to the next pixel: −ixx ex h − ½ ixx h² − ixy ey h
+                        ratio = ti.exp(-ixx * ex * h - 0.5 * ixx * h * h - ixy * ey * h)
+                    else:
+                        phi *= ratio
+                        ratio *= ratio_step
+                    chunk_left -= 1
                     c = labels[j, i]
                     if c != lab:
                         flush_run(sums, stamps, count, rows, radius2, b, lab, stamp, run_len,
-                                  s0, s1, s2, s3, s4, rmax)
-                        note_neighbours(neighbour2, pos, lab, c)
+                                  s0, s1, s0 * y, s3, s4, ti.max(run_first_r2, last_r2))
+                        if lab != seen_a or c != seen_c:
+                            note_neighbours(neighbour2, pos, lab, c)
+                            seen_a, seen_c = lab, c
                         lab = c
                         px, py = pos[lab, 0], pos[lab, 1]
-                        s0, s1, s2, s3, s4, rmax = real(0.0), real(0.0), real(0.0), real(0.0), real(0.0), real(0.0)
+                        s0, s1, s3, s4 = real(0.0), real(0.0), real(0.0), real(0.0)
                         run_len = 0
                     if j > 0:
                         below = labels[j - 1, i]
-                        if below != c:
+                        if below != c and (below != seen_a or c != seen_c):
                             note_neighbours(neighbour2, pos, c, below)
-                    x = x0 + (i + 0.5) * h
-                    ex = x - mx
-                    ey = y - my
-                    ax = ixx * ex + ixy * ey  # a = Σ⁻¹ (q − μ_d)
-                    ay = ixy * ex + iyy * ey
-                    phi = coef * ti.exp(-0.5 * (ex * ax + ey * ay)) * area  # eq. 4.7, times the pixel area
-                    # ∂φ/∂t = φ [aᵀμ̇ + ½(aᵀΣ̇a − tr(Σ⁻¹Σ̇))], eqs. 4.34–4.35
-                    rate = ax * vx + ay * vy + 0.5 * (ax * (sxx * ax + sxy * ay) + ay * (sxy * ax + syy * ay) - tr)
+                            seen_a, seen_c = below, c
+                    rate = (r2c * ex + r1c) * ex + r0c
                     dx = x - px
                     dy = y - py
                     r2 = dx * dx + dy * dy
+                    w = phi * r2
                     s0 += phi
                     s1 += phi * x
-                    s2 += phi * y
-                    s3 += phi * r2
-                    s4 += phi * rate * r2
-                    rmax = ti.max(rmax, r2)
+                    s3 += w
+                    s4 += w * rate
+                    if run_len == 0:
+                        run_first_r2 = r2
+                    last_r2 = r2  # r² is convex along a row: a run's farthest pixel is an end
                     run_len += 1
-                flush_run(sums, stamps, count, rows, radius2, b, lab, stamp, run_len, s0, s1, s2, s3, s4, rmax)
+                flush_run(sums, stamps, count, rows, radius2, b, lab, stamp, run_len, s0, s1, s0 * y, s3, s4,
+                          ti.max(run_first_r2, last_r2))
 
     @ti.kernel
-    def combine_blocks(sums: sums_t, stamps: imat_t, rows: imat_t, out: pos_t, n: ti.i32, stamp: ti.i32):
+    def combine_blocks(sums: sums_t, stamps: imat_t, count: imat_t, rows: imat_t, radius2: vec_t,
+                       neighbour2: vec_t, out: pos_t, n: ti.i32, stamp: ti.i32, nblocks: ti.i32):
+        """Add each cell's block partials in increasing block order; reset the per-cell counters."""
         for a in range(n):
             t0, t1, t2, t3, t4 = real(0.0), real(0.0), real(0.0), real(0.0), real(0.0)
-            for b in range(rows[a, 0], rows[a, 1] + 1):  # fixed, increasing block order
+            for b in range(rows[a, 0], rows[a, 1] + 1):
                 if stamps[b, a] == stamp:
                     t0 += sums[b, a, 0]
                     t1 += sums[b, a, 1]
@@ -328,9 +380,19 @@ def _kernels(real):
             out[a, 2] = t2
             out[a, 3] = t3
             out[a, 4] = t4
+            out[a, 5] = ti.cast(count[a, 0], real)
+            out[a, 6] = ti.cast(count[a, 1], real)
+            out[a, 7] = radius2[a]
+            out[a, 8] = neighbour2[a]
+            count[a, 0] = 0
+            count[a, 1] = 0
+            rows[a, 0] = nblocks
+            rows[a, 1] = -1
+            radius2[a] = 0.0
+            neighbour2[a] = big
 
     kernels = dict(fill_labels=fill_labels, seed_keys=seed_keys, merge_seeds=merge_seeds, clear_keys=clear_keys,
-                   jfa_pass=jfa_pass, brute_labels=brute_labels, reset_cells=reset_cells,
+                   jfa_pass=jfa_pass, brute_labels=brute_labels,
                    reduce_blocks=reduce_blocks, combine_blocks=combine_blocks)
     _KERNELS[real] = kernels
     return kernels
@@ -379,6 +441,7 @@ class VoronoiGrid:
         self._stamp = 0
         self._prev_positions: np.ndarray | None = None
         self._prev_reach_factor = math.inf
+        self._prev_runs: float | None = None
         self._jfa_first_step = 1 << max(0, math.ceil(math.log2(max(self.nx, self.ny))) - 1)
 
     # ------------------------------------------------------------------ per-n buffers
@@ -393,13 +456,18 @@ class VoronoiGrid:
         self._sums = ti.ndarray(real, (self._nblocks, n, 5))
         self._stamps = ti.ndarray(ti.i32, (self._nblocks, n))
         self._stamps.from_numpy(np.full((self._nblocks, n), -1, dtype=np.int32))
-        self._count = ti.ndarray(ti.i32, n)
-        self._rows = ti.ndarray(ti.i32, (n, 2))
+        self._count = ti.ndarray(ti.i32, (n, 2))  # pixels, runs
+        self._count.from_numpy(np.zeros((n, 2), dtype=np.int32))
+        self._rows = ti.ndarray(ti.i32, (n, 2))  # first and last block holding the cell
+        self._rows.from_numpy(np.tile(np.array([self._nblocks, -1], dtype=np.int32), (n, 1)))
         self._radius2 = ti.ndarray(real, n)
+        self._radius2.from_numpy(np.zeros(n, dtype=self._real_np))
         self._neighbour2 = ti.ndarray(real, n)
-        self._out = np.zeros((n, 5), dtype=self._real_np)
+        self._neighbour2.from_numpy(np.full(n, 1e300 if self._real_np == np.float64 else 1e38, dtype=self._real_np))
+        self._out = np.zeros((n, 9), dtype=self._real_np)
         self._n = n
         self._prev_positions = None
+        self._prev_runs = None
 
     # ------------------------------------------------------------------ labelling
     def jfa_steps(self, first_step: int | None = None) -> list[int]:
@@ -432,7 +500,12 @@ class VoronoiGrid:
         return 2.0 * delta * self._prev_reach_factor / self.h + 1.0
 
     def _choose(self, n: int, positions: np.ndarray) -> tuple[str, int]:
-        """Pick ("brute", 0), ("jfa-warm", s) or ("jfa-full", 0) for this call."""
+        """Pick ("brute", 0), ("jfa-warm", s) or ("jfa-full", 0) for this call.
+
+        Cost model (ns on one CPU core, measured with ``kltaichi bench cells``): the row sweep costs
+        ~SWEEP_PIXEL_NS per pixel plus ~SWEEP_EVENT_NS·n per label change along a row (the previous
+        call's run count, or ny(1 + 2√n) before the first); JFA ~JFA_PASS_NS per pixel and pass.
+        """
         if self.labelling == "brute":
             return "brute", 0
         first = 0
@@ -440,16 +513,20 @@ class VoronoiGrid:
             reach = self.warm_start_reach(positions)
             if reach <= 2 * WARM_MAX_STEP - 1:
                 first = 1 << max(0, math.ceil(math.log2((reach + 1) / 2)))
-        passes = len(self.jfa_steps(first)) if first else len(self.jfa_steps())
-        if self.labelling == "auto" and n <= BRUTE_COST_RATIO * 9 * passes:
-            return "brute", 0
+        if self.labelling == "auto":
+            pixels = self.nx * self.ny
+            runs = self._prev_runs if self._prev_runs is not None else self.ny * (1 + 2 * math.sqrt(n))
+            passes = len(self.jfa_steps(first)) if first else len(self.jfa_steps())
+            sweep_cost = SWEEP_PIXEL_NS * pixels + SWEEP_EVENT_NS * n * runs
+            if sweep_cost <= JFA_PASS_NS * pixels * passes:
+                return "brute", 0
         return ("jfa-warm", first) if first else ("jfa-full", 0)
 
     def _label(self, pos: np.ndarray, n: int, mode: str, first: int) -> None:
         k = self._k
         x0, y0, h = self.extent[0], self.extent[2], self.h
         if mode == "brute":
-            k["brute_labels"](self._labels[self._cur], pos, n, x0, y0, h)
+            k["brute_labels"](self._labels[self._cur], pos, n, x0, y0, h, 1e-9 * self.h)
             return
         if mode == "jfa-full":
             k["fill_labels"](self._labels[self._cur], -1)
@@ -500,17 +577,18 @@ class VoronoiGrid:
 
         k = self._k
         self._stamp += 1
-        k["reset_cells"](self._count, self._rows, self._radius2, self._neighbour2, n, self._nblocks)
         k["reduce_blocks"](self._labels[self._cur], kpos, g, self._sums, self._stamps, self._count, self._rows,
                            self._radius2, self._neighbour2, self._stamp, self._rows_per_block,
                            self.extent[0], self.extent[2], self.h)
-        k["combine_blocks"](self._sums, self._stamps, self._rows, self._out, n, self._stamp)
+        k["combine_blocks"](self._sums, self._stamps, self._count, self._rows, self._radius2, self._neighbour2,
+                            self._out, n, self._stamp, self._nblocks)
         out = self._out.astype(np.float64)
-        count = self._count.to_numpy().astype(np.int64)
+        count = out[:, 5].astype(np.int64)
+        self._prev_runs = float(out[:, 6].sum())
 
         # Remember what the next call's warm-start test needs (see warm_start_reach).
-        radius = np.sqrt(self._radius2.to_numpy().astype(np.float64))
-        neighbour = np.sqrt(self._neighbour2.to_numpy().astype(np.float64))
+        radius = np.sqrt(out[:, 7])
+        neighbour = np.sqrt(out[:, 8])
         self._prev_positions = pos.copy()
         if np.any(count == 0):
             self._prev_reach_factor = math.inf

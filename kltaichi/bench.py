@@ -1,0 +1,130 @@
+"""Benchmarks: ``python -m kltaichi.bench cells`` (also ``kltaichi bench cells``).
+
+For each (n, resolution) it times :meth:`VoronoiGrid.integrate` on the arch in use, cold (a full JFA
+or brute-force labelling, as ``labelling="auto"`` picks it without a warm start) and warm (agents
+moved by a small random step since the previous call), and the NumPy/SciPy reference
+(:mod:`kltaichi.reference`: k-d tree labels on every pixel centre, ``np.bincount`` sums) in the same
+process. Each figure is the median over ``--repeats`` calls after one warm-up call; ratios are
+reference / engine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+
+import numpy as np
+
+DEFAULT_SIZES = ((8, 600), (100, 1024), (1000, 2048), (10000, 4096))
+EXTENT = (0.0, 150.0, 0.0, 150.0)
+MEAN = np.array([80.0, 75.0])
+COV = np.array([[22.0 ** 2, 30.0], [30.0, 10.0 ** 2]])
+MEAN_RATE = np.array([1.0 / 3.0, 0.0])
+COV_RATE = np.array([[0.5, 0.0], [0.0, -0.3]])
+
+
+def _median_ms(fn, repeats: int) -> float:
+    fn()  # warm-up: compilation and first-touch of buffers
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return 1e3 * statistics.median(times)
+
+
+def agents(n: int, rng: np.random.Generator) -> np.ndarray:
+    """Half the agents clustered on the target Gaussian, half uniform: the mix a real run shows."""
+    k = n // 2
+    clustered = rng.multivariate_normal(MEAN, COV, size=k)
+    uniform = rng.uniform(EXTENT[0], EXTENT[1], size=(n - k, 2))
+    return np.clip(np.vstack([clustered, uniform]), 0.5, 149.5)
+
+
+def bench_cells(sizes, repeats: int, reference: bool, reference_limit: int, workers: int, out=sys.stdout):
+    import kltaichi
+    from kltaichi.cells import VoronoiGrid
+
+    arch = kltaichi.init()
+    print(f"kltaichi bench cells: arch={arch}, precision={kltaichi.backend.current().precision}, "
+          f"median of {repeats} after warm-up, ms per integrate() call", file=out)
+    header = f"{'n':>6} {'res':>5} {'cold ms':>9} {'labels':>9} {'warm ms':>9} {'labels':>11}"
+    if reference:
+        header += f" {'ref ms':>9} {'ref/cold':>9} {'ref/warm':>9}"
+    print(header, file=out)
+    rows = []
+    for n, res in sizes:
+        rng = np.random.default_rng(n)
+        p = agents(n, rng)
+        cold = VoronoiGrid(EXTENT, res, warm_start=False)
+        cold_ms = _median_ms(lambda: cold.integrate(p, MEAN, COV, MEAN_RATE, COV_RATE, with_labels=False), repeats)
+        cold_tag = cold.integrate(p, MEAN, COV, with_labels=False).labelling
+
+        warm = VoronoiGrid(EXTENT, res)
+        state = {"p": p.copy()}
+        step = 0.02 * warm.h  # a typical per-step move near convergence
+
+        def warm_call():
+            state["p"] = np.clip(state["p"] + rng.normal(0.0, step, size=p.shape), 0.5, 149.5)
+            return warm.integrate(state["p"], MEAN, COV, MEAN_RATE, COV_RATE, with_labels=False)
+
+        warm_ms = _median_ms(warm_call, repeats)
+        warm_tag = warm_call().labelling
+        line = f"{n:>6} {res:>5} {cold_ms:>9.2f} {cold_tag:>9} {warm_ms:>9.2f} {warm_tag:>11}"
+        row = dict(n=n, resolution=res, cold_ms=cold_ms, warm_ms=warm_ms, cold=cold_tag, warm=warm_tag)
+        if reference and res <= reference_limit:
+            from kltaichi.reference import reference_integrals
+
+            ref_ms = _median_ms(lambda: reference_integrals(p, EXTENT, res, MEAN, COV, MEAN_RATE, COV_RATE,
+                                                            workers=workers), max(3, repeats // 2))
+            line += f" {ref_ms:>9.1f} {ref_ms / cold_ms:>8.1f}x {ref_ms / warm_ms:>8.1f}x"
+            row.update(ref_ms=ref_ms)
+        elif reference:
+            line += f" {'(skipped: --reference-limit)':>29}"
+        print(line, file=out, flush=True)
+        rows.append(row)
+    return rows
+
+
+def parse_sizes(text: str):
+    try:
+        return tuple(tuple(int(v) for v in item.lower().split("x")) for item in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"sizes must look like 8x600,100x1024 (agents x resolution), got {text!r}")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("what", choices=["cells"], help="what to benchmark: 'cells' = the grid engine")
+    parser.add_argument("--sizes", type=parse_sizes, default=DEFAULT_SIZES,
+                        help="comma-separated NxRES pairs: N agents on a RES-pixel-wide grid over [0,150]² "
+                             "(default: 8x600,100x1024,1000x2048,10000x4096)")
+    parser.add_argument("--repeats", type=int, default=5, help="timed calls per figure, median reported (default 5)")
+    parser.add_argument("--no-reference", dest="reference", action="store_false",
+                        help="skip the NumPy/SciPy reference (which needs SciPy)")
+    parser.add_argument("--reference-limit", type=int, default=4096,
+                        help="largest resolution at which the reference is timed (default 4096)")
+    parser.add_argument("--workers", type=int, default=-1,
+                        help="threads for the reference k-d tree query (default -1 = all cores, as the engine)")
+    parser.add_argument("--arch", default="cpu", choices=["cpu", "cuda", "vulkan", "metal", "auto"],
+                        help="Taichi backend (default cpu)")
+
+
+def run(args) -> int:
+    import kltaichi
+
+    kltaichi.init(args.arch)
+    bench_cells(args.sizes, args.repeats, args.reference, args.reference_limit, args.workers)
+    return 0
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m kltaichi.bench", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
