@@ -30,6 +30,7 @@ Only integer atomics (counts, row ranges) and float min/max (order independent) 
 
 
 import math
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -74,6 +75,9 @@ class CellIntegrals:
             ``integrate(..., with_labels=False)`` was asked for.
         labelling: how the labels were made: "brute", "jfa-full" or "jfa-warm-<s>" (first step s).
         first_moment: (n, 2) ∫_{V_i} q φ_d dq.
+        neighbour_distance: (n,) distance from p_i to the nearest agent whose cell touches V_i on the
+            grid (inf if none). Its minimum is the closest-pair distance: the closest pair always
+            shares a Voronoi edge (its midpoint is nearer to them than to any other agent).
     """
 
     mass: np.ndarray
@@ -85,6 +89,7 @@ class CellIntegrals:
     labels: np.ndarray | None
     labelling: str
     first_moment: np.ndarray
+    neighbour_distance: np.ndarray
 
 
 def gaussian_parameters(mean, cov, mean_rate=None, cov_rate=None) -> np.ndarray:
@@ -442,6 +447,8 @@ class VoronoiGrid:
         self._prev_positions: np.ndarray | None = None
         self._prev_reach_factor = math.inf
         self._prev_runs: float | None = None
+        #: Accumulated wall time (s) of labelling and reduction, and the number of calls.
+        self.timings = {"labelling": 0.0, "reduction": 0.0, "calls": 0}
         self._jfa_first_step = 1 << max(0, math.ceil(math.log2(max(self.nx, self.ny))) - 1)
 
     # ------------------------------------------------------------------ per-n buffers
@@ -558,6 +565,8 @@ class VoronoiGrid:
             raise GridInputError(f"positions must have shape (n, 2) with n ≥ 1, got {pos.shape}")
         if not np.all(np.isfinite(pos)):
             raise GridInputError("positions contain NaN or infinity")
+        import taichi as ti
+
         g = gaussian_parameters(mean, cov, mean_rate, cov_rate).astype(self._real_np)
         n = pos.shape[0]
         if n != self._n:
@@ -573,7 +582,10 @@ class VoronoiGrid:
         else:
             raise GridInputError(f"method must be 'brute', 'jfa-full' or 'jfa-warm-<s>', got {method!r}")
         kpos = pos.astype(self._real_np, copy=False)
+        t0 = time.perf_counter()
         self._label(kpos, n, mode, first)
+        ti.sync()
+        t1 = time.perf_counter()
 
         k = self._k
         self._stamp += 1
@@ -582,6 +594,10 @@ class VoronoiGrid:
                            self.extent[0], self.extent[2], self.h)
         k["combine_blocks"](self._sums, self._stamps, self._count, self._rows, self._radius2, self._neighbour2,
                             self._out, n, self._stamp, self._nblocks)
+        ti.sync()
+        self.timings["labelling"] += t1 - t0
+        self.timings["reduction"] += time.perf_counter() - t1
+        self.timings["calls"] += 1
         out = self._out.astype(np.float64)
         count = out[:, 5].astype(np.int64)
         self._prev_runs = float(out[:, 6].sum())
@@ -606,7 +622,8 @@ class VoronoiGrid:
         tag = {"brute": "brute", "jfa-full": "jfa-full"}.get(mode, f"jfa-warm-{first}")
         return CellIntegrals(mass=mass.copy(), centroid=centroid, coverage=out[:, 3].copy(),
                              coverage_rate=out[:, 4].copy(), pixel_count=count, degenerate=degenerate,
-                             labels=labels, labelling=tag, first_moment=moment)
+                             labels=labels, labelling=tag, first_moment=moment,
+                             neighbour_distance=np.where(out[:, 8] < 1e150, neighbour, np.inf))
 
     def labels(self) -> np.ndarray:
         """A copy of the current label image, shape (ny, nx), labels[j, i] for pixel (i, j)."""

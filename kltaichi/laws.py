@@ -1,0 +1,81 @@
+"""Control laws (MATH.md §5): autonomous gradient descent (4.28) and the non-autonomous law (4.30–4.31).
+
+Pure NumPy, vectorised over agents. Where the non-autonomous law is singular (MATH.md §5, "Where the
+law is singular") it has this defined behaviour:
+
+* ‖g_i‖ = 0 (the agent sits at its stationary point c̃_i, or it is stalled): its tracking term is 0
+  (the limit of ‖c̃_i − p_i‖² g_i / ‖g_i‖², which is O(‖c̃_i − p_i‖)), and it gets no share λ_i = 0 of
+  the drift term.
+* Σ_j ‖g_j‖² below ``gradient_floor`` while ∂J/∂t ≠ 0: the drift term's denominator is held at the
+  floor, so the drift −λ_i ∂J/∂t g_i / ‖g_i‖² stays bounded; the step is flagged ``drift_floored``.
+* A massless cell with β = 0 (W_i = 0): the agent is stalled (u_i = 0), see
+  :class:`kltaichi.objectives.Objective`.
+* An optional speed limit u_max saturates ‖u_i‖ per agent (direction kept); each saturated agent is
+  flagged. It is what makes the coverage-only run of thesis 5.2.1 reproducible with explicit Euler
+  (its far agents' commanded speed grows like 1/m_i).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+LAWS = ("autonomous", "non-autonomous")
+
+
+@dataclass(frozen=True)
+class Command:
+    """u [n, 2] velocities; saturated [n] where u_max acted; drift_floored: the Σ‖g‖² floor acted;
+    dJ_dt_predicted: J̇ = Σ g_i·u_i + ∂J/∂t along the commanded velocities."""
+
+    u: np.ndarray
+    saturated: np.ndarray
+    drift_floored: bool
+    dJ_dt_predicted: float
+
+
+def saturate(u: np.ndarray, u_max: float | None) -> tuple[np.ndarray, np.ndarray]:
+    """Scale each u_i with ‖u_i‖ > u_max down to length u_max; return (u, which were scaled)."""
+    if u_max is None:
+        return u, np.zeros(len(u), dtype=bool)
+    speed = np.sqrt(np.sum(u * u, axis=1))
+    over = speed > u_max
+    scale = np.where(over, u_max / np.where(over, speed, 1.0), 1.0)
+    return u * scale[:, None], over
+
+
+def autonomous(objective, gain: float) -> np.ndarray:
+    """u_i = −k ∂J/∂p_i = −k W_i (c̃_i − p_i), thesis eq. 4.28 (static targets)."""
+    return -gain * objective.gradient
+
+
+def non_autonomous(objective, positions: np.ndarray, gain: float, gradient_floor: float) -> tuple[np.ndarray, bool]:
+    """u_i = g_i/‖g_i‖² (−k‖c̃_i − p_i‖² − λ_i ∂J/∂t), λ_i = ‖g_i‖²/Σ_j‖g_j‖², thesis eqs. 4.30–4.31.
+
+    Written as u_i = −k ‖c̃_i − p_i‖² g_i/‖g_i‖² − ∂J/∂t g_i / Σ_j‖g_j‖², which is the same law
+    without dividing by ‖g_i‖² in the drift term. Returns (u, drift_floored).
+    """
+    g = objective.gradient
+    g2 = np.sum(g * g, axis=1)
+    dist2 = np.sum((objective.combined_point - positions) ** 2, axis=1)
+    moving = g2 > 0
+    track = np.where(moving, -gain * dist2 / np.where(moving, g2, 1.0), 0.0)
+    total = float(np.sum(g2))
+    floored = total < gradient_floor and objective.dJ_dt != 0.0
+    drift = -objective.dJ_dt / max(total, gradient_floor) if (total > 0 or floored) else 0.0
+    return (track + drift)[:, None] * g, floored
+
+
+def command(law: str, objective, positions, gain: float, u_max: float | None = None,
+            gradient_floor: float = 1e-12) -> Command:
+    """The velocity command of ``law`` ("autonomous" or "non-autonomous"), speed-limited by u_max."""
+    if law == "autonomous":
+        u, floored = autonomous(objective, gain), False
+    elif law == "non-autonomous":
+        u, floored = non_autonomous(objective, positions, gain, gradient_floor)
+    else:
+        raise ValueError(f"law must be one of {LAWS}, got {law!r}")
+    u, saturated = saturate(u, u_max)
+    predicted = float(np.sum(objective.gradient * u) + objective.dJ_dt)
+    return Command(u=u, saturated=saturated, drift_floored=floored, dJ_dt_predicted=predicted)

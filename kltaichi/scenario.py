@@ -1,0 +1,397 @@
+"""Scenario files: TOML → validated, frozen dataclasses (and back, with every default filled in).
+
+A scenario names the workspace and its grid, the agents, the target and its motion, the control law
+and its weights, the time step and the output options. Every error names the field and the fix in
+one line (:class:`ScenarioError`); nothing is written before a scenario has validated.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from .laws import LAWS
+from .targets import GaussianPose, LinearSchedule, StaticTarget, covariance
+
+
+class ScenarioError(ValueError):
+    """A scenario that cannot run; the message names the field and the fix."""
+
+
+@dataclass(frozen=True)
+class Workspace:
+    extent: tuple[float, float, float, float] = (0.0, 150.0, 0.0, 150.0)
+    resolution: int = 600
+
+
+@dataclass(frozen=True)
+class Agents:
+    """Explicit ``positions``, or ``count`` agents placed at random ("uniform" in ``region`` or
+    "gaussian" with ``mean``/``cov``, clipped to the region) from ``seed``."""
+
+    positions: tuple[tuple[float, float], ...] | None = None
+    count: int | None = None
+    placement: str = "uniform"
+    region: tuple[float, float, float, float] | None = None
+    mean: tuple[float, float] | None = None
+    cov: tuple[tuple[float, float], tuple[float, float]] | None = None
+    seed: int = 0
+
+    def initial_positions(self) -> np.ndarray:
+        """(n, 2) start positions, reproducible from the seed."""
+        if self.positions is not None:
+            return np.array(self.positions, dtype=float)
+        rng = np.random.default_rng(self.seed)
+        x0, x1, y0, y1 = self.region
+        if self.placement == "uniform":
+            return np.column_stack([rng.uniform(x0, x1, self.count), rng.uniform(y0, y1, self.count)])
+        p = rng.multivariate_normal(self.mean, self.cov, size=self.count)
+        return np.column_stack([np.clip(p[:, 0], x0, x1), np.clip(p[:, 1], y0, y1)])
+
+
+@dataclass(frozen=True)
+class Target:
+    """``kind = "static"`` (``start`` only) or ``"linear"`` (``start`` → ``end`` over ``duration``)."""
+
+    kind: str
+    start: GaussianPose
+    end: GaussianPose | None = None
+    duration: float | None = None
+    t0: float = 0.0
+
+    def schedule(self):
+        if self.kind == "static":
+            return StaticTarget(np.array(self.start.mean, float),
+                                covariance(self.start.sigma_x, self.start.sigma_y, self.start.rho))
+        return LinearSchedule(self.start, self.end, self.duration, self.t0)
+
+
+@dataclass(frozen=True)
+class Law:
+    kind: str = "non-autonomous"
+    alpha: float = 1.0
+    beta: float = 0.0
+    gain: float = 1.0
+    u_max: float | None = None
+    gradient_floor: float = 1e-12
+
+
+@dataclass(frozen=True)
+class Time:
+    dt: float = 0.2
+    t_end: float = 150.0
+
+    @property
+    def steps(self) -> int:
+        return int(math.floor(self.t_end / self.dt + 1e-9))
+
+
+@dataclass(frozen=True)
+class Output:
+    video: bool = True
+    fps: int = 30
+    every: int = 1
+    figures: bool = True
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    workspace: Workspace
+    agents: Agents
+    target: Target
+    law: Law
+    time: Time
+    output: Output = field(default_factory=Output)
+    description: str = ""
+
+    def with_overrides(self, resolution: int | None = None, t_end: float | None = None) -> "Scenario":
+        s = self
+        if resolution is not None:
+            if resolution < 2:
+                raise ScenarioError(f"--resolution: must be an integer ≥ 2, got {resolution}")
+            s = replace(s, workspace=replace(s.workspace, resolution=int(resolution)))
+        if t_end is not None:
+            if not (t_end > 0 and math.isfinite(t_end)):
+                raise ScenarioError(f"--t-end: must be a positive time, got {t_end}")
+            s = replace(s, time=replace(s.time, t_end=float(t_end)))
+        return s
+
+
+# ---------------------------------------------------------------------------------------------- reading
+class _Table:
+    """A TOML table with its dotted path, for one-line error messages; tracks which keys were read."""
+
+    def __init__(self, data: dict, path: str):
+        if not isinstance(data, dict):
+            raise ScenarioError(f"{path}: must be a table ([{path}] section), got {type(data).__name__}")
+        self.data, self.path, self.used = data, path, set()
+
+    def _name(self, key):
+        return f"{self.path}.{key}" if self.path else key
+
+    def has(self, key):
+        return key in self.data
+
+    def raw(self, key, default=None, required=False):
+        if key not in self.data:
+            if required:
+                raise ScenarioError(f"{self._name(key)}: missing; add it to the [{self.path}] section")
+            return default
+        self.used.add(key)
+        return self.data[key]
+
+    def number(self, key, default=None, required=False, positive=False, nonnegative=False, integer=False):
+        v = self.raw(key, default, required)
+        if v is None:
+            return None
+        name = self._name(key)
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise ScenarioError(f"{name}: must be a number, got {v!r}")
+        if not math.isfinite(v):
+            raise ScenarioError(f"{name}: must be finite, got {v}")
+        if integer and int(v) != v:
+            raise ScenarioError(f"{name}: must be an integer, got {v}")
+        if positive and not v > 0:
+            raise ScenarioError(f"{name}: must be > 0, got {v}")
+        if nonnegative and not v >= 0:
+            raise ScenarioError(f"{name}: must be ≥ 0, got {v}")
+        return int(v) if integer else float(v)
+
+    def vector(self, key, length, default=None, required=False):
+        v = self.raw(key, default, required)
+        if v is None:
+            return None
+        name = self._name(key)
+        try:
+            arr = np.array(v, dtype=float)
+        except (TypeError, ValueError):
+            raise ScenarioError(f"{name}: must be a list of {length} numbers, got {v!r}") from None
+        if arr.shape != (length,):
+            raise ScenarioError(f"{name}: must be a list of {length} numbers, got {v!r}")
+        if not np.all(np.isfinite(arr)):
+            raise ScenarioError(f"{name}: contains NaN or infinity ({v!r}); give finite numbers")
+        return tuple(float(x) for x in arr)
+
+    def choice(self, key, options, default=None, required=False):
+        v = self.raw(key, default, required)
+        if v not in options:
+            raise ScenarioError(f"{self._name(key)}: must be one of {', '.join(map(repr, options))}, got {v!r}")
+        return v
+
+    def boolean(self, key, default):
+        v = self.raw(key, default)
+        if not isinstance(v, bool):
+            raise ScenarioError(f"{self._name(key)}: must be true or false, got {v!r}")
+        return v
+
+    def table(self, key, required=False):
+        v = self.raw(key, {} if not required else None, required)
+        return _Table(v, self._name(key))
+
+    def finish(self):
+        extra = sorted(set(self.data) - self.used)
+        if extra:
+            where = f"[{self.path}]" if self.path else "the top level"
+            raise ScenarioError(f"{self._name(extra[0])}: unknown key in {where}; check its spelling "
+                                f"(see the shipped scenarios/ files for the keys)")
+
+
+def _spd(name, cov):
+    c = np.array(cov, float)
+    if abs(c[0, 1] - c[1, 0]) > 1e-12 * max(1.0, np.abs(c).max()):
+        raise ScenarioError(f"{name}: must be symmetric, got {c.tolist()}")
+    if not (c[0, 0] > 0 and c[0, 0] * c[1, 1] - c[0, 1] ** 2 > 0):
+        raise ScenarioError(f"{name}: must be symmetric positive definite (positive variances, |ρ| < 1), "
+                            f"got {c.tolist()}")
+    return c
+
+
+def _matrix(t: _Table, key, required=False):
+    v = t.raw(key, None, required)
+    if v is None:
+        return None
+    try:
+        m = np.array(v, dtype=float)
+    except (TypeError, ValueError):
+        m = None
+    if m is None or m.shape != (2, 2):
+        raise ScenarioError(f"{t._name(key)}: must be a 2×2 matrix [[a, b], [b, c]], got {v!r}")
+    if not np.all(np.isfinite(m)):
+        raise ScenarioError(f"{t._name(key)}: contains NaN or infinity; give finite numbers")
+    return _spd(t._name(key), m)
+
+
+def _pose(t: _Table) -> GaussianPose:
+    """A Gaussian given by mean + (cov | sigma_x, sigma_y, rho)."""
+    mean = t.vector("mean", 2, required=True)
+    if t.has("cov"):
+        c = _matrix(t, "cov")
+        sx, sy = math.sqrt(c[0, 0]), math.sqrt(c[1, 1])
+        pose = GaussianPose(mean, sx, sy, float(c[0, 1] / (sx * sy)))
+    else:
+        sx = t.number("sigma_x", required=True, positive=True)
+        sy = t.number("sigma_y", required=True, positive=True)
+        rho = t.number("rho", 0.0)
+        if not -1 < rho < 1:
+            raise ScenarioError(f"{t._name('rho')}: the correlation must lie strictly between -1 and 1, got {rho}")
+        pose = GaussianPose(mean, sx, sy, rho)
+    t.finish()
+    return pose
+
+
+def _inside(extent, p):
+    x0, x1, y0, y1 = extent
+    return (p[:, 0] >= x0) & (p[:, 0] <= x1) & (p[:, 1] >= y0) & (p[:, 1] <= y1)
+
+
+def scenario_from_dict(data: dict, name: str = "scenario") -> Scenario:
+    """Validate a parsed TOML document into a :class:`Scenario` (raises :class:`ScenarioError`)."""
+    top = _Table(data, "")
+    name = top.raw("name", name)
+    description = top.raw("description", "")
+
+    ws = top.table("workspace")
+    extent = ws.vector("extent", 4, (0.0, 150.0, 0.0, 150.0))
+    if not (extent[1] > extent[0] and extent[3] > extent[2]):
+        raise ScenarioError(f"workspace.extent: must be [xmin, xmax, ymin, ymax] with xmin < xmax and ymin < ymax, "
+                            f"got {list(extent)}")
+    workspace = Workspace(extent, ws.number("resolution", 600, integer=True, positive=True))
+    if workspace.resolution < 2:
+        raise ScenarioError(f"workspace.resolution: must be an integer ≥ 2, got {workspace.resolution}")
+    ws.finish()
+
+    ag = top.table("agents", required=True)
+    if ag.has("positions"):
+        raw = ag.raw("positions")
+        try:
+            pos = np.array(raw, dtype=float)
+        except (TypeError, ValueError):
+            pos = None
+        if pos is None or pos.ndim != 2 or pos.shape[1] != 2 or len(pos) < 1:
+            raise ScenarioError("agents.positions: must be a list of [x, y] pairs, e.g. [[33, 17], [45, 35]]")
+        if not np.all(np.isfinite(pos)):
+            bad = int(np.argwhere(~np.isfinite(pos))[0, 0])
+            raise ScenarioError(f"agents.positions[{bad}]: contains NaN or infinity; give finite coordinates")
+        outside = ~_inside(extent, pos)
+        if outside.any():
+            i = int(np.argmax(outside))
+            raise ScenarioError(f"agents.positions[{i}]: {pos[i].tolist()} lies outside the workspace "
+                                f"{list(extent)}; move it inside or enlarge workspace.extent")
+        agents = Agents(positions=tuple(map(tuple, pos.tolist())))
+    else:
+        count = ag.number("count", required=True, integer=True, positive=True)
+        placement = ag.choice("placement", ("uniform", "gaussian"), "uniform")
+        region = ag.vector("region", 4, extent)
+        if not (extent[0] <= region[0] < region[1] <= extent[1] and extent[2] <= region[2] < region[3] <= extent[3]):
+            raise ScenarioError(f"agents.region: {list(region)} must be [xmin, xmax, ymin, ymax] inside the "
+                                f"workspace {list(extent)}")
+        mean = cov = None
+        if placement == "gaussian":
+            mean = ag.vector("mean", 2, required=True)
+            cov = tuple(map(tuple, _matrix(ag, "cov", required=True).tolist()))
+        agents = Agents(count=count, placement=placement, region=region, mean=mean, cov=cov,
+                        seed=ag.number("seed", 0, integer=True, nonnegative=True))
+    ag.finish()
+    n = len(agents.initial_positions())
+
+    tg = top.table("target", required=True)
+    kind = tg.choice("kind", ("static", "linear"), required=True)
+    if kind == "static":
+        target = Target("static", _pose(tg.table("start", required=True)))
+    else:
+        target = Target("linear", _pose(tg.table("start", required=True)), _pose(tg.table("end", required=True)),
+                        tg.number("duration", required=True, positive=True), tg.number("t0", 0.0))
+    tg.finish()
+
+    lw = top.table("law", required=True)
+    law = Law(kind=lw.choice("kind", LAWS, required=True),
+              alpha=lw.number("alpha", required=True, nonnegative=True),
+              beta=lw.number("beta", required=True, nonnegative=True),
+              gain=lw.number("gain", required=True, positive=True),
+              u_max=lw.number("u_max", None, positive=True),
+              gradient_floor=lw.number("gradient_floor", 1e-12, positive=True))
+    lw.finish()
+    if law.alpha == 0 and law.beta == 0:
+        raise ScenarioError("law.alpha: alpha and beta are both 0, so J = 0 and nothing moves; make one positive")
+    if law.beta > 0 and n < 3:
+        raise ScenarioError(f"agents: the KL term (law.beta > 0) needs at least 3 agents for an SPD covariance, "
+                            f"got {n}; add agents or set law.beta = 0")
+    if n < 2:
+        raise ScenarioError("agents: at least 2 agents are needed (the agents' covariance uses n − 1)")
+
+    tm = top.table("time", required=True)
+    time = Time(dt=tm.number("dt", required=True, positive=True), t_end=tm.number("t_end", required=True, positive=True))
+    tm.finish()
+    if time.steps < 1:
+        raise ScenarioError(f"time.t_end: {time.t_end} is shorter than one step time.dt = {time.dt}; "
+                            f"make t_end ≥ dt")
+
+    out = top.table("output")
+    output = Output(video=out.boolean("video", True), fps=out.number("fps", 30, integer=True, positive=True),
+                    every=out.number("every", 1, integer=True, positive=True),
+                    figures=out.boolean("figures", True))
+    out.finish()
+    top.finish()
+    return Scenario(name=name, workspace=workspace, agents=agents, target=target, law=law, time=time,
+                    output=output, description=description)
+
+
+def load_scenario(path) -> Scenario:
+    """Read and validate a scenario TOML file (raises :class:`ScenarioError` with a one-line message)."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ScenarioError(f"{path}: cannot be read ({exc.strerror}); check the path") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{path}: is not valid TOML ({exc})") from None
+    return scenario_from_dict(data, name=path.stem)
+
+
+# ---------------------------------------------------------------------------------------------- writing
+def scenario_to_dict(s: Scenario) -> dict:
+    """The resolved scenario as TOML-ready nested dicts (every default filled in, None omitted)."""
+    def clean(d):
+        if isinstance(d, dict):
+            return {k: clean(v) for k, v in d.items() if v is not None}
+        if isinstance(d, (list, tuple)):
+            return [clean(v) for v in d]
+        return d
+
+    d = clean(asdict(s))
+    target = d["target"]
+    if target["kind"] == "static":
+        target.pop("t0", None)
+    return d
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, np.integer)):
+        return str(int(v))
+    if isinstance(v, (float, np.floating)):
+        return repr(float(v))
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n") + '"'
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {type(v).__name__} to TOML")
+
+
+def dumps_toml(d: dict, prefix: str = "") -> str:
+    """Minimal TOML writer for nested tables of numbers, strings, booleans and lists."""
+    scalars = [f"{k} = {_toml_value(v)}" for k, v in d.items() if not isinstance(v, dict)]
+    lines = ([f"[{prefix}]"] if prefix and scalars else []) + scalars
+    for k, v in d.items():
+        if isinstance(v, dict):
+            sub = dumps_toml(v, f"{prefix}.{k}" if prefix else k)
+            lines += ["", sub] if lines else [sub]
+    return "\n".join(lines)
