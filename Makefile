@@ -20,7 +20,7 @@ $(VENV)/.installed-test: pyproject.toml | $(BIN)/activate
 	touch $@ $(VENV)/.installed
 
 demo: $(VENV)/.installed
-	$(BIN)/kltaichi bench cells --sizes 8x600,100x1024 --repeats 5 --no-reference
+	$(BIN)/kltaichi run scenarios/thesis_5_2_1_multi.toml --out out/thesis_5_2_1_multi
 
 test: $(VENV)/.installed-test
 	KLTAICHI_ARCH=cpu $(BIN)/python -m pytest -q

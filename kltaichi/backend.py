@@ -8,6 +8,9 @@ backends and falls back to the CPU, and the arch really in use is reported.
 
 from __future__ import annotations
 
+import contextlib
+import io
+import os
 from dataclasses import dataclass
 
 ARCHS = ("cpu", "cuda", "vulkan", "metal", "auto")
@@ -53,8 +56,9 @@ def _try_init(ti, arch_name: str, precision: str) -> str | None:
     real = ti.f64 if precision == "f64" else ti.f32
     target = ti.cpu if arch_name == "cpu" else getattr(ti, arch_name)
     try:
-        ti.init(arch=target, default_fp=real, default_ip=ti.i32, enable_fallback=False,
-                offline_cache=True, log_level=ti.ERROR)
+        with contextlib.redirect_stdout(io.StringIO()):  # Taichi prints its own banner; we report the arch
+            ti.init(arch=target, default_fp=real, default_ip=ti.i32, enable_fallback=False,
+                    offline_cache=True, log_level=ti.ERROR)
     except Exception:  # noqa: BLE001 - Taichi raises assorted errors for a missing backend
         return None
     used = _arch_name(ti.lang.impl.current_cfg().arch)
@@ -81,6 +85,7 @@ def init(arch: str = "cpu", precision: str = "f64") -> str:
         raise BackendError(
             f"Taichi already runs on {_current.arch}/{_current.precision}; it cannot be re-initialised "
             f"to {arch}/{precision} in the same process (start a new process)")
+    os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "false")
     import taichi as ti
 
     candidates = (*AUTO_ORDER, "cpu") if arch == "auto" else (arch,)

@@ -1,15 +1,66 @@
-"""The ``kltaichi`` command line: thin, it parses, calls the library and reports."""
+"""The ``kltaichi`` command line: thin, it parses, calls the library and reports.
+
+Errors in the user's input (a scenario file, an option) are printed as one line naming the field and
+the fix, with exit status 2 and no traceback; nothing is written before the input has validated.
+"""
 
 from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
+
+EXIT_INPUT = 2
+
+
+class InputError(Exception):
+    """A user-facing error: one line, exit status 2."""
+
+
+def _resolution(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer number of pixels, got {text!r}") from None
+    if value < 2:
+        raise argparse.ArgumentTypeError(f"must be at least 2 pixels, got {value}")
+    return value
+
+
+def _positive_time(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a time in seconds, got {text!r}") from None
+    if not value > 0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a positive, finite time in seconds, got {text}")
+    return value
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="kltaichi", description="Density-driven multi-agent formation control "
-                                     "(Voronoi coverage + KL divergence) on Taichi kernels.")
-    sub = parser.add_subparsers(dest="command", required=True)
+    parser = argparse.ArgumentParser(
+        prog="kltaichi",
+        description="Density-driven multi-agent formation control: Voronoi coverage (H) plus KL divergence "
+                    "(D) to a Gaussian target, on Taichi kernels.")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    run = sub.add_parser(
+        "run", help="simulate a scenario file and write the record, metrics and summary",
+        description="Simulate SCENARIO (a TOML file, see scenarios/) and write into DIR: trajectory.npz (every "
+                    "recorded series), metrics.csv (the scalar series), scenario.toml (the resolved scenario) and "
+                    "summary.json (final figures, arch, timings).")
+    run.add_argument("scenario", metavar="SCENARIO", help="path of the scenario TOML file")
+    run.add_argument("--out", metavar="DIR", required=True, help="output directory (created if missing; files in "
+                     "it are replaced atomically)")
+    run.add_argument("--arch", default="cpu", choices=["cpu", "cuda", "vulkan", "metal", "auto"],
+                     help="Taichi backend (default cpu; auto = first GPU backend available, else cpu)")
+    run.add_argument("--resolution", type=_resolution, metavar="N",
+                     help="grid pixels along x, overriding workspace.resolution (pixel side = width/N length units)")
+    run.add_argument("--t-end", type=_positive_time, metavar="T",
+                     help="end time in seconds, overriding time.t_end")
+    run.add_argument("--no-video", action="store_true", help="do not write animation.mp4")
+    run.add_argument("--quiet", action="store_true", help="no progress bar and no summary table")
+
     from . import bench
 
     bench.add_arguments(sub.add_parser("bench", help="time the grid engine against the NumPy/SciPy reference",
@@ -18,13 +69,69 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
-    if args.command == "bench":
-        from . import bench
+def _summary_table(summary: dict) -> str:
+    rows = [
+        ("agents / steps", f"{summary['agents']} / {summary['steps']} (t_end = {summary['t_end']:g} s)"),
+        ("H (coverage, 4.8)", f"{summary['H']:.6g}"),
+        ("D (KL, 4.9)", f"{summary['D']:.6g}"),
+        ("J = αH + βD", f"{summary['J']:.6g}  (αH = {summary['alpha_H']:.4g}, βD = {summary['beta_D']:.4g})"),
+        ("‖μ_d − μ_P‖", f"{summary['mean_error']:.4g}"),
+        ("‖Σ_d − Σ_P‖_F", f"{summary['cov_error']:.4g}"),
+        ("‖p_i − c̃_i‖ mean / max", f"{summary['mean_dist_ct']:.4g} / {summary['max_dist_ct']:.4g}"),
+        ("steps where J rose", f"{summary['J_increases']}"),
+        ("speed-limit activations", f"{summary['saturation_count']} agent-steps in {summary['steps_saturated']} steps"),
+        ("min distance between agents", f"{summary['min_pair_distance']:.4g}"),
+        ("arch / precision", f"{summary['arch']} / {summary['precision']}"),
+        ("wall time", f"{summary['wall_s']:.2f} s, {summary['ms_per_step']:.2f} ms per step"),
+        ("per step: labels / sums / law", " / ".join(f"{v:.2f}" for v in summary["split_ms_per_step"].values())
+         + " ms"),
+    ]
+    width = max(len(k) for k, _ in rows)
+    return "\n".join(f"  {k:<{width}}  {v}" for k, v in rows)
 
-        return bench.run(args)
-    return 2
+
+def cmd_run(args) -> int:
+    from . import backend
+    from .scenario import ScenarioError, load_scenario
+
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out: {out} exists and is not a directory; choose another path")
+    try:
+        scenario = load_scenario(args.scenario).with_overrides(args.resolution, args.t_end)
+    except ScenarioError as exc:
+        raise InputError(str(exc)) from None
+    try:
+        backend.init(args.arch)
+    except backend.BackendError as exc:
+        raise InputError(f"--arch: {exc}") from None
+    from .simulate import simulate
+
+    trajectory = simulate(scenario, progress=not args.quiet)
+    trajectory.save(out)
+    if not args.quiet:
+        print(f"kltaichi run: {scenario.name} → {out}/")
+        print(_summary_table(trajectory.summary()))
+    return 0
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        if args.command == "run":
+            return cmd_run(args)
+        if args.command == "bench":
+            from . import bench
+
+            return bench.run(args)
+    except InputError as exc:
+        print(f"kltaichi: error: {exc}", file=sys.stderr)
+        return EXIT_INPUT
+    except KeyboardInterrupt:
+        print("kltaichi: interrupted; nothing was written for the unfinished run", file=sys.stderr)
+        return 130
+    return EXIT_INPUT
 
 
 if __name__ == "__main__":

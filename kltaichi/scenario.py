@@ -140,7 +140,8 @@ class _Table:
     def raw(self, key, default=None, required=False):
         if key not in self.data:
             if required:
-                raise ScenarioError(f"{self._name(key)}: missing; add it to the [{self.path}] section")
+                where = f"to the [{self.path}] section" if self.path else f"as a [{key}] section"
+                raise ScenarioError(f"{self._name(key)}: missing; add it {where}")
             return default
         self.used.add(key)
         return self.data[key]
@@ -366,6 +367,8 @@ def scenario_to_dict(s: Scenario) -> dict:
         return d
 
     d = clean(asdict(s))
+    if s.agents.positions is not None:  # placement options do not apply to an explicit list
+        d["agents"] = {"positions": d["agents"]["positions"]}
     target = d["target"]
     if target["kind"] == "static":
         target.pop("t0", None)

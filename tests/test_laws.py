@@ -1,0 +1,103 @@
+"""Control laws (MATH.md §5), their singular cases, and the target schedules (MATH.md §1, §7)."""
+
+import numpy as np
+import pytest
+
+from kltaichi.laws import command, non_autonomous, saturate
+from kltaichi.objectives import Objective
+from kltaichi.targets import GaussianPose, LinearSchedule, StaticTarget, covariance
+
+
+def fake_objective(gradient, combined_point, dJ_dt=0.0):
+    n = len(gradient)
+    return Objective(H=1.0, D=1.0, J=1.0, dH_dt=0.0, dD_dt=0.0, dJ_dt=dJ_dt, gradient=np.asarray(gradient, float),
+                     weight=np.tile(-np.eye(2), (n, 1, 1)), combined_point=np.asarray(combined_point, float),
+                     coverage_point=np.zeros((n, 2)), kl_point=np.zeros((n, 2)), mu_p=np.zeros(2),
+                     sigma_p=np.eye(2), sigma_p_regularised=False, stalled=np.zeros(n, bool))
+
+
+def test_autonomous_is_gradient_descent():
+    """u_i = −k ∂J/∂p_i (4.28), and J̇ = −k Σ‖∂J/∂p_i‖²."""
+    g = np.array([[1.0, -2.0], [0.5, 0.0]])
+    cmd = command("autonomous", fake_objective(g, np.zeros((2, 2))), np.zeros((2, 2)), gain=0.3)
+    np.testing.assert_allclose(cmd.u, -0.3 * g)
+    assert cmd.dJ_dt_predicted == pytest.approx(-0.3 * np.sum(g * g))
+
+
+def test_non_autonomous_lemma_1():
+    """Along the law (4.30–4.31), J̇ = Σ g_i·u_i + ∂J/∂t = −k Σ‖c̃_i − p_i‖² (Lemma 1), for any ∂J/∂t."""
+    rng = np.random.default_rng(3)
+    p = rng.normal(size=(6, 2))
+    ct = p + rng.normal(size=(6, 2))
+    g = -(ct - p) * rng.uniform(0.5, 2.0, size=(6, 1))
+    for dJdt in (0.0, 3.7, -12.0):
+        cmd = command("non-autonomous", fake_objective(g, ct, dJdt), p, gain=0.8)
+        assert cmd.dJ_dt_predicted == pytest.approx(-0.8 * np.sum((ct - p) ** 2), rel=1e-12)
+        lam = np.sum(g * g, axis=1) / np.sum(g * g)
+        expected = g / np.sum(g * g, axis=1)[:, None] * (-0.8 * np.sum((ct - p) ** 2, axis=1) - lam * dJdt)[:, None]
+        np.testing.assert_allclose(cmd.u, expected, rtol=1e-12)
+
+
+def test_agent_at_its_stationary_point_gets_no_tracking_term():
+    """g_i = 0: u_i = 0 (the limit of the tracking term) and λ_i = 0."""
+    p = np.zeros((2, 2))
+    g = np.array([[0.0, 0.0], [1.0, 0.0]])
+    ct = np.array([[0.0, 0.0], [-1.0, 0.0]])
+    u, floored = non_autonomous(fake_objective(g, ct, dJ_dt=2.0), p, gain=1.0, gradient_floor=1e-12)
+    assert not floored
+    np.testing.assert_array_equal(u[0], [0.0, 0.0])
+    assert np.all(np.isfinite(u))
+
+
+def test_vanishing_gradients_with_moving_target_are_floored():
+    """Σ_j‖g_j‖² → 0 with ∂J/∂t ≠ 0: the drift denominator is held at the floor, flagged, finite."""
+    p = np.zeros((3, 2))
+    g = np.full((3, 2), 1e-9)
+    cmd = command("non-autonomous", fake_objective(g, p, dJ_dt=5.0), p, gain=1.0, gradient_floor=1e-12)
+    assert cmd.drift_floored
+    assert np.all(np.isfinite(cmd.u))
+    assert np.max(np.abs(cmd.u)) <= 5.0 * 1e-9 / 1e-12 * (1 + 1e-12)
+    zero = command("non-autonomous", fake_objective(np.zeros((3, 2)), p, dJ_dt=5.0), p, gain=1.0)
+    np.testing.assert_array_equal(zero.u, np.zeros((3, 2)))  # nothing to push along: no motion
+
+
+def test_speed_limit_saturates_and_reports():
+    u = np.array([[3.0, 4.0], [0.3, 0.4], [0.0, 0.0]])
+    v, flag = saturate(u, 1.0)
+    assert flag.tolist() == [True, False, False]
+    np.testing.assert_allclose(v[0], [0.6, 0.8])
+    np.testing.assert_array_equal(v[1:], u[1:])
+    w, none = saturate(u, None)
+    assert not none.any() and w is u
+
+
+def test_unknown_law():
+    with pytest.raises(ValueError, match="law must be one of"):
+        command("lloyd", fake_objective(np.zeros((2, 2)), np.zeros((2, 2))), np.zeros((2, 2)), 1.0)
+
+
+# ------------------------------------------------------------------------------------------ targets
+def test_linear_schedule_rates_match_finite_differences():
+    """μ̇_d and Σ̇_d of the 5.2.1 schedule against central differences of μ_d(t), Σ_d(t)."""
+    s = LinearSchedule(GaussianPose((30.0, 75.0), 16.0, 16.0, 0.1), GaussianPose((80.0, 75.0), 22.0, 10.0, -0.4), 150.0)
+    eps = 1e-5
+    for t in (0.5, 37.0, 149.0):
+        now, plus, minus = s.at(t), s.at(t + eps), s.at(t - eps)
+        np.testing.assert_allclose(now.mean_rate, (plus.mean - minus.mean) / (2 * eps), rtol=1e-7, atol=1e-10)
+        np.testing.assert_allclose(now.cov_rate, (plus.cov - minus.cov) / (2 * eps), rtol=1e-6, atol=1e-8)
+
+
+def test_linear_schedule_held_after_its_end():
+    s = LinearSchedule(GaussianPose((30.0, 75.0), 16.0, 16.0, 0.0), GaussianPose((80.0, 75.0), 22.0, 10.0, 0.0), 150.0)
+    end = s.at(150.0)
+    later = s.at(400.0)
+    np.testing.assert_allclose(end.mean, [80.0, 75.0])
+    np.testing.assert_allclose(later.cov, covariance(22.0, 10.0, 0.0))
+    assert np.all(later.mean_rate == 0) and np.all(later.cov_rate == 0) and np.all(end.cov_rate == 0)
+    np.testing.assert_allclose(s.at(75.0).mean, [55.0, 75.0])
+    np.testing.assert_allclose(s.at(0.0).mean_rate, [50.0 / 150.0, 0.0])
+
+
+def test_static_target_has_zero_rates():
+    st = StaticTarget(np.array([100.0, 70.0]), np.array([[400.0, -100.0], [-100.0, 600.0]])).at(12.0)
+    assert np.all(st.mean_rate == 0) and np.all(st.cov_rate == 0)

@@ -1,0 +1,174 @@
+"""J = αH + βD, its gradients, time derivatives and stationary points (MATH.md §2–§4).
+
+Finite-difference checks run through the whole pipeline, grid included: on the grid,
+H(p) = Σ_pixels min_i ‖q − p_i‖² φ_d(q) h² is continuous and piecewise smooth in p, and its exact
+derivative is −2 m_i (c_i − p_i) with the grid's m_i, c_i, so central differences agree to O(ε²)
+plus the rare pixel that changes label inside the ±ε stencil.
+"""
+
+import os
+
+import numpy as np
+import pytest
+
+import kltaichi
+from kltaichi import objectives
+from kltaichi.objectives import (agent_moments, coverage_gradient, evaluate, kl_divergence, kl_gradient,
+                                 kl_stationary_point, kl_time_derivative, regularised_covariance)
+from kltaichi.targets import GaussianPose, LinearSchedule, covariance
+
+EXTENT = (0.0, 150.0, 0.0, 150.0)
+
+
+@pytest.fixture(scope="module")
+def grid():
+    kltaichi.init(os.environ.get("KLTAICHI_ARCH", "cpu"))
+    return kltaichi.VoronoiGrid(EXTENT, 1024)
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(42)
+
+
+def moving_target():
+    return LinearSchedule(GaussianPose((30.0, 75.0), 16.0, 16.0, 0.2), GaussianPose((80.0, 70.0), 22.0, 10.0, -0.3),
+                          duration=150.0)
+
+
+def J_at(grid, positions, target, alpha, beta):
+    cells = grid.integrate(positions, target.mean, target.cov, target.mean_rate, target.cov_rate, with_labels=False)
+    return evaluate(positions, cells, target, alpha, beta)
+
+
+def test_agent_moments_unbiased(rng):
+    """μ_P and Σ_P (4.3) equal NumPy's mean and unbiased covariance."""
+    p = rng.normal(size=(9, 2)) * [3.0, 5.0] + [50.0, 60.0]
+    mu, sigma = agent_moments(p)
+    np.testing.assert_allclose(mu, p.mean(axis=0), rtol=1e-14)
+    np.testing.assert_allclose(sigma, np.cov(p.T), rtol=1e-13)
+
+
+def test_kl_zero_iff_moments_match():
+    """D (4.9) is 0 when (μ_P, Σ_P) = (μ_d, Σ_d) and positive otherwise."""
+    mu, cov = np.array([1.0, 2.0]), covariance(3.0, 2.0, 0.4)
+    assert abs(kl_divergence(mu, cov, mu, cov)) < 1e-14
+    assert kl_divergence(mu + 0.1, cov, mu, cov) > 0
+    assert kl_divergence(mu, 1.1 * cov, mu, cov) > 0
+
+
+def test_kl_gradient_matches_finite_difference(rng):
+    """∂D/∂p_i (4.23) against central differences of D(p) (4.9)."""
+    p = rng.uniform(20, 80, size=(7, 2))
+    mu_d, sigma_d = np.array([60.0, 50.0]), covariance(15.0, 9.0, 0.3)
+
+    def D(q):
+        mu, s = agent_moments(q)
+        return kl_divergence(mu, s, mu_d, sigma_d)
+
+    mu, s = agent_moments(p)
+    grad = kl_gradient(p, mu, s, mu_d, sigma_d)
+    eps = 1e-5
+    fd = np.zeros_like(p)
+    for i in range(len(p)):
+        for k in range(2):
+            e = np.zeros_like(p)
+            e[i, k] = eps
+            fd[i, k] = (D(p + e) - D(p - e)) / (2 * eps)
+    np.testing.assert_allclose(grad, fd, rtol=1e-6, atol=1e-9 * np.abs(grad).max())
+
+
+def test_kl_stationary_point_identity(rng):
+    """∂D/∂p_i = −1/(n−1) Σ_d⁻¹ (c_iᴰ − p_i) (4.24–4.25), and c_iᴰ = p_i when the moments match."""
+    p = rng.uniform(20, 80, size=(6, 2))
+    n = len(p)
+    mu_d, sigma_d = np.array([60.0, 50.0]), covariance(15.0, 9.0, -0.2)
+    mu, s = agent_moments(p)
+    c_d = kl_stationary_point(p, mu, s, mu_d, sigma_d)
+    np.testing.assert_allclose(kl_gradient(p, mu, s, mu_d, sigma_d),
+                               -(c_d - p) @ np.linalg.inv(sigma_d).T / (n - 1), rtol=1e-10, atol=1e-14)
+    np.testing.assert_allclose(kl_stationary_point(p, mu, s, mu, s), p, atol=1e-10)
+
+
+def test_kl_time_derivative_matches_finite_difference(rng):
+    """∂D/∂t (4.36–4.37) against a central difference of D(μ_d(t), Σ_d(t)) with the agents fixed."""
+    p = rng.uniform(20, 80, size=(8, 2))
+    mu, s = agent_moments(p)
+    sched = moving_target()
+    t, eps = 40.0, 1e-4
+    tgt = sched.at(t)
+    analytic = kl_time_derivative(mu, s, tgt.mean, tgt.cov, tgt.mean_rate, tgt.cov_rate)
+    plus, minus = sched.at(t + eps), sched.at(t - eps)
+    fd = (kl_divergence(mu, s, plus.mean, plus.cov) - kl_divergence(mu, s, minus.mean, minus.cov)) / (2 * eps)
+    assert analytic == pytest.approx(fd, rel=1e-7)
+
+
+def test_dJ_dp_matches_finite_difference_through_the_grid(grid, rng):
+    """∂J/∂p_i = α m_iᴴ(c_iᴴ − p_i) + β ∂D/∂p_i (4.26) against central differences of J from the grid."""
+    alpha, beta = 10.0, 2e4
+    target = moving_target().at(30.0)
+    p = np.column_stack([rng.uniform(20, 70, 8), rng.uniform(40, 100, 8)])
+    obj = J_at(grid, p, target, alpha, beta)
+    eps = 1e-4
+    for i in (0, 3, 7):
+        for k in (0, 1):
+            e = np.zeros_like(p)
+            e[i, k] = eps
+            fd = (J_at(grid, p + e, target, alpha, beta).J - J_at(grid, p - e, target, alpha, beta).J) / (2 * eps)
+            assert obj.gradient[i, k] == pytest.approx(fd, rel=2e-4, abs=1e-6 * np.abs(obj.gradient).max())
+
+
+def test_gradient_identities(grid, rng):
+    """∂J/∂p_i = W_i(c̃_i − p_i) equals the sum of the coverage (4.15) and KL (4.23) gradients; W_i is
+    negative definite (4.26–4.27)."""
+    alpha, beta = 10.0, 2e4
+    target = moving_target().at(75.0)
+    p = np.column_stack([rng.uniform(20, 90, 12), rng.uniform(40, 110, 12)])
+    cells = grid.integrate(p, target.mean, target.cov, with_labels=False)
+    obj = evaluate(p, cells, target, alpha, beta)
+    mu, s = agent_moments(p)
+    direct = alpha * coverage_gradient(p, cells.mass, cells.centroid) + beta * kl_gradient(p, mu, s, target.mean,
+                                                                                            target.cov)
+    np.testing.assert_allclose(obj.gradient, direct, rtol=1e-9, atol=1e-12 * np.abs(direct).max())
+    assert np.all(np.linalg.eigvalsh(obj.weight) < 0)
+    np.testing.assert_allclose(np.einsum("nij,nj->ni", obj.weight, obj.combined_point - p), obj.gradient,
+                               rtol=1e-12, atol=1e-12 * np.abs(direct).max())
+
+
+@pytest.mark.parametrize("alpha,beta", [(10.0, 2e4), (10.0, 0.0), (0.0, 2e4)])
+def test_dJ_dt_matches_finite_difference_through_the_grid(grid, rng, alpha, beta):
+    """∂J/∂t = α ∂H/∂t + β ∂D/∂t (4.32–4.37) against a central difference in t, agents fixed."""
+    sched = moving_target()
+    p = np.column_stack([rng.uniform(20, 90, 8), rng.uniform(40, 110, 8)])
+    t, eps = 60.0, 1e-3
+    obj = J_at(grid, p, sched.at(t), alpha, beta)
+    fd = (J_at(grid, p, sched.at(t + eps), alpha, beta).J - J_at(grid, p, sched.at(t - eps), alpha, beta).J) / (2 * eps)
+    assert obj.dJ_dt == pytest.approx(fd, rel=1e-6, abs=1e-9 * abs(obj.J))
+
+
+def test_coverage_only_massless_cell_is_stalled(grid):
+    """β = 0 and an agent with no target mass: W_i = 0, c̃_i := p_i, no gradient (documented behaviour)."""
+    target = LinearSchedule(GaussianPose((30.0, 30.0), 1.0, 1.0, 0.0), GaussianPose((30.0, 30.0), 1.0, 1.0, 0.0),
+                            10.0).at(0.0)
+    p = np.array([[29.0, 30.0], [31.0, 30.5], [30.0, 28.0], [140.0, 140.0]])
+    obj = evaluate(p, grid.integrate(p, target.mean, target.cov, with_labels=False), target, 10.0, 0.0)
+    assert obj.stalled.tolist() == [False, False, False, True]
+    np.testing.assert_array_equal(obj.combined_point[3], p[3])
+    np.testing.assert_array_equal(obj.gradient[3], [0.0, 0.0])
+    assert np.all(np.isfinite(obj.gradient))
+
+
+def test_singular_agent_covariance_is_regularised(grid):
+    """Collinear agents make Σ_P singular: it is regularised (flagged) and D stays finite."""
+    target = moving_target().at(0.0)
+    p = np.array([[20.0, 50.0], [30.0, 50.0], [40.0, 50.0], [50.0, 50.0]])
+    obj = evaluate(p, grid.integrate(p, target.mean, target.cov, with_labels=False), target, 10.0, 2e4)
+    assert obj.sigma_p_regularised
+    assert np.isfinite(obj.D) and np.all(np.isfinite(obj.gradient))
+    sigma, flag = regularised_covariance(np.eye(2), target.cov)
+    assert not flag and np.array_equal(sigma, np.eye(2))
+
+
+def test_too_few_agents_for_covariance():
+    with pytest.raises(objectives.DegenerateFormation, match="at least 2 agents"):
+        agent_moments(np.array([[1.0, 2.0]]))

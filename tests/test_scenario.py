@@ -1,0 +1,159 @@
+"""Scenario files and the command line: validation (one test per kind of bad input), the shipped
+files, and `kltaichi run` end to end as a subprocess."""
+
+import copy
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from kltaichi.scenario import (Law, Output, ScenarioError, Time, Workspace, dumps_toml, load_scenario,
+                               scenario_from_dict, scenario_to_dict)
+
+ROOT = Path(__file__).resolve().parent.parent
+SCENARIOS = ROOT / "scenarios"
+SHIPPED = ("thesis_5_1", "thesis_5_2_1_coverage", "thesis_5_2_1_kl", "thesis_5_2_1_multi", "scale_500")
+
+
+def base():
+    with open(SCENARIOS / "thesis_5_2_1_multi.toml", "rb") as f:
+        return tomllib.load(f)
+
+
+def run_cli(*args, timeout=300):
+    env = dict(os.environ, KLTAICHI_ARCH="cpu")
+    return subprocess.run([sys.executable, "-m", "kltaichi.cli", *map(str, args)], capture_output=True, text=True,
+                          timeout=timeout, env=env, cwd=ROOT)
+
+
+@pytest.mark.parametrize("name", SHIPPED)
+def test_shipped_scenarios_load(name):
+    s = load_scenario(SCENARIOS / f"{name}.toml")
+    assert s.name == name
+    assert s.workspace.resolution == 600 and s.time.dt == 0.2
+
+
+def test_thesis_parameters():
+    """The shipped files carry MATH.md §7's parameters."""
+    start = [[33, 17], [45, 35], [54, 10], [56, 24], [23, 30], [56, 19], [49, 13], [16, 48]]
+    expect = {"thesis_5_1": ("autonomous", 2.5, 5000.0, 0.15), "thesis_5_2_1_coverage": ("non-autonomous", 10.0, 0.0, 0.5),
+              "thesis_5_2_1_kl": ("non-autonomous", 0.0, 2e4, 1.0), "thesis_5_2_1_multi": ("non-autonomous", 10.0, 2e4, 1.0)}
+    for name, (kind, alpha, beta, gain) in expect.items():
+        s = load_scenario(SCENARIOS / f"{name}.toml")
+        assert (s.law.kind, s.law.alpha, s.law.beta, s.law.gain) == (kind, alpha, beta, gain)
+        np.testing.assert_array_equal(s.agents.initial_positions(), start)
+        assert s.time.t_end == 150.0
+    s51 = load_scenario(SCENARIOS / "thesis_5_1.toml").target.schedule().at(0.0)
+    np.testing.assert_allclose(s51.mean, [100, 70])
+    np.testing.assert_allclose(s51.cov, [[400, -100], [-100, 600]])
+    moving = load_scenario(SCENARIOS / "thesis_5_2_1_kl.toml").target.schedule()
+    np.testing.assert_allclose(moving.at(150.0).cov, [[22 ** 2, 0], [0, 10 ** 2]])
+    np.testing.assert_allclose(moving.at(0.0).mean, [30, 75])
+
+
+def test_every_law_time_output_option_is_documented_in_a_shipped_file():
+    """Config/code sync: every option the dataclasses take appears in the multi scenario (with a comment)."""
+    text = (SCENARIOS / "thesis_5_2_1_multi.toml").read_text()
+    for cls in (Workspace, Law, Time, Output):
+        for f in dataclasses.fields(cls):
+            assert f"{f.name} =" in text or f"# {f.name} =" in text, f"{cls.__name__}.{f.name} is undocumented"
+
+
+def test_resolved_scenario_round_trips():
+    for name in SHIPPED:
+        s = load_scenario(SCENARIOS / f"{name}.toml")
+        again = scenario_from_dict(tomllib.loads(dumps_toml(scenario_to_dict(s))))
+        assert again == s
+        np.testing.assert_array_equal(again.agents.initial_positions(), s.agents.initial_positions())
+
+
+def mutate(path, value):
+    d = base()
+    node = d
+    *parents, last = path
+    for key in parents:
+        node = node[key]
+    if value is DELETE:
+        del node[last]
+    else:
+        node[last] = value
+    return d
+
+
+DELETE = object()
+BAD = [
+    ("missing key", ("law", "alpha"), DELETE, "law.alpha: missing"),
+    ("missing section", ("time",), DELETE, "time: missing"),
+    ("non-SPD covariance", ("target", "start"), {"mean": [30.0, 75.0], "cov": [[1.0, 2.0], [2.0, 1.0]]},
+     "target.start.cov: must be symmetric positive definite"),
+    ("correlation out of range", ("target", "end", "rho"), 1.0, "target.end.rho"),
+    ("agent outside the workspace", ("agents", "positions"), [[33, 17], [45, 35], [160, 10]],
+     "agents.positions[2]: [160.0, 10.0] lies outside the workspace"),
+    ("too few agents for a covariance", ("agents", "positions"), [[33, 17], [45, 35]],
+     "needs at least 3 agents"),
+    ("NaN", ("agents", "positions"), [[33, 17], [float("nan"), 35], [1, 2]], "agents.positions[1]: contains NaN"),
+    ("non-positive step", ("time", "dt"), 0.0, "time.dt: must be > 0"),
+    ("negative weight", ("law", "beta"), -1.0, "law.beta: must be ≥ 0"),
+    ("unknown law", ("law", "kind"), "lloyd", "law.kind: must be one of"),
+    ("misspelt key", ("law", "gian"), 1.0, "law.gian: unknown key"),
+    ("bad resolution", ("workspace", "resolution"), 1.5, "workspace.resolution: must be an integer"),
+]
+
+
+@pytest.mark.parametrize("what,path,value,message", BAD, ids=[b[0] for b in BAD])
+def test_bad_scenario_is_rejected(what, path, value, message):
+    with pytest.raises(ScenarioError) as err:
+        scenario_from_dict(mutate(path, value))
+    assert message in str(err.value)
+    assert "\n" not in str(err.value)
+
+
+@pytest.mark.parametrize("what,path,value,message", BAD[:8], ids=[b[0] for b in BAD[:8]])
+def test_cli_rejects_bad_scenario_without_writing(tmp_path, what, path, value, message):
+    """One line on stderr naming the field, exit status 2, no traceback, no output directory."""
+    d = mutate(path, value)
+    scenario = tmp_path / "bad.toml"
+    scenario.write_text(dumps_toml(d).replace("nan", "nan"))
+    out = tmp_path / "out"
+    res = run_cli("run", scenario, "--out", out, "--no-video", timeout=120)
+    assert res.returncode == 2
+    lines = [line for line in res.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and "Traceback" not in res.stderr
+    assert message in lines[0]
+    assert not out.exists()
+
+
+def test_cli_rejects_missing_file_and_bad_options(tmp_path):
+    res = run_cli("run", tmp_path / "nope.toml", "--out", tmp_path / "o")
+    assert res.returncode == 2 and "cannot be read" in res.stderr and "Traceback" not in res.stderr
+    res = run_cli("run", SCENARIOS / "thesis_5_1.toml", "--out", tmp_path / "o", "--t-end", "-3")
+    assert res.returncode == 2 and "--t-end" in res.stderr
+    assert not (tmp_path / "o").exists()
+
+
+def test_cli_run_end_to_end(tmp_path):
+    out = tmp_path / "run"
+    res = run_cli("run", SCENARIOS / "thesis_5_2_1_multi.toml", "--out", out, "--resolution", "150",
+                  "--t-end", "2", "--no-video")
+    assert res.returncode == 0, res.stderr
+    assert "H (coverage, 4.8)" in res.stdout and "arch / precision" in res.stdout
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["steps"] == 10 and summary["arch"] == "cpu" and summary["agents"] == 8
+    resolved = load_scenario(out / "scenario.toml")
+    assert resolved.workspace.resolution == 150 and resolved.time.t_end == 2.0
+    with np.load(out / "trajectory.npz") as z:
+        assert z["positions"].shape == (11, 8, 2)
+
+
+def test_cli_help_explains_options():
+    res = run_cli("run", "--help")
+    assert res.returncode == 0
+    for option in ("--out", "--arch", "--resolution", "--t-end", "--no-video"):
+        assert option in res.stdout
+    assert "seconds" in res.stdout and "pixels" in res.stdout

@@ -1,0 +1,156 @@
+"""The simulation loop: Lyapunov behaviour, the thesis's outcomes (reduced resolution), records."""
+
+import os
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import kltaichi
+from kltaichi.cells import VoronoiGrid
+from kltaichi.laws import command
+from kltaichi.objectives import evaluate
+from kltaichi.scenario import load_scenario, scenario_from_dict
+from kltaichi.simulate import ARRAYS, Trajectory, project, simulate
+
+SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
+#: CI runs the thesis's experiments at h = 1 (resolution 150); MATH.md's resolution 600 by hand.
+CI_RESOLUTION = 150
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _init():
+    kltaichi.init(os.environ.get("KLTAICHI_ARCH", "cpu"))
+
+
+def thesis(name, resolution=CI_RESOLUTION, **time):
+    s = load_scenario(SCENARIOS / f"{name}.toml").with_overrides(resolution=resolution, t_end=time.get("t_end"))
+    return s
+
+
+@pytest.fixture(scope="module")
+def runs():
+    names = ("thesis_5_1", "thesis_5_2_1_coverage", "thesis_5_2_1_kl", "thesis_5_2_1_multi")
+    return {name: simulate(thesis(name)) for name in names}
+
+
+def test_record_shapes(runs):
+    tr = runs["thesis_5_2_1_multi"]
+    T, n = 751, 8
+    assert set(ARRAYS) <= set(tr.arrays)
+    assert tr.positions.shape == (T, n, 2) and tr.velocities.shape == (T, n, 2)
+    for key in ("t", "H", "D", "J", "dJdt", "min_pair_distance"):
+        assert tr.arrays[key].shape == (T,)
+    for key in ("dist_cH", "dist_cD", "dist_ct", "saturated"):
+        assert tr.arrays[key].shape == (T, n)
+    assert tr.Sigma_P.shape == (T, 2, 2) and tr.mu_d.shape == (T, 2)
+    np.testing.assert_allclose(tr.positions[0], load_scenario(SCENARIOS / "thesis_5_2_1_multi.toml")
+                               .agents.initial_positions())
+    np.testing.assert_allclose(tr.t[[0, -1]], [0.0, 150.0])
+    np.testing.assert_allclose(tr.mu_d[-1], [80.0, 75.0])
+
+
+def test_autonomous_J_decreases_every_step(runs):
+    """5.1 (autonomous law 4.28, static target): J is a Lyapunov function, decreasing at every step."""
+    J = runs["thesis_5_1"].J
+    assert np.all(np.diff(J) < 0)
+    assert J[-1] < 0.01 * J[0]
+
+
+@pytest.mark.parametrize("name", ["thesis_5_2_1_coverage", "thesis_5_2_1_multi"])
+def test_non_autonomous_J_non_increasing(runs, name):
+    """Non-autonomous law (4.30–4.31): J̇ = −kΣ‖c̃_i − p_i‖² ≤ 0; with Euler, J never rises by more
+    than the O(Δt²) step error (10⁻⁵ J₀)."""
+    J = runs[name].J
+    assert np.max(np.diff(J)) <= 1e-5 * J[0]
+    assert J[-1] < 0.1 * J[0]
+
+
+def test_kl_run_J_non_increasing_until_the_tracking_floor(runs):
+    """KL control: J falls monotonically until D reaches Euler's tracking floor (~10⁻⁵ with Δt = 0.2 and a
+    moving target), then fluctuates at the O(Δt²) level, never by more than 10⁻⁵ J₀."""
+    tr = runs["thesis_5_2_1_kl"]
+    dJ = np.diff(tr.J)
+    far = tr.D[:-1] > 1e-3
+    assert far[:10].all() and np.all(dJ[far] < 0)
+    assert np.max(dJ) <= 1e-5 * tr.J[0]
+
+
+def test_thesis_outcomes(runs):
+    """MATH.md §7: coverage ends with H ≈ 88 and D not converged; KL with D ≈ 0 and H ≈ 142;
+    multi-objective with H near the coverage optimum and D near zero."""
+    cov, kl, multi = (runs[k].summary() for k in ("thesis_5_2_1_coverage", "thesis_5_2_1_kl", "thesis_5_2_1_multi"))
+    assert 84.0 < cov["H"] < 93.0
+    assert cov["D"] > 0.05 and cov["mean_error"] > 2.0  # the moments do not match
+    assert kl["D"] < 1e-3 and 136.0 < kl["H"] < 150.0
+    assert multi["H"] < 1.02 * cov["H"] and multi["D"] < 2e-3
+    assert multi["mean_dist_ct"] < 1.0  # at the stationary points c̃_i
+    assert cov["saturation_count"] > 0  # the speed limit acted (far agents' 1/m_i speeds)
+    s51 = runs["thesis_5_1"].summary()
+    assert s51["D"] < 1e-3 and s51["mean_dist_ct"] < 0.1
+
+
+def test_non_autonomous_step_matches_lemma_1_to_first_order():
+    """J_{k+1} − J_k = −kΔt Σ‖c̃_i − p_i‖² + O(Δt²): the relative error halves with Δt."""
+    s = thesis("thesis_5_2_1_multi", resolution=600)
+    grid = VoronoiGrid(s.workspace.extent, 600)
+    sched = s.target.schedule()
+    p = s.agents.initial_positions()
+    law = s.law
+
+    def J(q, t):
+        tg = sched.at(t)
+        return evaluate(q, grid.integrate(q, tg.mean, tg.cov, tg.mean_rate, tg.cov_rate, with_labels=False), tg,
+                        law.alpha, law.beta)
+
+    obj = J(p, 0.0)
+    cmd = command(law.kind, obj, p, law.gain)
+    errors = []
+    for dt in (0.02, 0.01, 0.005):
+        predicted = -law.gain * dt * np.sum((obj.combined_point - p) ** 2)
+        actual = J(p + cmd.u * dt, dt).J - obj.J
+        errors.append(abs(actual - predicted) / abs(predicted))
+    assert errors[-1] < 0.05
+    for a, b in zip(errors, errors[1:]):
+        assert 1.5 < a / b < 2.7  # first order in Δt
+
+
+def test_agents_stay_in_the_workspace():
+    """A target against the wall pushes agents outward; projection keeps them in Ω."""
+    with open(SCENARIOS / "thesis_5_2_1_multi.toml", "rb") as f:
+        d = tomllib.load(f)
+    d["target"] = {"kind": "static", "start": {"mean": [148.0, 75.0], "sigma_x": 30.0, "sigma_y": 30.0}}
+    d["workspace"]["resolution"] = 100
+    d["time"]["t_end"] = 20.0
+    d["law"]["u_max"] = 50.0
+    tr = simulate(scenario_from_dict(d))
+    x, y = tr.positions[..., 0], tr.positions[..., 1]
+    assert x.min() >= 0 and x.max() <= 150 and y.min() >= 0 and y.max() <= 150
+    assert x.max() > 140  # they did go to the wall
+    np.testing.assert_array_equal(project(np.array([[-1.0, 5.0], [151.0, 200.0]]), (0, 150, 0, 150)),
+                                  [[0.0, 5.0], [150.0, 150.0]])
+
+
+def test_trajectory_round_trip(runs, tmp_path):
+    tr = runs["thesis_5_1"]
+    tr.save(tmp_path / "run")
+    files = sorted(p.name for p in (tmp_path / "run").iterdir())
+    assert files == ["metrics.csv", "scenario.toml", "summary.json", "trajectory.npz"]  # no temp files left
+    back = Trajectory.load(tmp_path / "run")
+    assert back.scenario == tr.scenario
+    for key, value in tr.arrays.items():
+        np.testing.assert_array_equal(back.arrays[key], value)
+    header = (tmp_path / "run" / "metrics.csv").read_text().splitlines()[0].split(",")
+    assert header[:4] == ["t", "H", "D", "J"]
+
+
+@pytest.mark.slow
+def test_scale_500_converges_reduced():
+    """scale_500 at h = 0.5 and t_end = 40 s: the agents settle towards their stationary points and D
+    falls by orders of magnitude (the full run is reported by hand)."""
+    tr = simulate(thesis("scale_500", resolution=300, t_end=40.0))
+    assert tr.positions.shape[1] == 500
+    assert np.median(tr.dist_ct[-1]) < 0.2 * np.median(tr.dist_ct[0])
+    assert tr.D[-1] < 1e-2 * tr.D[0]
+    assert np.max(np.diff(tr.J)) <= 1e-5 * tr.J[0]
