@@ -681,8 +681,9 @@ class VoronoiGrid:
         for step in (self.jfa_steps(first) if mode == "jfa-warm" else self.jfa_steps()):
             k["jfa_pass"](self._labels[self._cur], self._labels[1 - self._cur], pos, step, nx, ny, x0, y0, h)
             self._cur = 1 - self._cur
+        # Repair: neighbour lists read off the JFA labels, then the restricted row sweep.
         self._nbr.fill(-1)
-            self._nbr_count.fill(0)
+        self._nbr_count.fill(0)
         k["find_neighbours"](self._labels[self._cur], self._nbr, self._nbr_count, nx, ny, NEIGHBOUR_SLOTS)
         k["repair_labels"](self._labels[self._cur], self._nbr, self._nbr_count, pos, nx, ny, NEIGHBOUR_SLOTS,
                            x0, y0, h, 1e-9 * h)
