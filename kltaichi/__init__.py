@@ -2,6 +2,9 @@
 
 from .backend import BackendError, init
 from .cells import CellIntegrals, GridInputError, VoronoiGrid
+from .scenario import Scenario, ScenarioError, load_scenario
+from .simulate import Trajectory, simulate
 
-__all__ = ["init", "BackendError", "VoronoiGrid", "CellIntegrals", "GridInputError"]
+__all__ = ["init", "BackendError", "VoronoiGrid", "CellIntegrals", "GridInputError", "Scenario", "ScenarioError",
+           "load_scenario", "simulate", "Trajectory"]
 __version__ = "0.1.0"
