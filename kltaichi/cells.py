@@ -164,6 +164,17 @@ def _kernels(real):
         return ti.max(0, ti.min(ci, nx - 1)), ti.max(0, ti.min(cj, ny - 1))
 
     @ti.kernel
+    def fill_ints(values: ivec, value: ti.i32, size: ti.i32):
+        for k in range(size):
+            values[k] = value
+
+    @ti.kernel
+    def copy_labels(src: ivec, dst: ti.types.ndarray(dtype=ti.i32, ndim=2), nx: ti.i32, ny: ti.i32):
+        for j in range(ny):
+            for i in range(nx):
+                dst[j, i] = src[j * nx + i]
+
+    @ti.kernel
     def fill_labels(labels: ivec, value: ti.i32, nx: ti.i32, ny: ti.i32):
         for j in range(ny):
             for i in range(nx):
@@ -509,7 +520,7 @@ def _kernels(real):
             radius2[a] = 0.0
             neighbour2[a] = big
 
-    kernels = dict(fill_labels=fill_labels, seed_keys=seed_keys, merge_seeds=merge_seeds, clear_keys=clear_keys,
+    kernels = dict(fill_ints=fill_ints, copy_labels=copy_labels, fill_labels=fill_labels, seed_keys=seed_keys, merge_seeds=merge_seeds, clear_keys=clear_keys,
                    jfa_pass=jfa_pass, brute_labels=brute_labels, reduce_blocks=reduce_blocks,
                    find_neighbours=find_neighbours, repair_labels=repair_labels,
                    combine_blocks=combine_blocks)
@@ -587,6 +598,7 @@ class VoronoiGrid:
         self._neighbour2 = ti.ndarray(real, n)
         self._neighbour2.from_numpy(np.full(n, 1e300 if self._real_np == np.float64 else 1e38, dtype=self._real_np))
         self._out = np.zeros(9 * n, dtype=self._real_np)
+        self._labelled_n = 0  # agents in the current label image (0: none)
         self._nbr = ti.ndarray(ti.i32, NEIGHBOUR_SLOTS * n)  # per-agent neighbour lists for the repair sweep
         self._nbr_count = ti.ndarray(ti.i32, n)
         self._n = n
@@ -682,11 +694,23 @@ class VoronoiGrid:
             k["jfa_pass"](self._labels[self._cur], self._labels[1 - self._cur], pos, step, nx, ny, x0, y0, h)
             self._cur = 1 - self._cur
         # Repair: neighbour lists read off the JFA labels, then the restricted row sweep.
-        self._nbr.fill(-1)
-        self._nbr_count.fill(0)
+        self._clear_neighbours()
         k["find_neighbours"](self._labels[self._cur], self._nbr, self._nbr_count, nx, ny, NEIGHBOUR_SLOTS)
         k["repair_labels"](self._labels[self._cur], self._nbr, self._nbr_count, pos, nx, ny, NEIGHBOUR_SLOTS,
                            x0, y0, h, 1e-9 * h)
+
+    def _clear_neighbours(self) -> None:
+        self._k["fill_ints"](self._nbr, -1, NEIGHBOUR_SLOTS * self._n)
+        self._k["fill_ints"](self._nbr_count, 0, self._n)
+
+    @staticmethod
+    def _check_positions(positions) -> np.ndarray:
+        pos = np.ascontiguousarray(positions, dtype=np.float64)
+        if pos.ndim != 2 or pos.shape[1] != 2 or pos.shape[0] < 1:
+            raise GridInputError(f"positions must have shape (n, 2) with n ≥ 1, got {pos.shape}")
+        if not np.all(np.isfinite(pos)):
+            raise GridInputError("positions contain NaN or infinity")
+        return pos
 
     # ------------------------------------------------------------------ public
     def integrate(self, positions, mean, cov, mean_rate=None, cov_rate=None, *, with_labels: bool = True,
@@ -704,11 +728,7 @@ class VoronoiGrid:
         Returns:
             :class:`CellIntegrals`.
         """
-        pos = np.ascontiguousarray(positions, dtype=np.float64)
-        if pos.ndim != 2 or pos.shape[1] != 2 or pos.shape[0] < 1:
-            raise GridInputError(f"positions must have shape (n, 2) with n ≥ 1, got {pos.shape}")
-        if not np.all(np.isfinite(pos)):
-            raise GridInputError("positions contain NaN or infinity")
+        pos = self._check_positions(positions)
         import taichi as ti
 
         g = gaussian_parameters(mean, cov, mean_rate, cov_rate).astype(self._real_np)
@@ -728,6 +748,7 @@ class VoronoiGrid:
         kpos = pos.astype(self._real_np, copy=False).reshape(-1)  # flat x0, y0, x1, y1, ...
         t0 = time.perf_counter()
         self._label(kpos, n, mode, first)
+        self._labelled_n = n
         ti.sync()
         t1 = time.perf_counter()
 
@@ -769,9 +790,37 @@ class VoronoiGrid:
                              labels=labels, labelling=tag, first_moment=moment,
                              neighbour_distance=np.where(out[:, 8] < 1e150, neighbour, np.inf))
 
+    def label(self, positions, *, track: bool = True) -> np.ndarray:
+        """Labels only, for drawing: (ny, nx) nearest-agent image of ``positions``, no integrals.
+
+        With ``track`` and a previous labelling of the same agents, only the repair sweep is run from
+        the previous labels (no JFA passes): exact while each agent's Voronoi neighbours stay among
+        those its cell touched in the previous image, which holds for the small moves between
+        consecutive frames of a recorded run; otherwise a full labelling is done. Does not change
+        the warm-start state of :meth:`integrate`.
+        """
+        pos = self._check_positions(positions)
+        n = len(pos)
+        kpos = pos.astype(self._real_np, copy=False).reshape(-1)
+        if n != self._n:
+            self._allocate_for(n)
+        if track and self._labelled_n == n:
+            x0, y0, h, nx, ny = self.extent[0], self.extent[2], self.h, self.nx, self.ny
+            self._clear_neighbours()
+            self._k["find_neighbours"](self._labels[self._cur], self._nbr, self._nbr_count, nx, ny, NEIGHBOUR_SLOTS)
+            self._k["repair_labels"](self._labels[self._cur], self._nbr, self._nbr_count, kpos, nx, ny,
+                                     NEIGHBOUR_SLOTS, x0, y0, h, 1e-9 * h)
+        else:
+            mode = "brute" if self.labelling == "brute" else self._choose(n, pos)[0]
+            self._label(kpos, n, "jfa-full" if mode == "jfa-warm" else mode, 0)
+        self._labelled_n = n
+        return self.labels()
+
     def labels(self) -> np.ndarray:
         """A copy of the current label image, shape (ny, nx), labels[j, i] for pixel (i, j)."""
-        return self._labels[self._cur].to_numpy().reshape(self.ny, self.nx)
+        out = np.empty((self.ny, self.nx), dtype=np.int32)
+        self._k["copy_labels"](self._labels[self._cur], out, self.nx, self.ny)  # faster than to_numpy()
+        return out
 
     def pixel_centres(self) -> tuple[np.ndarray, np.ndarray]:
         """1-D arrays of pixel-centre x (nx,) and y (ny,) coordinates."""

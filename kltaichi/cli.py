@@ -59,7 +59,23 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--t-end", type=_positive_time, metavar="T",
                      help="end time in seconds, overriding time.t_end")
     run.add_argument("--no-video", action="store_true", help="do not write animation.mp4")
+    run.add_argument("--no-figures", action="store_true", help="do not write the figure set")
     run.add_argument("--quiet", action="store_true", help="no progress bar and no summary table")
+
+    render = sub.add_parser(
+        "render", help="render DIR/animation.mp4 from a saved run (no new simulation)",
+        description="Render the animation of a run saved by `kltaichi run` into DIR/animation.mp4 (or --video).")
+    render.add_argument("directory", metavar="DIR", help="output directory of a previous `kltaichi run`")
+    _video_options(render)
+    render.add_argument("--video", metavar="FILE", help="write the MP4 here instead of DIR/animation.mp4")
+    render.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    figures = sub.add_parser(
+        "figures", help="write the thesis's figure set for a saved run",
+        description="Write the figure set (snapshots, αH/βD/J, moments, moment errors, distances to the stationary "
+                    "points) of a run saved by `kltaichi run` into DIR.")
+    figures.add_argument("directory", metavar="DIR", help="output directory of a previous `kltaichi run`")
+    figures.add_argument("--format", choices=["png", "pdf"], default="png", help="file format (default png)")
 
     from . import bench
 
@@ -67,6 +83,35 @@ def build_parser() -> argparse.ArgumentParser:
                                        description=bench.__doc__,
                                        formatter_class=argparse.RawDescriptionHelpFormatter))
     return parser
+
+
+def _video_size(text: str):
+    from .render import SIZES
+
+    if text not in SIZES:
+        raise argparse.ArgumentTypeError(f"must be one of {', '.join(SIZES)}, got {text!r}")
+    return SIZES[text]
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {value}")
+    return value
+
+
+def _video_options(parser) -> None:
+    parser.add_argument("--fps", type=_positive_int, help="frames per second of the video (default: the "
+                        "scenario's output.fps, 30)")
+    parser.add_argument("--every", type=_positive_int, metavar="N", help="simulation steps per frame (default: "
+                        "the scenario's output.every, 1)")
+    parser.add_argument("--size", type=_video_size, default=(1280, 720), metavar="WxH",
+                        help="frame size in pixels: 1280x720 (default) or 1920x1080")
+    parser.add_argument("--trails", action="store_true", help="draw each agent's recent path")
+    parser.add_argument("--tint-cells", action="store_true", help="tint each Voronoi cell by its target mass")
 
 
 def _summary_table(summary: dict) -> str:
@@ -108,10 +153,62 @@ def cmd_run(args) -> int:
     from .simulate import simulate
 
     trajectory = simulate(scenario, progress=not args.quiet)
-    trajectory.save(out)
+    trajectory.save(out)  # the record first: a failing figure or video never loses the run
+    if scenario.output.figures and not args.no_figures:
+        from .figures import write_figures
+
+        write_figures(trajectory, out)
+    if scenario.output.video and not args.no_video:
+        from .render import render_video
+
+        stats = render_video(trajectory, out / "animation.mp4", fps=scenario.output.fps, every=scenario.output.every,
+                             progress=not args.quiet)
+        if not args.quiet:
+            print(f"kltaichi run: animation.mp4, {stats['frames']} frames {stats['size']} in {stats['seconds']:.1f} s "
+                  f"({stats['fps']:.0f} frames/s)")
     if not args.quiet:
         print(f"kltaichi run: {scenario.name} → {out}/")
         print(_summary_table(trajectory.summary()))
+    return 0
+
+
+def _load_run(directory):
+    from .scenario import ScenarioError
+    from .simulate import Trajectory
+
+    d = Path(directory)
+    if not (d / "trajectory.npz").is_file() or not (d / "scenario.toml").is_file():
+        raise InputError(f"{d}: not a run directory (no trajectory.npz and scenario.toml); "
+                         f"make one with `kltaichi run SCENARIO --out {d}`")
+    try:
+        return Trajectory.load(d)
+    except ScenarioError as exc:
+        raise InputError(f"{d / 'scenario.toml'}: {exc}") from None
+
+
+def cmd_render(args) -> int:
+    from . import backend
+    from .render import render_video
+
+    trajectory = _load_run(args.directory)
+    backend.init("cpu")
+    output = trajectory.scenario.output
+    path = Path(args.video) if args.video else Path(args.directory) / "animation.mp4"
+    stats = render_video(trajectory, path, fps=args.fps or output.fps, every=args.every or output.every,
+                         size=args.size, trails=args.trails, tint_cells=args.tint_cells, progress=not args.quiet)
+    print(f"kltaichi render: {path}, {stats['frames']} frames {stats['size']} in {stats['seconds']:.1f} s "
+          f"({stats['fps']:.0f} frames/s)")
+    return 0
+
+
+def cmd_figures(args) -> int:
+    from . import backend
+    from .figures import write_figures
+
+    trajectory = _load_run(args.directory)
+    backend.init("cpu")
+    for path in write_figures(trajectory, args.directory, args.format):
+        print(f"kltaichi figures: {path}")
     return 0
 
 
@@ -121,6 +218,10 @@ def main(argv=None) -> int:
     try:
         if args.command == "run":
             return cmd_run(args)
+        if args.command == "render":
+            return cmd_render(args)
+        if args.command == "figures":
+            return cmd_figures(args)
         if args.command == "bench":
             from . import bench
 

@@ -1,0 +1,336 @@
+"""Headless MP4 animations of a saved run, drawn straight from the engine's label field.
+
+Matplotlib draws the static parts once (frame, axis ticks and labels, legend); every frame's
+content is rasterised with vectorised NumPy into the axes' pixel rectangle: the target density as a
+shade and its confidence contours, the Voronoi cell boundaries from the label image (the engine labels a
+grid whose pixels are the plot's pixels), the confidence ellipses, start points, trails and agent
+markers. Frames stream to ffmpeg (libx264, yuv420p) one at a time; none are kept in memory.
+
+Colours are the Okabe–Ito palette, which reads for colour-blind viewers.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .progress import Progress
+
+OKABE_ITO = {"orange": (230, 159, 0), "sky": (86, 180, 233), "green": (0, 158, 115), "yellow": (240, 228, 66),
+             "blue": (0, 114, 178), "vermillion": (213, 94, 0), "purple": (204, 121, 167), "black": (0, 0, 0)}
+BOUNDARY = (70, 70, 70)
+AGENT = OKABE_ITO["vermillion"]
+AGENT_EDGE = (60, 25, 0)
+TARGET = OKABE_ITO["blue"]
+AGENTS_ELLIPSE = OKABE_ITO["vermillion"]
+TRAIL = OKABE_ITO["orange"]
+START = (0, 0, 0)
+SIZES = {"1280x720": (1280, 720), "1920x1080": (1920, 1080)}
+#: Confidence levels of the thin target contours; the 95% ellipse is drawn thick.
+CONTOUR_LEVELS = (0.25, 0.5, 0.75)
+
+
+def confidence_radius2(c: float) -> float:
+    """Mahalanobis radius² of the c-level contour of a bivariate Gaussian: −2 ln(1 − c) (MATH.md §6, 4.4–4.6)."""
+    return -2.0 * math.log(1.0 - c)
+
+
+def ellipse_points(mean, cov, c: float = 0.95, count: int = 720) -> np.ndarray:
+    """(count, 2) points of the c-level confidence ellipse (q−μ)ᵀΣ⁻¹(q−μ) = −2 ln(1−c) (MATH.md §6)."""
+    w, v = np.linalg.eigh(np.asarray(cov, float))
+    theta = np.linspace(0.0, 2.0 * np.pi, count, endpoint=False)
+    unit = np.stack([np.cos(theta), np.sin(theta)], axis=1)
+    return np.asarray(mean, float) + (unit * np.sqrt(np.maximum(w, 0.0) * confidence_radius2(c))) @ v.T
+
+
+@dataclass(frozen=True)
+class Layout:
+    """Where the workspace sits in a frame: the plot rectangle [col0, col0+width) × [row0, row0+height)."""
+
+    size: tuple[int, int]
+    col0: int
+    row0: int
+    width: int
+    height: int
+
+
+class _Glyphs:
+    """A monospace bitmap font rendered once by matplotlib, for per-frame captions without matplotlib."""
+
+    CHARS = "0123456789.+-e=tHDJβαs ,()x"
+
+    def __init__(self, size_px: int):
+        import matplotlib
+
+        matplotlib.use("Agg")
+        from matplotlib.figure import Figure
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+        self.height = int(size_px * 1.5)
+        self.width = int(size_px * 0.62) + 1
+        self.masks = {}
+        for ch in self.CHARS:
+            fig = Figure(figsize=(self.width / 100, self.height / 100), dpi=100)
+            canvas = FigureCanvasAgg(fig)
+            fig.text(0.0, 0.25, ch, fontsize=size_px * 0.72, family="DejaVu Sans Mono", color="black")
+            canvas.draw()
+            rgba = np.asarray(canvas.buffer_rgba())
+            self.masks[ch] = 1.0 - rgba[..., 0].astype(np.float32) / 255.0
+
+    def draw(self, frame: np.ndarray, text: str, row: int, col: int, colour=(0, 0, 0)) -> None:
+        colour = np.asarray(colour, np.float32)
+        for k, ch in enumerate(text):
+            mask = self.masks.get(ch)
+            if mask is None:
+                continue
+            c0 = col + k * self.width
+            region = frame[row:row + self.height, c0:c0 + self.width]
+            m = mask[:region.shape[0], :region.shape[1], None]
+            region[...] = (region * (1 - m) + colour * m).astype(np.uint8)
+
+
+def _static_background(size, extent, title: str, legend: list[tuple[str, tuple, str]]):
+    """The frame's static parts drawn by matplotlib once; returns (RGB image, Layout)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+    from matplotlib.lines import Line2D
+
+    W, H = size
+    scale = H / 720.0
+    fig = Figure(figsize=(W / 100, H / 100), dpi=100, facecolor="white")
+    canvas = FigureCanvasAgg(fig)
+    xmin, xmax, ymin, ymax = extent
+    aspect = (ymax - ymin) / (xmax - xmin)
+    plot_h = 0.80 * H
+    plot_w = plot_h / aspect
+    if plot_w > 0.62 * W:
+        plot_w = 0.62 * W
+        plot_h = plot_w * aspect
+    left, bottom = 0.075 * W, 0.09 * H
+    ax = fig.add_axes([left / W, bottom / H, plot_w / W, plot_h / H])
+    ax.set_xlim(xmin, xmax)
+    ax.set_ylim(ymin, ymax)
+    ax.set_xlabel("x (length units)", fontsize=11 * scale)
+    ax.set_ylabel("y (length units)", fontsize=11 * scale)
+    ax.tick_params(labelsize=9 * scale)
+    ax.set_facecolor("white")
+    fig.text(left / W, 0.955, title, fontsize=13 * scale, weight="bold")
+    handles = [Line2D([], [], color=np.array(c) / 255, linestyle=ls, marker=m, markerfacecolor=mf,
+                      markeredgecolor=np.array(c) / 255, linewidth=lw, markersize=8 * scale, label=label)
+               for label, c, (ls, m, mf, lw) in legend]
+    fig.legend(handles=handles, loc="upper left", bbox_to_anchor=((left + plot_w) / W + 0.03, (bottom + plot_h) / H),
+               fontsize=10 * scale, frameon=False)
+    canvas.draw()
+    rgb = np.asarray(canvas.buffer_rgba())[..., :3].copy()
+    # the axes' pixel rectangle (rows counted from the top)
+    bbox = ax.get_window_extent()
+    col0, col1 = int(round(bbox.x0)) + 1, int(round(bbox.x1)) - 1
+    row0, row1 = H - int(round(bbox.y1)) + 1, H - int(round(bbox.y0)) - 1
+    return rgb, Layout(size=(W, H), col0=col0, row0=row0, width=col1 - col0, height=row1 - row0)
+
+
+def _triangle_offsets(radius: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Pixel offsets (rows, cols) of a filled upward triangle and of its outline, for stamping markers."""
+    r = max(2, radius)
+    rows, cols = np.mgrid[-r:r + 1, -r:r + 1]
+    # inside the triangle with apex (−r, 0) and base from (r, −r) to (r, r)
+    inside = (rows <= r) & (np.abs(cols) <= (rows + r) / 2.0 + 0.5)
+    edge = inside & ~((rows <= r - 1) & (np.abs(cols) <= (rows + r) / 2.0 - 0.8))
+    return rows[inside & ~edge], cols[inside & ~edge], rows[edge], cols[edge]
+
+
+def _disc_ring(radius: int) -> tuple[np.ndarray, np.ndarray]:
+    rows, cols = np.mgrid[-radius - 1:radius + 2, -radius - 1:radius + 2]
+    d = np.hypot(rows, cols)
+    ring = np.abs(d - radius) <= 0.6
+    return rows[ring], cols[ring]
+
+
+class FrameRenderer:
+    """Draws the frames of a :class:`kltaichi.simulate.Trajectory` (call :meth:`frame` with a row index)."""
+
+    def __init__(self, trajectory, size=(1280, 720), trails: bool = False, tint_cells: bool = False,
+                 trail_length: int = 40, every: int = 1):
+        from .cells import VoronoiGrid
+
+        self.tr = trajectory
+        self.every = every
+        self._previous_row = None
+        self.trails, self.tint_cells, self.trail_length = trails, tint_cells, trail_length
+        scenario = trajectory.scenario
+        self.extent = scenario.workspace.extent
+        law = scenario.law
+        n = trajectory.positions.shape[1]
+        legend = [("Voronoi cell boundaries", BOUNDARY, ("-", "", "none", 1.2)),
+                  ("target density, 25/50/75% contours", TARGET, ("-", "", "none", 0.8)),
+                  ("target 95% ellipse", TARGET, ("-", "", "none", 2.5)),
+                  ("agents' Gaussian, 95% ellipse", AGENTS_ELLIPSE, ("--", "", "none", 2.0)),
+                  ("start points", START, ("", "o", "none", 0)),
+                  ("agents", AGENT, ("", "^", np.array(AGENT) / 255, 0))]
+        if trails:
+            legend.append(("trails", TRAIL, ("-", "", "none", 1.5)))
+        title = (f"{scenario.name}: {n} agents, {law.kind} law, α = {law.alpha:g}, β = {law.beta:g}, "
+                 f"k = {law.gain:g}")
+        self.background, self.layout = _static_background(size, self.extent, title, legend)
+        L = self.layout
+        xmin, xmax, ymin, ymax = self.extent
+        # The engine labels a grid whose pixels are the plot's pixels: resolution = plot width.
+        self.grid = VoronoiGrid((xmin, xmax, ymin, ymax), L.width)
+        self.ny, self.nx = self.grid.ny, self.grid.nx
+        xs, ys = self.grid.pixel_centres()
+        self.X = xs[None, :].astype(np.float32)
+        self.Y = ys[::-1, None].astype(np.float32)  # image rows run top to bottom
+        self.glyphs = _Glyphs(int(20 * size[1] / 720))
+        self.px_per_unit = L.width / (xmax - xmin)
+        marker = max(3, int(round(min(9 * size[1] / 720, 0.22 * L.width / math.sqrt(max(n, 1))))))
+        self.tri_fill_r, self.tri_fill_c, self.tri_edge_r, self.tri_edge_c = _triangle_offsets(marker)
+        self.ring_r, self.ring_c = _disc_ring(max(2, marker - 2))
+        self.start_px = self.to_pixels(trajectory.positions[0])
+        # lookup tables over the Mahalanobis² range [0, m2_max): the density shade φ/φ(μ) = exp(−m²/2)
+        # blended from white to sky blue, and the index of the confidence band (for contour lines)
+        self._bins, self._m2_max = 4096, 40.0
+        m2 = (np.arange(self._bins) + 0.5) * self._m2_max / self._bins
+        weight = 0.45 * np.exp(-0.5 * m2)[:, None]
+        shade = 255.0 * (1 - weight) + np.array(OKABE_ITO["sky"]) * weight
+        contour_colour = np.array(TARGET) * 0.5 + 255 * 0.5
+        self._lut = np.vstack([shade, contour_colour, BOUNDARY]).astype(np.uint8)  # codes: bins, +0, +1
+        self._band_lut = np.searchsorted([confidence_radius2(c) for c in CONTOUR_LEVELS], m2).astype(np.int8)
+
+    # ---------------------------------------------------------------- coordinates
+    def to_pixels(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Workspace points (k, 2) → (rows, cols) inside the plot image (floats)."""
+        xmin, xmax, ymin, ymax = self.extent
+        cols = (points[:, 0] - xmin) / (xmax - xmin) * self.nx
+        rows = (ymax - points[:, 1]) / (ymax - ymin) * self.ny
+        return rows, cols
+
+    def _stamp(self, img, rows, cols, dr, dc, colour):
+        r = (np.round(rows).astype(np.int64)[:, None] + dr[None, :]).ravel()
+        c = (np.round(cols).astype(np.int64)[:, None] + dc[None, :]).ravel()
+        ok = (r >= 0) & (r < img.shape[0]) & (c >= 0) & (c < img.shape[1])
+        img[r[ok], c[ok]] = colour
+
+    def _curve(self, img, points, colour, thickness=2, dash: int = 0):
+        rows, cols = self.to_pixels(points)
+        if dash:
+            keep = (np.arange(len(rows)) // dash) % 2 == 0
+            rows, cols = rows[keep], cols[keep]
+        offs = np.arange(thickness) - (thickness - 1) // 2
+        dr, dc = np.meshgrid(offs, offs)
+        self._stamp(img, rows, cols, dr.ravel(), dc.ravel(), colour)
+
+    # ---------------------------------------------------------------- one frame
+    def labels(self, k: int) -> np.ndarray:
+        """The engine's label image for row k, flipped to image orientation (row 0 at the top)."""
+        if self.tint_cells:
+            cells = self.grid.integrate(self.tr.positions[k], self.tr.mu_d[k], self.tr.Sigma_d[k])
+            self._mass = cells.mass
+            return cells.labels[::-1]
+        # consecutive frames: labels tracked from the previous frame's (see VoronoiGrid.label)
+        return self.grid.label(self.tr.positions[k], track=self._previous_row == k - self.every)[::-1]
+
+    def plot_image(self, k: int) -> np.ndarray:
+        """The plot rectangle's RGB content (ny, nx, 3) at record row k."""
+        tr = self.tr
+        labels = self.labels(k)
+        mean, cov = tr.mu_d[k], tr.Sigma_d[k]
+        inv = np.linalg.inv(cov).astype(np.float32)
+        ex, ey = self.X[0] - np.float32(mean[0]), self.Y[:, 0] - np.float32(mean[1])
+        # Mahalanobis² (ny, nx) of the target, as two rank-one terms and an outer product
+        m2 = np.add.outer(inv[1, 1] * ey * ey, inv[0, 0] * ex * ex)
+        m2 += np.float32(2.0 * inv[0, 1]) * np.outer(ey, ex)
+        # One lookup per pixel: code = quantised Mahalanobis² (density shade), or CONTOUR / CELL_EDGE
+        idx = np.minimum(m2 * np.float32(self._bins / self._m2_max), self._bins - 1).astype(np.int32)
+        band = np.take(self._band_lut, idx)
+        contour = np.zeros(band.shape, bool)
+        contour[:, :-1] |= band[:, :-1] != band[:, 1:]
+        contour[:-1, :] |= band[:-1, :] != band[1:, :]
+        cell_edge = np.zeros(labels.shape, bool)
+        cell_edge[:, :-1] |= labels[:, :-1] != labels[:, 1:]
+        cell_edge[:-1, :] |= labels[:-1, :] != labels[1:, :]
+        code = np.where(cell_edge, self._bins + 1, np.where(contour, self._bins, idx))
+        img = np.take(self._lut, code, axis=0)
+        if self.tint_cells:
+            t = (self._mass / max(float(self._mass.max()), 1e-300)).astype(np.float32)[labels][..., None]
+            t *= ~cell_edge[..., None]
+            img = (img * (1 - 0.35 * t) + np.array(OKABE_ITO["yellow"], np.float32) * 0.35 * t).astype(np.uint8)
+        thick = max(2, round(self.layout.height / 300))
+        self._curve(img, ellipse_points(mean, cov, 0.95, 1440), TARGET, thickness=thick)
+        if np.all(np.isfinite(tr.Sigma_P[k])) and np.linalg.det(tr.Sigma_P[k]) > 0:
+            self._curve(img, ellipse_points(tr.mu_P[k], tr.Sigma_P[k], 0.95, 1440), AGENTS_ELLIPSE,
+                        thickness=thick, dash=24)
+        if self.trails and k > 0:
+            lo = max(0, k - self.trail_length)
+            path = tr.positions[lo:k + 1].reshape(-1, 2)
+            self._curve(img, path, TRAIL, thickness=1)
+        rows, cols = self.start_px
+        self._stamp(img, rows, cols, self.ring_r, self.ring_c, START)
+        rows, cols = self.to_pixels(tr.positions[k])
+        self._stamp(img, rows, cols, self.tri_fill_r, self.tri_fill_c, AGENT)
+        self._stamp(img, rows, cols, self.tri_edge_r, self.tri_edge_c, AGENT_EDGE)
+        return img
+
+    def frame(self, k: int) -> np.ndarray:
+        """The full RGB frame (H, W, 3) uint8 for record row k."""
+        L = self.layout
+        out = self.background.copy()
+        out[L.row0:L.row0 + self.ny, L.col0:L.col0 + self.nx] = self.plot_image(k)[:L.height, :L.width]
+        self._previous_row = k
+        tr = self.tr
+        col = L.col0 + L.width + int(0.035 * L.size[0])
+        row = int(0.42 * L.size[1])
+        for line in (f"t = {tr.t[k]:.2f} s", f"H = {tr.H[k]:.5g}", f"D = {tr.D[k]:.4e}", f"J = {tr.J[k]:.5g}"):
+            self.glyphs.draw(out, line, row, col)
+            row += self.glyphs.height
+        return out
+
+
+def render_video(trajectory, path, fps: int = 30, every: int = 1, size=(1280, 720), trails: bool = False,
+                 tint_cells: bool = False, progress: bool = True) -> dict:
+    """Render ``trajectory`` to an MP4 at ``path`` (written to a temporary file, then renamed).
+
+    Returns timing figures: frames, seconds, frames per second (rendering and encoding together).
+    """
+    import time
+
+    import imageio.v2 as imageio
+
+    if size[0] % 2 or size[1] % 2:
+        raise ValueError(f"frame size must be even for yuv420p, got {size}")
+    renderer = FrameRenderer(trajectory, size=size, trails=trails, tint_cells=tint_cells, every=every)
+    rows = range(0, len(trajectory.t), max(1, every))
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".mp4", dir=path.parent)
+    os.close(fd)
+    bar = Progress(len(rows), f"rendering {path.name}", enabled=progress)
+    t0 = time.perf_counter()
+    try:
+        writer = imageio.get_writer(tmp, format="FFMPEG", mode="I", fps=fps, codec="libx264", pixelformat="yuv420p",
+                                    macro_block_size=2, ffmpeg_log_level="error",
+                                    output_params=["-preset", "veryfast", "-crf", "20"])
+        try:
+            for done, k in enumerate(rows, 1):
+                writer.append_data(renderer.frame(k))
+                bar.update(done)
+        finally:
+            writer.close()
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    bar.close()
+    seconds = time.perf_counter() - t0
+    return {"frames": len(rows), "seconds": seconds, "fps": len(rows) / seconds, "size": f"{size[0]}x{size[1]}"}
