@@ -52,6 +52,10 @@ SWEEP_PIXEL_NS = 2.0
 SWEEP_EVENT_NS = 1.5
 JFA_PASS_NS = 6.5
 REPAIR_NS = 5.0
+#: Largest move (pixels, per coordinate) between two label() calls that is tracked by the repair sweep alone.
+TRACK_MAX_MOVE = 2.0
+#: Largest such move tracked by short JFA passes and the repair sweep; beyond it, a full labelling.
+TRACK_MAX_WARM_MOVE = 4.0
 #: Capacity of each agent's neighbour list in the repair pass.
 NEIGHBOUR_SLOTS = 32
 #: Pixels between exact exp() restarts of the row recurrence for φ_d.
@@ -599,6 +603,7 @@ class VoronoiGrid:
         self._neighbour2.from_numpy(np.full(n, 1e300 if self._real_np == np.float64 else 1e38, dtype=self._real_np))
         self._out = np.zeros(9 * n, dtype=self._real_np)
         self._labelled_n = 0  # agents in the current label image (0: none)
+        self._labelled_positions = None  # and where they were
         self._nbr = ti.ndarray(ti.i32, NEIGHBOUR_SLOTS * n)  # per-agent neighbour lists for the repair sweep
         self._nbr_count = ti.ndarray(ti.i32, n)
         self._n = n
@@ -749,6 +754,7 @@ class VoronoiGrid:
         t0 = time.perf_counter()
         self._label(kpos, n, mode, first)
         self._labelled_n = n
+        self._labelled_positions = pos.copy()
         ti.sync()
         t1 = time.perf_counter()
 
@@ -793,27 +799,37 @@ class VoronoiGrid:
     def label(self, positions, *, track: bool = True) -> np.ndarray:
         """Labels only, for drawing: (ny, nx) nearest-agent image of ``positions``, no integrals.
 
-        With ``track`` and a previous labelling of the same agents, only the repair sweep is run from
-        the previous labels (no JFA passes): exact while each agent's Voronoi neighbours stay among
-        those its cell touched in the previous image, which holds for the small moves between
-        consecutive frames of a recorded run; otherwise a full labelling is done. Does not change
-        the warm-start state of :meth:`integrate`.
+        With ``track``, when the same agents were labelled last and none moved more than
+        TRACK_MAX_MOVE pixels since, only the repair sweep is run from the previous labels (no JFA
+        passes): exact while each agent's Voronoi neighbours stay among those its cell touched in the
+        previous image, which holds for the small moves between consecutive frames of a recorded run.
+        Moves of up to TRACK_MAX_WARM_MOVE pixels get short JFA passes first; larger ones a full labelling. Meant for
+        drawing (the renderer checks it against fresh labels in its tests); it does not change the
+        warm-start state of :meth:`integrate`, whose safety bound is stricter.
         """
         pos = self._check_positions(positions)
         n = len(pos)
         kpos = pos.astype(self._real_np, copy=False).reshape(-1)
         if n != self._n:
             self._allocate_for(n)
-        if track and self._labelled_n == n:
+        last = self._labelled_positions
+        move = (float(np.max(np.abs(pos - last))) / self.h
+                if track and last is not None and len(last) == n and self._labelled_n == n else math.inf)
+        if move <= TRACK_MAX_MOVE:
             x0, y0, h, nx, ny = self.extent[0], self.extent[2], self.h, self.nx, self.ny
             self._clear_neighbours()
             self._k["find_neighbours"](self._labels[self._cur], self._nbr, self._nbr_count, nx, ny, NEIGHBOUR_SLOTS)
             self._k["repair_labels"](self._labels[self._cur], self._nbr, self._nbr_count, kpos, nx, ny,
                                      NEIGHBOUR_SLOTS, x0, y0, h, 1e-9 * h)
+        elif self.labelling != "brute" and move <= TRACK_MAX_WARM_MOVE:
+            # moderate moves: short passes carry the labels about as far as the agents moved, and the
+            # repair sweep that ends every JFA labelling makes them exact
+            self._label(kpos, n, "jfa-warm", self.warm_first_step(2 * move + 1))
         else:
             mode = "brute" if self.labelling == "brute" else self._choose(n, pos)[0]
             self._label(kpos, n, "jfa-full" if mode == "jfa-warm" else mode, 0)
         self._labelled_n = n
+        self._labelled_positions = pos.copy()
         return self.labels()
 
     def labels(self) -> np.ndarray:

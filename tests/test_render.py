@@ -1,0 +1,133 @@
+"""Animations and figures of a saved run (kltaichi.render, kltaichi.figures)."""
+
+import os
+import tomllib
+from pathlib import Path
+
+import imageio.v3 as iio
+import numpy as np
+import pytest
+
+import kltaichi
+from kltaichi.figures import FIGURES, write_figures
+from kltaichi.render import AGENT, BOUNDARY, FrameRenderer, confidence_radius2, ellipse_points, render_video
+from kltaichi.scenario import scenario_from_dict
+from kltaichi.simulate import simulate
+
+SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _init():
+    kltaichi.init(os.environ.get("KLTAICHI_ARCH", "cpu"))
+
+
+def tiny_run(name="thesis_5_2_1_multi", t_end=2.0, resolution=100, **agents):
+    with open(SCENARIOS / f"{name}.toml", "rb") as f:
+        d = tomllib.load(f)
+    d["workspace"]["resolution"] = resolution
+    d["time"]["t_end"] = t_end
+    if agents:
+        d["agents"] = agents
+    return simulate(scenario_from_dict(d))
+
+
+@pytest.fixture(scope="module")
+def run8():
+    return tiny_run()
+
+
+@pytest.fixture(scope="module")
+def run300():
+    return tiny_run("scale_500", t_end=1.0, count=300, placement="uniform", region=[5.0, 70.0, 5.0, 70.0], seed=3)
+
+
+def test_ellipse_is_the_confidence_contour():
+    """Points of the 95% ellipse satisfy (q−μ)ᵀΣ⁻¹(q−μ) = −2 ln(0.05) (MATH.md §6)."""
+    mean, cov = np.array([10.0, -3.0]), np.array([[9.0, 2.0], [2.0, 4.0]])
+    e = ellipse_points(mean, cov, 0.95)
+    m2 = np.einsum("ki,ij,kj->k", e - mean, np.linalg.inv(cov), e - mean)
+    np.testing.assert_allclose(m2, confidence_radius2(0.95), rtol=1e-12)
+    assert confidence_radius2(0.95) == pytest.approx(5.991464547, rel=1e-9)
+
+
+def test_video_decodes_with_the_expected_frames(run8, tmp_path):
+    path = tmp_path / "anim.mp4"
+    stats = render_video(run8, path, fps=10, every=2, progress=False)
+    frames = iio.imread(path, plugin="pyav") if _has_pyav() else np.stack(list(iio.imiter(path)))
+    assert frames.shape == (6, 720, 1280, 3) == (stats["frames"], 720, 1280, 3)
+    assert [p.name for p in tmp_path.iterdir()] == ["anim.mp4"]  # no temporary file left
+    first, last = frames[0].astype(int), frames[-1].astype(int)
+    assert first.std() > 10  # not blank
+    assert np.abs(first - last).mean() > 0.1  # it moves
+
+
+def _has_pyav():
+    try:
+        import av  # noqa: F401
+        return True
+    except ImportError:
+        return False
+
+
+@pytest.mark.parametrize("size", [(1280, 720), (1920, 1080)])
+def test_frame_shows_agents_and_cell_boundaries(run8, size):
+    """Pixels at the agents carry the marker colour; the drawn cell boundaries are where the engine's label
+    field changes."""
+    r = FrameRenderer(run8, size=size)
+    k = len(run8.t) - 1
+    img = r.plot_image(k)
+    rows, cols = r.to_pixels(run8.positions[k])
+    hits = img[np.round(rows).astype(int), np.round(cols).astype(int)]
+    assert np.all(np.abs(hits.astype(int) - AGENT).sum(axis=1) < 30)
+    labels = r.grid.label(run8.positions[k], track=False)[::-1]
+    edge = np.zeros(labels.shape, bool)
+    edge[:, :-1] |= labels[:, :-1] != labels[:, 1:]
+    edge[:-1, :] |= labels[:-1, :] != labels[1:, :]
+    drawn = np.all(img == BOUNDARY, axis=-1)
+    assert drawn.sum() > 100
+    assert np.all(edge[drawn])  # every boundary-coloured pixel is a label change
+    # away from markers and ellipses, every label change is drawn
+    assert drawn[edge].mean() > 0.8
+    frame = r.frame(k)
+    assert frame.shape == (size[1], size[0], 3) and frame.dtype == np.uint8
+
+
+def test_tracked_labels_equal_fresh_labels(run300):
+    """The renderer tracks labels from frame to frame (repair sweep only); they equal a fresh labelling."""
+    r = FrameRenderer(run300)
+    for k in range(len(run300.t)):
+        tracked = r.labels(k)
+        r._previous_row = k
+        fresh = r.grid.label(run300.positions[k], track=False)[::-1]
+        r.grid.label(run300.positions[k], track=False)  # leave the grid as the tracked path had it
+        assert np.mean(tracked != fresh) < 1e-4
+
+
+@pytest.mark.parametrize("fixture", ["run8", "run300"])
+def test_every_figure_is_written(request, fixture, tmp_path):
+    tr = request.getfixturevalue(fixture)
+    paths = write_figures(tr, tmp_path)
+    assert [p.name for p in paths] == [f"{name}.png" for name in FIGURES]
+    for p in paths:
+        assert p.stat().st_size > 5000
+        img = iio.imread(p)
+        assert img.ndim == 3 and img.shape[0] > 200 and img.std() > 5
+    pdf = write_figures(tr, tmp_path / "pdf", fmt="pdf")
+    assert all(p.read_bytes()[:4] == b"%PDF" for p in pdf)
+
+
+def test_cli_render_and_figures(run8, tmp_path):
+    import subprocess
+    import sys
+
+    run8.save(tmp_path / "run")
+    env = dict(os.environ, KLTAICHI_ARCH="cpu")
+    res = subprocess.run([sys.executable, "-m", "kltaichi.cli", "render", str(tmp_path / "run"), "--every", "5",
+                          "--quiet"], capture_output=True, text=True, env=env, timeout=300)
+    assert res.returncode == 0, res.stderr
+    assert (tmp_path / "run" / "animation.mp4").stat().st_size > 1000
+    res = subprocess.run([sys.executable, "-m", "kltaichi.cli", "figures", str(tmp_path / "run")],
+                         capture_output=True, text=True, env=env, timeout=300)
+    assert res.returncode == 0, res.stderr
+    assert all((tmp_path / "run" / f"{name}.png").exists() for name in FIGURES)
