@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .render import AGENT, AGENTS_ELLIPSE, BOUNDARY, OKABE_ITO, TARGET, ellipse_points
+from .render import AGENT, AGENTS_ELLIPSE, OKABE_ITO, TARGET, WALL, ellipse_points
 
 FIGURES = ("snapshots", "indices", "moments", "moment_errors", "distances")
 #: Above this many agents, per-agent curves become a median and a 5–95% band.
@@ -71,6 +71,7 @@ def snapshots(trajectory, rows=None, resolution: int = 300):
     axes = fig.subplots(2, 2, sharex=True, sharey=True).ravel()
     n = tr.positions.shape[1]
     size = 28 if n <= MANY_AGENTS else max(2.0, 600.0 / n)
+    walls = tr.scenario.geometry.corridor().walls() if tr.scenario.geometry is not None else []
     for ax, k in zip(axes, rows):
         labels = grid.label(tr.positions[k], track=False)
         edges = np.zeros(labels.shape, bool)
@@ -83,6 +84,8 @@ def snapshots(trajectory, rows=None, resolution: int = 300):
         m2 = np.einsum("...i,ij,...j->...", E, inv, E)
         ax.contour(X, Y, m2, levels=[-2 * np.log(1 - c) for c in (0.25, 0.5, 0.75)], colors=[_rgb(TARGET)],
                    linewidths=0.6, alpha=0.7)
+        for w, wall in enumerate(walls):
+            ax.plot(*wall.T, color=_rgb(WALL), lw=2.0, label="walls" if w == 0 else None)
         e = ellipse_points(tr.mu_d[k], tr.Sigma_d[k])
         ax.plot(*np.vstack([e, e[:1]]).T, color=_rgb(TARGET), lw=1.6, label="target 95% ellipse")
         if np.linalg.det(tr.Sigma_P[k]) > 0:

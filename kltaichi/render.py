@@ -30,6 +30,7 @@ TARGET = OKABE_ITO["blue"]
 AGENTS_ELLIPSE = OKABE_ITO["vermillion"]
 TRAIL = OKABE_ITO["orange"]
 START = (0, 0, 0)
+WALL = (40, 40, 40)
 SIZES = {"1280x720": (1280, 720), "1920x1080": (1920, 1080)}
 #: Confidence levels of the thin target contours; the 95% ellipse is drawn thick.
 CONTOUR_LEVELS = (0.25, 0.5, 0.75)
@@ -177,6 +178,10 @@ class FrameRenderer:
                   ("agents", AGENT, ("", "^", np.array(AGENT) / 255, 0))]
         if trails:
             legend.append(("trails", TRAIL, ("-", "", "none", 1.5)))
+        self.walls = []
+        if scenario.geometry is not None:
+            legend.append(("walls", WALL, ("-", "", "none", 3.0)))
+            self.walls = scenario.geometry.corridor().walls(samples_per_unit=8.0)
         title = (f"{scenario.name}: {n} agents, {law.kind} law, α = {law.alpha:g}, β = {law.beta:g}, "
                  f"k = {law.gain:g}")
         self.background, self.layout = _static_background(size, self.extent, title, legend)
@@ -271,6 +276,8 @@ class FrameRenderer:
             lo = max(0, k - self.trail_length)
             path = tr.positions[lo:k + 1].reshape(-1, 2)
             self._curve(img, path, TRAIL, thickness=1)
+        for wall in self.walls:
+            self._curve(img, wall, WALL, thickness=thick + 1)
         rows, cols = self.start_px
         self._stamp(img, rows, cols, self.ring_r, self.ring_c, START)
         rows, cols = self.to_pixels(tr.positions[k])

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from .laws import LAWS
+from .geometry import Corridor, PathSchedule
 from .targets import GaussianPose, LinearSchedule, StaticTarget, covariance
 
 
@@ -54,19 +55,43 @@ class Agents:
 
 
 @dataclass(frozen=True)
+class Geometry:
+    """A corridor (walls at ±width/2 around a centre-line from ``start`` through ``pieces``), thesis 5.2.2.
+
+    ``pieces``: dicts {"kind": "line", "to": [x, y]} or {"kind": "arc", "centre": [x, y], "to": [x, y]}.
+    """
+
+    width: float
+    start: tuple[float, float]
+    pieces: tuple
+    kind: str = "corridor"
+
+    def corridor(self) -> Corridor:
+        return Corridor.from_points(self.start, self.pieces, self.width)
+
+
+@dataclass(frozen=True)
 class Target:
-    """``kind = "static"`` (``start`` only) or ``"linear"`` (``start`` → ``end`` over ``duration``)."""
+    """``kind = "static"`` (``start`` only), ``"linear"`` (``start`` → ``end`` over ``duration``) or
+    ``"path"`` (the ellipse slides along the geometry's centre-line, :class:`kltaichi.geometry.PathSchedule`)."""
 
     kind: str
-    start: GaussianPose
+    start: GaussianPose | None = None
     end: GaussianPose | None = None
     duration: float | None = None
     t0: float = 0.0
+    semi_axes: tuple[float, float] | None = None
+    confidence: float | None = None
+    s_start: float | None = None
+    s_end: float | None = None
 
-    def schedule(self):
+    def schedule(self, geometry: Geometry | None = None):
         if self.kind == "static":
             return StaticTarget(np.array(self.start.mean, float),
                                 covariance(self.start.sigma_x, self.start.sigma_y, self.start.rho))
+        if self.kind == "path":
+            return PathSchedule(geometry.corridor(), self.semi_axes, self.confidence, self.s_start, self.s_end,
+                                self.t0, self.duration)
         return LinearSchedule(self.start, self.end, self.duration, self.t0)
 
 
@@ -108,6 +133,11 @@ class Scenario:
     time: Time
     output: Output = field(default_factory=Output)
     description: str = ""
+    geometry: Geometry | None = None
+
+    def schedule(self):
+        """The target's schedule: ``.at(t)`` gives μ_d, Σ_d, μ̇_d, Σ̇_d."""
+        return self.target.schedule(self.geometry)
 
     def with_overrides(self, resolution: int | None = None, t_end: float | None = None) -> "Scenario":
         s = self
@@ -300,13 +330,54 @@ def scenario_from_dict(data: dict, name: str = "scenario") -> Scenario:
     ag.finish()
     n = len(agents.initial_positions())
 
+    geometry = None
+    if top.has("geometry"):
+        gm = top.table("geometry")
+        gm.choice("kind", ("corridor",), "corridor")
+        width = gm.number("width", required=True, positive=True)
+        start = gm.vector("start", 2, required=True)
+        raw_pieces = gm.raw("pieces", required=True)
+        if not isinstance(raw_pieces, list) or not raw_pieces:
+            raise ScenarioError("geometry.pieces: must be a list of pieces, e.g. "
+                                "[{kind = \"line\", to = [40, 90]}, {kind = \"arc\", centre = [80, 90], to = [80, 130]}]")
+        pieces = []
+        for k, piece in enumerate(raw_pieces):
+            pt = _Table(piece, f"geometry.pieces[{k}]")
+            spec = {"kind": pt.choice("kind", ("line", "arc"), required=True), "to": list(pt.vector("to", 2, required=True))}
+            if spec["kind"] == "arc":
+                spec["centre"] = list(pt.vector("centre", 2, required=True))
+            pt.finish()
+            pieces.append(spec)
+        gm.finish()
+        geometry = Geometry(width=width, start=start, pieces=tuple(pieces))
+        try:
+            geometry.corridor()
+        except ValueError as exc:
+            raise ScenarioError(f"geometry.pieces: {exc}") from None
+
     tg = top.table("target", required=True)
-    kind = tg.choice("kind", ("static", "linear"), required=True)
+    kind = tg.choice("kind", ("static", "linear", "path"), required=True)
     if kind == "static":
         target = Target("static", _pose(tg.table("start", required=True)))
-    else:
+    elif kind == "linear":
         target = Target("linear", _pose(tg.table("start", required=True)), _pose(tg.table("end", required=True)),
                         tg.number("duration", required=True, positive=True), tg.number("t0", 0.0))
+    else:
+        if geometry is None:
+            raise ScenarioError("target.kind: \"path\" slides along a corridor; add a [geometry] section")
+        semi = tg.vector("semi_axes", 2, required=True)
+        if not (semi[0] > 0 and semi[1] > 0):
+            raise ScenarioError(f"target.semi_axes: must be two positive lengths [along, across], got {list(semi)}")
+        confidence = tg.number("confidence", 0.95)
+        if not 0 < confidence < 1:
+            raise ScenarioError(f"target.confidence: must lie strictly between 0 and 1, got {confidence}")
+        target = Target("path", duration=tg.number("duration", required=True, positive=True),
+                        t0=tg.number("t0", 0.0), semi_axes=semi, confidence=confidence,
+                        s_start=tg.number("s_start", required=True), s_end=tg.number("s_end", required=True))
+        try:
+            target.schedule(geometry).check_inside()
+        except ValueError as exc:
+            raise ScenarioError(f"target.semi_axes: {exc}") from None
     tg.finish()
 
     lw = top.table("law", required=True)
@@ -339,7 +410,7 @@ def scenario_from_dict(data: dict, name: str = "scenario") -> Scenario:
     out.finish()
     top.finish()
     return Scenario(name=name, workspace=workspace, agents=agents, target=target, law=law, time=time,
-                    output=output, description=description)
+                    output=output, description=description, geometry=geometry)
 
 
 def load_scenario(path) -> Scenario:
@@ -386,6 +457,8 @@ def _toml_value(v) -> str:
         return '"' + v.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n") + '"'
     if isinstance(v, (list, tuple)):
         return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items()) + "}"
     raise TypeError(f"cannot write {type(v).__name__} to TOML")
 
 

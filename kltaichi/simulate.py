@@ -39,6 +39,9 @@ ARRAYS = {
     "min_pair_distance": "(T,)", "saturated_count": "(T,)", "drift_floored": "(T,) bool",
     "sigma_p_regularised": "(T,) bool", "stalled": "(T, n) bool", "mean_error": "(T,) ‖μ_d − μ_P‖",
     "cov_error": "(T,) ‖Σ_d − Σ_P‖_F",
+    "in_target_ellipse": "(T,) bool, every agent inside the target's 95% ellipse",
+    "wall_distance": "(T, n) signed distance to the nearer corridor wall, > 0 between the walls (with a geometry)",
+    "outside_count": "(T,) agents outside the corridor (with a geometry)",
 }
 
 
@@ -74,6 +77,8 @@ class Trajectory:
             "steps_saturated": int(np.sum(np.any(a["saturated"], axis=1))),
             "drift_floored_steps": int(np.sum(a["drift_floored"])),
             "min_pair_distance": float(np.min(a["min_pair_distance"])),
+            **({"min_wall_clearance": float(np.min(a["wall_distance"])),
+                "final_outside_count": int(a["outside_count"][-1])} if "wall_distance" in a else {}),
             **self.info,
         }
 
@@ -144,7 +149,8 @@ def simulate(scenario: Scenario, progress: bool = False, grid: VoronoiGrid | Non
     arch = backend.current().arch
     ws, law, tm = scenario.workspace, scenario.law, scenario.time
     grid = grid or VoronoiGrid(ws.extent, ws.resolution)
-    schedule = scenario.target.schedule()
+    schedule = scenario.schedule()
+    corridor = scenario.geometry.corridor() if scenario.geometry is not None else None
     p = project(scenario.agents.initial_positions(), ws.extent)
     n, steps = len(p), tm.steps
     rows = steps + 1
@@ -157,7 +163,12 @@ def simulate(scenario: Scenario, progress: bool = False, grid: VoronoiGrid | Non
         "mass": np.zeros((rows, n)), "min_pair_distance": np.zeros(rows), "saturated_count": np.zeros(rows, int),
         "drift_floored": np.zeros(rows, bool), "sigma_p_regularised": np.zeros(rows, bool),
         "stalled": np.zeros((rows, n), bool), "mean_error": np.zeros(rows), "cov_error": np.zeros(rows),
+        "in_target_ellipse": np.zeros(rows, bool),
     }
+    if corridor is not None:
+        rec["wall_distance"] = np.zeros((rows, n))
+        rec["outside_count"] = np.zeros(rows, int)
+    chi2_95 = -2.0 * math.log(0.05)  # Mahalanobis² of the 95% ellipse (MATH.md §6)
     host = 0.0
     grid_before = dict(grid.timings)
     bar = Progress(rows, f"{scenario.name}: {n} agents, {steps} steps", enabled=progress)
@@ -187,6 +198,11 @@ def simulate(scenario: Scenario, progress: bool = False, grid: VoronoiGrid | Non
         rec["min_pair_distance"][k] = float(np.min(cells.neighbour_distance)) if n > 1 else math.inf
         rec["mean_error"][k] = float(np.linalg.norm(target.mean - obj.mu_p))
         rec["cov_error"][k] = float(np.linalg.norm(target.cov - obj.sigma_p))
+        e = p - target.mean
+        rec["in_target_ellipse"][k] = bool(np.all(np.einsum("ni,ij,nj->n", e, np.linalg.inv(target.cov), e) <= chi2_95))
+        if corridor is not None:
+            rec["wall_distance"][k] = corridor.wall_distance(p)
+            rec["outside_count"][k] = int(np.sum(~corridor.inside(p)))
         if k < steps:
             p = project(p + cmd.u * tm.dt, ws.extent)
         host += time.perf_counter() - h0
