@@ -8,8 +8,8 @@ A call to :meth:`VoronoiGrid.integrate` does, per step:
    or the jump-flooding algorithm (JFA, Rong & Tan 2006) with these accuracy fixes:
 
    * *window seeding*: every agent seeds the (2r+1)² pixels around it, each pixel keeping the nearest
-     seeding agent (a deterministic integer ``atomic_min`` on a key made of the f32 squared distance and
-     the agent index). Two agents in one pixel therefore both enter the flood from the pixels on their
+     seeding agent (deterministic integer ``atomic_min``s: first on the bits of the exact f64 squared
+     distance, then on the index among the agents at that distance). Two agents in one pixel therefore both enter the flood from the pixels on their
      own side of their bisector; naive seeding (last write wins) would delete one of the two cells.
      This plays the role of the "1+JFA" pre-pass;
    * a *repair sweep* after the passes: each agent's neighbours are read off the labels, and every
@@ -56,8 +56,10 @@ REPAIR_NS = 5.0
 TRACK_MAX_MOVE = 2.0
 #: Largest such move tracked by short JFA passes and the repair sweep; beyond it, a full labelling.
 TRACK_MAX_WARM_MOVE = 4.0
-#: Capacity of each agent's neighbour list in the repair pass.
-NEIGHBOUR_SLOTS = 32
+#: Capacity of each agent's neighbour list in the repair pass (beyond it: exact scans in that cell).
+NEIGHBOUR_SLOTS = 48
+#: At most this many rounds of neighbour lists + repair sweep per labelling.
+REPAIR_ROUNDS = 3
 #: Pixels between exact exp() restarts of the row recurrence for φ_d.
 CHUNK = 64
 _KEY_EMPTY = np.iinfo(np.int64).max
@@ -184,21 +186,33 @@ def _kernels(real):
             for i in range(nx):
                 labels[j * nx + i] = value
 
+    @ti.func
+    def seed_key(pos: ti.template(), a: ti.i32, ci: ti.i32, cj: ti.i32, x0: real, y0: real, h: real) -> ti.i64:
+        """The exact squared distance from agent a to pixel (ci, cj) as an integer that orders like it
+        (the bits of a non-negative f64)."""
+        d = dist2(pos, a, x0 + (ci + 0.5) * h, y0 + (cj + 0.5) * h)
+        return ti.bit_cast(ti.cast(d, ti.f64), ti.i64)
+
     @ti.kernel
-    def seed_keys(keys: kvec, pos: rvec, n: ti.i32, nx: ti.i32, ny: ti.i32, x0: real, y0: real, h: real, r: ti.i32):
+    def seed_keys(keys: kvec, owner: ivec, pos: rvec, n: ti.i32, nx: ti.i32, ny: ti.i32, x0: real, y0: real,
+                  h: real, r: ti.i32, stage: ti.i32):
+        """Window seeding in two deterministic stages (integer atomic_min only): stage 0 keeps each window
+        pixel's smallest distance, stage 1 the lowest index among the agents at that distance."""
         for a, dj, di in ti.ndrange(n, (-r, r + 1), (-r, r + 1)):
             ci, cj = seed_pixel(pos, a, nx, ny, x0, y0, h)
             ci += di
             cj += dj
             if 0 <= ci < nx and 0 <= cj < ny:
-                d = dist2(pos, a, x0 + (ci + 0.5) * h, y0 + (cj + 0.5) * h)
-                key = (ti.cast(ti.bit_cast(ti.cast(d, ti.f32), ti.i32), ti.i64) << 32) | ti.cast(a, ti.i64)
-                ti.atomic_min(keys[cj * nx + ci], key)
+                key = seed_key(pos, a, ci, cj, x0, y0, h)
+                if stage == 0:
+                    ti.atomic_min(keys[cj * nx + ci], key)
+                elif key == keys[cj * nx + ci]:
+                    ti.atomic_min(owner[cj * nx + ci], a)
 
     @ti.kernel
-    def merge_seeds(keys: kvec, labels: ivec, pos: rvec, n: ti.i32, nx: ti.i32, ny: ti.i32, x0: real, y0: real,
+    def merge_seeds(owner: ivec, labels: ivec, pos: rvec, n: ti.i32, nx: ti.i32, ny: ti.i32, x0: real, y0: real,
                     h: real, r: ti.i32):
-        # Every thread touching a pixel computes the same winner (keys are not modified here), so the
+        # Every thread touching a pixel computes the same winner (owner is not modified here), so the
         # concurrent writes agree.
         for a, dj, di in ti.ndrange(n, (-r, r + 1), (-r, r + 1)):
             ci, cj = seed_pixel(pos, a, nx, ny, x0, y0, h)
@@ -206,7 +220,7 @@ def _kernels(real):
             cj += dj
             if 0 <= ci < nx and 0 <= cj < ny:
                 k = cj * nx + ci
-                seeded = ti.cast(keys[k] & ti.i64(0xFFFFFFFF), ti.i32)
+                seeded = owner[k]
                 old = labels[k]
                 x = x0 + (ci + 0.5) * h
                 y = y0 + (cj + 0.5) * h
@@ -219,13 +233,15 @@ def _kernels(real):
                         labels[k] = seeded
 
     @ti.kernel
-    def clear_keys(keys: kvec, pos: rvec, n: ti.i32, nx: ti.i32, ny: ti.i32, x0: real, y0: real, h: real, r: ti.i32):
+    def clear_keys(keys: kvec, owner: ivec, pos: rvec, n: ti.i32, nx: ti.i32, ny: ti.i32, x0: real, y0: real,
+                   h: real, r: ti.i32):
         for a, dj, di in ti.ndrange(n, (-r, r + 1), (-r, r + 1)):
             ci, cj = seed_pixel(pos, a, nx, ny, x0, y0, h)
             ci += di
             cj += dj
             if 0 <= ci < nx and 0 <= cj < ny:
                 keys[cj * nx + ci] = ti.i64(0x7FFFFFFFFFFFFFFF)
+                owner[cj * nx + ci] = 0x7FFFFFFF
 
     @ti.kernel
     def jfa_pass(src: ivec, dst: ivec, pos: rvec, step: ti.i32, nx: ti.i32, ny: ti.i32, x0: real, y0: real,
@@ -287,8 +303,20 @@ def _kernels(real):
                             add_neighbour(nbr, count, b, a, k)
 
     @ti.kernel
-    def repair_labels(labels: ivec, nbr: ivec, count: ivec, pos: rvec, nx: ti.i32, ny: ti.i32, k: ti.i32,
-                      x0: real, y0: real, h: real, margin: real):
+    def adopt_seeds(labels: ivec, nbr: ivec, count: ivec, pos: rvec, n: ti.i32, nx: ti.i32, ny: ti.i32, x0: real,
+                    y0: real, h: real, k: ti.i32):
+        """List each agent as a neighbour of the agent that owns its own pixel (and back), so that an
+        agent whose cell JFA lost (a sliver out of reach of its seeds) is a candidate for the repair."""
+        for a in range(n):
+            ci, cj = seed_pixel(pos, a, nx, ny, x0, y0, h)
+            owner = labels[cj * nx + ci]
+            if owner != a and owner >= 0:
+                add_neighbour(nbr, count, a, owner, k)
+                add_neighbour(nbr, count, owner, a, k)
+
+    @ti.kernel
+    def repair_labels(labels: ivec, nbr: ivec, count: ivec, pos: rvec, n: ti.i32, nx: ti.i32, ny: ti.i32,
+                      k: ti.i32, x0: real, y0: real, h: real, margin: real, changed: ivec):
         """Correct JFA's misses by a row sweep over each label's neighbour list (in place, row by row).
 
         At a rescan pixel the nearest agent is found by a greedy walk: from the better of the JFA label
@@ -296,7 +324,9 @@ def _kernels(real):
         the Delaunay graph this walk ends at the nearest agent). Along the row that agent b stays
         nearest until the first crossing with one of its neighbours (the cell is left through an edge
         shared with one), found as in :func:`brute_labels`. So the labels are exact whenever the
-        lists hold every Voronoi neighbour, and cost O(nx + K per label change) per row.
+        lists hold every Voronoi neighbour, and cost O(nx + K per label change) per row. Inside the cell
+        of an agent whose list overflowed (more than K neighbours) every pixel gets an exact scan over
+        all agents. ``changed[0]`` counts the pixels whose label changed.
         """
         for j in range(ny):
             y = y0 + (j + 0.5) * h
@@ -328,15 +358,27 @@ def _kernels(real):
                                     bd = d
                                     improved = True
                     crossing = big
-                    bx = pos[2 * best]
-                    for s in range(ti.min(count[best], k)):
-                        c = nbr[best * k + s]
-                        if c >= 0:
-                            gap = pos[2 * c] - bx
-                            if gap > 0.0:
-                                crossing = ti.min(crossing, x + (dist2(pos, c, x, y) - bd) / (2.0 * gap))
+                    if count[best] > k:  # incomplete list: exact scan here, and again at the next pixel
+                        for a in range(n):
+                            d = dist2(pos, a, x, y)
+                            if d < bd or (d == bd and a < best):
+                                best = a
+                                bd = d
+                        crossing = x
+                    else:
+                        bx = pos[2 * best]
+                        for s in range(count[best]):
+                            c = nbr[best * k + s]
+                            if c >= 0:
+                                gap = pos[2 * c] - bx
+                                if gap > 0.0:
+                                    crossing = ti.min(crossing, x + (dist2(pos, c, x, y) - bd) / (2.0 * gap))
                     next_scan = crossing - margin
-                labels[j * nx + i] = best
+                    if count[best] > k:
+                        next_scan = x + 0.5 * h
+                if labels[j * nx + i] != best:
+                    labels[j * nx + i] = best
+                    ti.atomic_add(changed[0], 1)
 
     @ti.kernel
     def brute_labels(labels: ivec, pos: rvec, n: ti.i32, nx: ti.i32, ny: ti.i32, x0: real, y0: real, h: real,
@@ -526,7 +568,7 @@ def _kernels(real):
 
     kernels = dict(fill_ints=fill_ints, copy_labels=copy_labels, fill_labels=fill_labels, seed_keys=seed_keys, merge_seeds=merge_seeds, clear_keys=clear_keys,
                    jfa_pass=jfa_pass, brute_labels=brute_labels, reduce_blocks=reduce_blocks,
-                   find_neighbours=find_neighbours, repair_labels=repair_labels,
+                   find_neighbours=find_neighbours, repair_labels=repair_labels, adopt_seeds=adopt_seeds,
                    combine_blocks=combine_blocks)
     _KERNELS[real] = kernels
     return kernels
@@ -572,6 +614,8 @@ class VoronoiGrid:
         self._cur = 0
         self._keys = ti.ndarray(ti.i64, pixels)  # seeding keys; kept at _KEY_EMPTY between calls
         self._keys.from_numpy(np.full(pixels, _KEY_EMPTY, dtype=np.int64))
+        self._owner = ti.ndarray(ti.i32, pixels)  # seeding: lowest index at the smallest distance
+        self._owner.from_numpy(np.full(pixels, np.iinfo(np.int32).max, dtype=np.int32))
         self._n = 0
         self._stamp = 0
         self._prev_positions: np.ndarray | None = None
@@ -606,6 +650,7 @@ class VoronoiGrid:
         self._labelled_positions = None  # and where they were
         self._nbr = ti.ndarray(ti.i32, NEIGHBOUR_SLOTS * n)  # per-agent neighbour lists for the repair sweep
         self._nbr_count = ti.ndarray(ti.i32, n)
+        self._changed = np.zeros(1, dtype=np.int32)
         self._n = n
         self._prev_positions = None
         self._prev_runs = None
@@ -657,7 +702,8 @@ class VoronoiGrid:
         whose bisector can swing far for a tiny move. It is inf for a first call, a new n, or a
         previous step with an empty cell.
         """
-        if self._prev_positions is None or not math.isfinite(self._prev_reach_factor):
+        if (self._prev_positions is None or not math.isfinite(self._prev_reach_factor)
+                or np.shape(positions) != self._prev_positions.shape):
             return math.inf
         delta = float(np.sqrt(np.max(np.sum((positions - self._prev_positions) ** 2, axis=1))))
         return 2.0 * delta * self._prev_reach_factor / self.h + 1.0
@@ -692,21 +738,32 @@ class VoronoiGrid:
             return
         if mode == "jfa-full":
             k["fill_labels"](self._labels[self._cur], -1, nx, ny)
-        k["seed_keys"](self._keys, pos, n, nx, ny, x0, y0, h, SEED_RADIUS)
-        k["merge_seeds"](self._keys, self._labels[self._cur], pos, n, nx, ny, x0, y0, h, SEED_RADIUS)
-        k["clear_keys"](self._keys, pos, n, nx, ny, x0, y0, h, SEED_RADIUS)
+        for stage in (0, 1):
+            k["seed_keys"](self._keys, self._owner, pos, n, nx, ny, x0, y0, h, SEED_RADIUS, stage)
+        k["merge_seeds"](self._owner, self._labels[self._cur], pos, n, nx, ny, x0, y0, h, SEED_RADIUS)
+        k["clear_keys"](self._keys, self._owner, pos, n, nx, ny, x0, y0, h, SEED_RADIUS)
         for step in (self.jfa_steps(first) if mode == "jfa-warm" else self.jfa_steps()):
             k["jfa_pass"](self._labels[self._cur], self._labels[1 - self._cur], pos, step, nx, ny, x0, y0, h)
             self._cur = 1 - self._cur
-        # Repair: neighbour lists read off the JFA labels, then the restricted row sweep.
-        self._clear_neighbours()
-        k["find_neighbours"](self._labels[self._cur], self._nbr, self._nbr_count, nx, ny, NEIGHBOUR_SLOTS)
-        k["repair_labels"](self._labels[self._cur], self._nbr, self._nbr_count, pos, nx, ny, NEIGHBOUR_SLOTS,
-                           x0, y0, h, 1e-9 * h)
+        self._repair(pos, n)
 
-    def _clear_neighbours(self) -> None:
-        self._k["fill_ints"](self._nbr, -1, NEIGHBOUR_SLOTS * self._n)
-        self._k["fill_ints"](self._nbr_count, 0, self._n)
+    def _repair(self, pos: np.ndarray, n: int) -> None:
+        """Neighbour lists read off the labels (plus each agent's own pixel owner), then the restricted
+        row sweep; again while a sweep changed labels (new adjacencies may have appeared), at most
+        REPAIR_ROUNDS times."""
+        k = self._k
+        x0, y0, h, nx, ny = self.extent[0], self.extent[2], self.h, self.nx, self.ny
+        labels = self._labels[self._cur]
+        for _ in range(REPAIR_ROUNDS):
+            k["fill_ints"](self._nbr, -1, NEIGHBOUR_SLOTS * n)
+            k["fill_ints"](self._nbr_count, 0, n)
+            k["find_neighbours"](labels, self._nbr, self._nbr_count, nx, ny, NEIGHBOUR_SLOTS)
+            k["adopt_seeds"](labels, self._nbr, self._nbr_count, pos, n, nx, ny, x0, y0, h, NEIGHBOUR_SLOTS)
+            self._changed[0] = 0
+            k["repair_labels"](labels, self._nbr, self._nbr_count, pos, n, nx, ny, NEIGHBOUR_SLOTS, x0, y0, h,
+                               1e-9 * h, self._changed)
+            if self._changed[0] == 0:
+                break
 
     @staticmethod
     def _check_positions(positions) -> np.ndarray:
@@ -743,7 +800,10 @@ class VoronoiGrid:
         if method is None:
             mode, first = self._choose(n, pos)
         elif method.startswith("jfa-warm-"):
-            mode, first = "jfa-warm", int(method.rsplit("-", 1)[1])
+            tail = method.rsplit("-", 1)[1]
+            if not tail.isdigit() or int(tail) < 1:
+                raise GridInputError(f"method 'jfa-warm-<s>' needs a positive integer first step s, got {method!r}")
+            mode, first = "jfa-warm", int(tail)
             if self._prev_positions is None:
                 raise GridInputError("a warm start needs a previous call with the same number of agents")
         elif method in ("brute", "jfa-full"):
@@ -799,35 +859,34 @@ class VoronoiGrid:
     def label(self, positions, *, track: bool = True) -> np.ndarray:
         """Labels only, for drawing: (ny, nx) nearest-agent image of ``positions``, no integrals.
 
-        With ``track``, when the same agents were labelled last and none moved more than
-        TRACK_MAX_MOVE pixels since, only the repair sweep is run from the previous labels (no JFA
-        passes): exact while each agent's Voronoi neighbours stay among those its cell touched in the
-        previous image, which holds for the small moves between consecutive frames of a recorded run.
-        Moves of up to TRACK_MAX_WARM_MOVE pixels get short JFA passes first; larger ones a full labelling. Meant for
-        drawing (the renderer checks it against fresh labels in its tests); it does not change the
-        warm-start state of :meth:`integrate`, whose safety bound is stricter.
+        Where the exact row sweep is the cheaper method it is used. Otherwise, with ``track``, when the
+        same agents were labelled last and none moved more than TRACK_MAX_MOVE pixels since, only the
+        repair rounds are run from the previous labels (no JFA passes), which is exact while each
+        agent's Voronoi neighbours stay among those its cell touched in the previous image (the small
+        moves between consecutive frames of a recorded run); moves of up to TRACK_MAX_WARM_MOVE pixels
+        get short JFA passes first; larger ones a full labelling. Since it replaces the label image,
+        the next :meth:`integrate` starts without a warm start.
         """
         pos = self._check_positions(positions)
         n = len(pos)
         kpos = pos.astype(self._real_np, copy=False).reshape(-1)
         if n != self._n:
             self._allocate_for(n)
+        self._prev_positions = None  # integrate() must not warm-start from this image
         last = self._labelled_positions
         move = (float(np.max(np.abs(pos - last))) / self.h
                 if track and last is not None and len(last) == n and self._labelled_n == n else math.inf)
-        if move <= TRACK_MAX_MOVE:
-            x0, y0, h, nx, ny = self.extent[0], self.extent[2], self.h, self.nx, self.ny
-            self._clear_neighbours()
-            self._k["find_neighbours"](self._labels[self._cur], self._nbr, self._nbr_count, nx, ny, NEIGHBOUR_SLOTS)
-            self._k["repair_labels"](self._labels[self._cur], self._nbr, self._nbr_count, kpos, nx, ny,
-                                     NEIGHBOUR_SLOTS, x0, y0, h, 1e-9 * h)
-        elif self.labelling != "brute" and move <= TRACK_MAX_WARM_MOVE:
+        cold = "brute" if self.labelling == "brute" else self._choose(n, pos)[0]
+        if cold == "brute":
+            self._label(kpos, n, "brute", 0)
+        elif move <= TRACK_MAX_MOVE:
+            self._repair(kpos, n)
+        elif move <= TRACK_MAX_WARM_MOVE:
             # moderate moves: short passes carry the labels about as far as the agents moved, and the
-            # repair sweep that ends every JFA labelling makes them exact
+            # repair rounds that end every JFA labelling correct the rest
             self._label(kpos, n, "jfa-warm", self.warm_first_step(2 * move + 1))
         else:
-            mode = "brute" if self.labelling == "brute" else self._choose(n, pos)[0]
-            self._label(kpos, n, "jfa-full" if mode == "jfa-warm" else mode, 0)
+            self._label(kpos, n, "jfa-full", 0)
         self._labelled_n = n
         self._labelled_positions = pos.copy()
         return self.labels()

@@ -38,7 +38,7 @@ def runs():
 def test_record_shapes(runs):
     tr = runs["thesis_5_2_1_multi"]
     T, n = 751, 8
-    assert set(ARRAYS) <= set(tr.arrays)
+    assert set(ARRAYS) - {"wall_distance", "outside_count"} <= set(tr.arrays)  # those two need a geometry
     assert tr.positions.shape == (T, n, 2) and tr.velocities.shape == (T, n, 2)
     for key in ("t", "H", "D", "J", "dJdt", "min_pair_distance"):
         assert tr.arrays[key].shape == (T,)

@@ -1,0 +1,65 @@
+"""Shared test set-up: one Taichi initialisation per process, and tolerances keyed on the float type.
+
+Taichi can be initialised only once per process (a second ``kltaichi.init`` with another arch or
+precision raises), so a session-scoped autouse fixture does it before any test runs. The arch comes
+from ``KLTAICHI_ARCH`` (default ``cpu``) and the precision from ``KLTAICHI_PRECISION`` (default
+``f64``; the other test modules assume f64, so set f32 only when running ``tests/test_cells.py`` alone).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+import kltaichi
+
+
+@dataclass(frozen=True)
+class Tolerances:
+    """Tolerances of the engine's results, for one float type of the Taichi kernels.
+
+    integral: relative error of a per-cell integral against :func:`kltaichi.reference.reference_integrals`
+        computed with the same labels (only summation order and the engine's φ recurrence differ).
+    total: relative error of the summed mass against the reference's np.sum over the same pixel centres.
+    label_rel, label_abs: a pixel counts as wrongly labelled when d²(label) > d²_nearest·(1 + label_rel)
+        + label_abs, i.e. when it is not a tie up to rounding of the squared distances.
+    fd_eps, fd: step in t and relative tolerance of the central finite difference of the coverage.
+    """
+
+    integral: float
+    total: float
+    label_rel: float
+    label_abs: float
+    fd_eps: float
+    fd: float
+
+
+_TOLERANCES = {
+    np.dtype(np.float64): Tolerances(integral=1e-9, total=1e-12, label_rel=1e-10, label_abs=1e-12,
+                                     fd_eps=1e-4, fd=1e-6),
+    # f32: positions are rounded to f32 before labelling (~1e-5 units in [0, 150]); the φ row recurrence,
+    # restarted every CHUNK = 64 pixels, drifts by up to ~CHUNK² ulps ≈ 1e-4 for narrow targets.
+    np.dtype(np.float32): Tolerances(integral=1e-3, total=1e-3, label_rel=1e-5, label_abs=1e-5,
+                                     fd_eps=1e-2, fd=1e-2),
+}
+
+
+def tolerances_for(dtype) -> Tolerances:
+    """The :class:`Tolerances` for kernels computing in ``dtype`` (np.float64 or np.float32)."""
+    return _TOLERANCES[np.dtype(dtype)]
+
+
+@pytest.fixture(scope="session", autouse=True)
+def taichi_backend():
+    """Initialise Taichi once for the whole session; returns the :class:`kltaichi.backend.Backend`."""
+    kltaichi.init(os.environ.get("KLTAICHI_ARCH", "cpu"), os.environ.get("KLTAICHI_PRECISION", "f64"))
+    return kltaichi.backend.current()
+
+
+@pytest.fixture(scope="session")
+def tol(taichi_backend) -> Tolerances:
+    """Tolerances for the precision the engine runs in."""
+    return tolerances_for(taichi_backend.numpy_real)
