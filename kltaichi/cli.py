@@ -17,14 +17,17 @@ class InputError(Exception):
     """A user-facing error: one line, exit status 2."""
 
 
-def _resolution(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be an integer number of pixels, got {text!r}") from None
-    if value < 2:
-        raise argparse.ArgumentTypeError(f"must be at least 2 pixels, got {value}")
-    return value
+def _int_at_least(minimum: int, what: str):
+    """An argparse type: an integer ≥ ``minimum`` (``what`` names it in the message)."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be an integer {what}, got {text!r}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"must be at least {minimum} {what}, got {value}")
+        return value
+    return parse
 
 
 def _positive_time(text: str) -> float:
@@ -54,7 +57,7 @@ def build_parser() -> argparse.ArgumentParser:
                      "it are replaced atomically)")
     run.add_argument("--arch", default="cpu", choices=["cpu", "cuda", "vulkan", "metal", "auto"],
                      help="Taichi backend (default cpu; auto = first GPU backend available, else cpu)")
-    run.add_argument("--resolution", type=_resolution, metavar="N",
+    run.add_argument("--resolution", type=_int_at_least(2, "pixels"), metavar="N",
                      help="grid pixels along x, overriding workspace.resolution (pixel side = width/N length units)")
     run.add_argument("--t-end", type=_positive_time, metavar="T",
                      help="end time in seconds, overriding time.t_end")
@@ -93,20 +96,10 @@ def _video_size(text: str):
     return SIZES[text]
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be a positive integer, got {value}")
-    return value
-
-
 def _video_options(parser) -> None:
-    parser.add_argument("--fps", type=_positive_int, help="frames per second of the video (default: the "
+    parser.add_argument("--fps", type=_int_at_least(1, "frames per second"), help="frames per second of the video (default: the "
                         "scenario's output.fps, 30)")
-    parser.add_argument("--every", type=_positive_int, metavar="N", help="simulation steps per frame (default: "
+    parser.add_argument("--every", type=_int_at_least(1, "steps"), metavar="N", help="simulation steps per frame (default: "
                         "the scenario's output.every, 1)")
     parser.add_argument("--size", type=_video_size, default=(1280, 720), metavar="WxH",
                         help="frame size in pixels: 1280x720 (default) or 1920x1080")

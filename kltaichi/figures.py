@@ -6,12 +6,11 @@ Figures read only a :class:`kltaichi.simulate.Trajectory`. Sized for a paper col
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from .atomic import atomic_path
 from .render import AGENT, AGENTS_ELLIPSE, OKABE_ITO, TARGET, WALL, ellipse_points
 
 FIGURES = ("snapshots", "indices", "moments", "moment_errors", "distances")
@@ -34,19 +33,9 @@ def _figure(width_in: float, height_in: float):
 
 
 def _save(fig, path: Path) -> None:
-    """Save atomically (temporary file + rename) in the format the suffix names."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
-    os.close(fd)
-    try:
+    """Save atomically in the format the suffix names."""
+    with atomic_path(path) as tmp:
         fig.savefig(tmp, format=path.suffix[1:])
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def snapshot_rows(trajectory, count: int = 4) -> list[int]:

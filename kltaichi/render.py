@@ -12,13 +12,12 @@ Colours are the Okabe–Ito palette, which reads for colour-blind viewers.
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from .atomic import atomic_path
 from .progress import Progress
 
 OKABE_ITO = {"orange": (230, 159, 0), "sky": (86, 180, 233), "green": (0, 158, 115), "yellow": (240, 228, 66),
@@ -316,11 +315,9 @@ def render_video(trajectory, path, fps: int = 30, every: int = 1, size=(1280, 72
     rows = range(0, len(trajectory.t), max(1, every))
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".mp4", dir=path.parent)
-    os.close(fd)
     bar = Progress(len(rows), f"rendering {path.name}", enabled=progress)
     t0 = time.perf_counter()
-    try:
+    with atomic_path(path) as tmp:
         writer = imageio.get_writer(tmp, format="FFMPEG", mode="I", fps=fps, codec="libx264", pixelformat="yuv420p",
                                     macro_block_size=2, ffmpeg_log_level="error",
                                     output_params=["-preset", "veryfast", "-crf", "20"])
@@ -330,14 +327,6 @@ def render_video(trajectory, path, fps: int = 30, every: int = 1, size=(1280, 72
                 bar.update(done)
         finally:
             writer.close()
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
     bar.close()
     seconds = time.perf_counter() - t0
     return {"frames": len(rows), "seconds": seconds, "fps": len(rows) / seconds, "size": f"{size[0]}x{size[1]}"}

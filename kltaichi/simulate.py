@@ -10,8 +10,6 @@ import csv
 import io
 import json
 import math
-import os
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -19,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from . import backend
+from .atomic import atomic_write
 from .cells import VoronoiGrid
 from .laws import command
 from .objectives import evaluate
@@ -120,22 +119,6 @@ class Trajectory:
             summary = json.loads((d / "summary.json").read_text())
             info = {k: summary[k] for k in ("arch", "wall_s", "ms_per_step", "split_ms_per_step") if k in summary}
         return cls(arrays=arrays, scenario=scenario, info=info)
-
-
-def atomic_write(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` via a temporary file in the same directory and an atomic rename."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp creates 0600; give the file the usual permissions
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def project(positions: np.ndarray, extent) -> np.ndarray:
