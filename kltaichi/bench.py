@@ -44,12 +44,13 @@ def agents(n: int, rng: np.random.Generator) -> np.ndarray:
 
 
 def bench_cells(sizes, repeats: int, reference: bool, reference_limit: int, workers: int, out=sys.stdout):
-    import kltaichi
+    from kltaichi import backend
     from kltaichi.cells import VoronoiGrid
 
-    arch = kltaichi.init()
-    print(f"kltaichi bench cells: arch={arch}, precision={kltaichi.backend.current().precision}, "
-          f"median of {repeats} after warm-up, ms per integrate() call", file=out)
+    used = backend.current()
+    print(f"kltaichi bench cells: arch={used.arch}, precision={used.precision}, median of {repeats} after "
+          f"warm-up, ms per integrate() call; warm = after moving every agent by N(0, (0.02 h)²) per axis; "
+          f"reference k-d tree workers={workers}", file=out)
     header = f"{'n':>6} {'res':>5} {'cold ms':>9} {'labels':>9} {'warm ms':>9} {'labels':>11}"
     if reference:
         header += f" {'ref ms':>9} {'ref/cold':>9} {'ref/warm':>9}"
@@ -114,7 +115,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args) -> int:
     import kltaichi
 
-    kltaichi.init(args.arch)
+    if args.reference:
+        try:
+            import scipy.spatial  # noqa: F401
+        except ImportError:
+            print("kltaichi bench: error: the reference needs SciPy; install the test extra "
+                  "(pip install 'kltaichi[test]') or pass --no-reference", file=sys.stderr)
+            return 2
+    try:
+        kltaichi.init(args.arch)
+    except kltaichi.BackendError as exc:
+        print(f"kltaichi bench: error: --arch: {exc}", file=sys.stderr)
+        return 2
     bench_cells(args.sizes, args.repeats, args.reference, args.reference_limit, args.workers)
     return 0
 
