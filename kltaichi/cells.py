@@ -4,8 +4,9 @@ One :class:`VoronoiGrid` owns every Taichi buffer it needs, allocated once and r
 A call to :meth:`VoronoiGrid.integrate` does, per step:
 
 1. **Labelling.** Each pixel gets the index of the agent nearest to its centre, distances measured to
-   the agents' true (continuous) positions. Either an exact brute-force kernel (cheap for few agents)
-   or the jump-flooding algorithm (JFA, Rong & Tan 2006) with these accuracy fixes:
+   the agents' true (continuous) positions. Either an exact row sweep over the agents sorted by x
+   (:func:`brute_labels`: per label change along a row it scans only a strip of agents about a cell
+   wide) or the jump-flooding algorithm (JFA, Rong & Tan 2006) with these accuracy fixes:
 
    * *window seeding*: every agent seeds the (2r+1)² pixels around it, each pixel keeping the nearest
      seeding agent (deterministic integer ``atomic_min``s: first on the bits of the exact f64 squared
@@ -48,10 +49,11 @@ WARM_MAX_PASSES = 4
 #: Upper bound on blocks × agents partial-sum slots (memory: 5 reals + 1 int per slot).
 PARTIAL_SLOTS = 1 << 21
 #: Cost model for choosing the exact row sweep or JFA (see VoronoiGrid._choose), ns per unit.
-SWEEP_PIXEL_NS = 2.0
-SWEEP_EVENT_NS = 1.5
-JFA_PASS_NS = 6.5
+SWEEP_PIXEL_NS = 3.0
+SWEEP_EVENT_NS = 7.0
+JFA_PASS_NS = 6.0
 REPAIR_NS = 5.0
+JFA_CALL_NS = 5e5
 #: Largest move (pixels, per coordinate) between two label() calls that is tracked by the repair sweep alone.
 TRACK_MAX_MOVE = 2.0
 #: Largest such move tracked by short JFA passes and the repair sweep; beyond it, a full labelling.
@@ -380,37 +382,80 @@ def _kernels(real):
                     labels[j * nx + i] = best
                     ti.atomic_add(changed[0], 1)
 
-    @ti.kernel
-    def brute_labels(labels: ivec, pos: rvec, n: ti.i32, nx: ti.i32, ny: ti.i32, x0: real, y0: real, h: real,
-                     margin: real):
-        """Exact nearest-agent labels by a sweep along each row.
+    @ti.func
+    def lower_bound(sx: ti.template(), n: ti.i32, x: real) -> ti.i32:
+        """First index k with sx[k] >= x in the sorted array sx[0:n]."""
+        lo, hi = 0, n
+        while lo < hi:
+            mid = (lo + hi) // 2
+            if sx[mid] < x:
+                lo = mid + 1
+            else:
+                hi = mid
+        return lo
 
-        At a pixel x an exact scan over all agents gives the nearest b. Along the row,
-        ‖q − p_a‖² − ‖q − p_b‖² is linear in x with slope −2(p_ax − p_bx), so b stays nearest until
-        the first crossing X = min over agents with p_ax > p_bx of x + (d_a − d_b)/(2(p_ax − p_bx)).
-        The next exact scan is done at the first pixel with x ≥ X − margin. Cost per row:
-        nx + O(n) per label change, instead of n·nx.
+    @ti.kernel
+    def brute_labels(labels: ivec, sx: rvec, sy: rvec, sid: ivec, rank: ivec, n: ti.i32, nx: ti.i32, ny: ti.i32,
+                     x0: real, y0: real, h: real, margin: real):
+        """Exact nearest-agent labels by a sweep along each row, over the agents sorted by x.
+
+        At a rescan pixel q = (x, y) the nearest agent b is found exactly by scanning the x-sorted agents
+        outward from x until |p_ax − x|² exceeds the best squared distance (no farther agent can be
+        nearer; ties go to the lowest index). Along the row, ‖q − p_a‖² − ‖q − p_b‖² is linear in x
+        with slope −2(p_ax − p_bx), so b stays nearest until the first crossing
+        X = min over agents with p_ax > p_bx of x + (d_a − d_b)/(2(p_ax − p_bx)); the crossing with a
+        is at least p_bx + g/2 − (p_by − y)²/(2g), g = p_ax − p_bx, which grows with g, so the scan to
+        the right in x order stops once that bound passes X. The next exact scan is at the first pixel
+        with x ≥ X − margin. Cost per row: nx plus, per label change, the agents in a strip about as
+        wide as the cell, instead of n·nx for the plain brute force.
         """
         for j in range(ny):
             y = y0 + (j + 0.5) * h
             next_scan = -big
-            best = 0
+            best = -1
             for i in range(nx):
                 x = x0 + (i + 0.5) * h
                 if x >= next_scan:
-                    best = 0
-                    bd = dist2(pos, 0, x, y)
-                    for a in range(1, n):
-                        d = dist2(pos, a, x, y)
-                        if d < bd:  # strict: ties go to the lowest index, as in the JFA kernels
+                    # nearest agent: outward scan in x order from x
+                    k0 = lower_bound(sx, n, x)
+                    bd = big
+                    if best >= 0:  # the previous nearest is a good first bound
+                        r = rank[best]
+                        bd = (sx[r] - x) * (sx[r] - x) + (sy[r] - y) * (sy[r] - y)
+                    left, right = k0 - 1, k0
+                    while left >= 0 or right < n:
+                        dl = big
+                        if left >= 0:
+                            dl = (x - sx[left]) * (x - sx[left])
+                        dr = big
+                        if right < n:
+                            dr = (sx[right] - x) * (sx[right] - x)
+                        if dl > bd and dr > bd:
+                            break
+                        m = right
+                        if dl < dr:
+                            m = left
+                            left -= 1
+                        else:
+                            right += 1
+                        d = (sx[m] - x) * (sx[m] - x) + (sy[m] - y) * (sy[m] - y)
+                        a = sid[m]
+                        if d < bd or (d == bd and (best < 0 or a < best)):
                             best = a
                             bd = d
+                    # next crossing: agents to the right of b in x order
+                    rb = rank[best]
+                    bx, by = sx[rb], sy[rb]
                     crossing = big
-                    bx = pos[2 * best]
-                    for a in range(n):
-                        gap = pos[2 * a] - bx
+                    m = rb + 1
+                    while m < n:
+                        gap = sx[m] - bx
                         if gap > 0.0:
-                            crossing = ti.min(crossing, x + (dist2(pos, a, x, y) - bd) / (2.0 * gap))
+                            if bx + 0.5 * gap - (by - y) * (by - y) / (2.0 * gap) > crossing:
+                                break
+                            da = (sx[m] - x) * (sx[m] - x) + (sy[m] - y) * (sy[m] - y)
+                            crossing = ti.min(crossing, x + (da - bd) / (2.0 * gap))
+                        m += 1
                     next_scan = crossing - margin
                 labels[j * nx + i] = best
 
@@ -711,10 +756,12 @@ class VoronoiGrid:
     def _choose(self, n: int, positions: np.ndarray) -> tuple[str, int]:
         """Pick ("brute", 0), ("jfa-warm", s) or ("jfa-full", 0) for this call.
 
-        Cost model (ns on one CPU core, measured with ``kltaichi bench cells``): the row sweep costs
-        ~SWEEP_PIXEL_NS per pixel plus ~SWEEP_EVENT_NS·n per label change along a row (the previous
-        call's run count, or ny(1 + 2√n) before the first); JFA ~JFA_PASS_NS per pixel and pass, plus
-        ~REPAIR_NS per pixel for the neighbour lists and the repair sweep.
+        Cost model (ns on the 2-core CPU, fitted to label timings from 8 to 10⁴ agents and 600² to
+        4096²): the row sweep costs ~SWEEP_PIXEL_NS per pixel plus ~SWEEP_EVENT_NS·√n per label change
+        along a row (an event scans the agents in a strip about a cell wide, ~√n of them; the count is
+        the previous call's run count, or ny(1 + 2√n) before the first); JFA ~JFA_PASS_NS per pixel
+        and pass, ~REPAIR_NS per pixel for the neighbour lists and the repair sweep, and JFA_CALL_NS
+        for its dozen kernel launches.
         """
         if self.labelling == "brute":
             return "brute", 0
@@ -725,8 +772,8 @@ class VoronoiGrid:
             pixels = self.nx * self.ny
             runs = self._prev_runs if self._prev_runs is not None else self.ny * (1 + 2 * math.sqrt(n))
             passes = len(self.jfa_steps(first)) if first else len(self.jfa_steps())
-            sweep_cost = SWEEP_PIXEL_NS * pixels + SWEEP_EVENT_NS * n * runs
-            if sweep_cost <= (JFA_PASS_NS * passes + REPAIR_NS) * pixels:
+            sweep_cost = SWEEP_PIXEL_NS * pixels + SWEEP_EVENT_NS * math.sqrt(n) * runs
+            if sweep_cost <= (JFA_PASS_NS * passes + REPAIR_NS) * pixels + JFA_CALL_NS:
                 return "brute", 0
         return ("jfa-warm", first) if first else ("jfa-full", 0)
 
@@ -734,7 +781,13 @@ class VoronoiGrid:
         k = self._k
         x0, y0, h, nx, ny = self.extent[0], self.extent[2], self.h, self.nx, self.ny
         if mode == "brute":
-            k["brute_labels"](self._labels[self._cur], pos, n, nx, ny, x0, y0, h, 1e-9 * self.h)
+            xy = pos.reshape(-1, 2)
+            order = np.argsort(xy[:, 0], kind="stable")
+            rank = np.empty(n, dtype=np.int32)
+            rank[order] = np.arange(n, dtype=np.int32)
+            k["brute_labels"](self._labels[self._cur], np.ascontiguousarray(xy[order, 0]),
+                              np.ascontiguousarray(xy[order, 1]), order.astype(np.int32), rank, n, nx, ny, x0, y0, h,
+                              1e-9 * self.h)
             return
         if mode == "jfa-full":
             k["fill_labels"](self._labels[self._cur], -1, nx, ny)
