@@ -91,8 +91,8 @@ class CellIntegrals:
         labelling: how the labels were made: "brute", "jfa-full" or "jfa-warm-<s>" (first step s).
         first_moment: (n, 2) ∫_{V_i} q φ_d dq.
         neighbour_distance: (n,) distance from p_i to the nearest agent whose cell touches V_i on the
-            grid (inf if none). Its minimum is the closest-pair distance: the closest pair always
-            shares a Voronoi edge (its midpoint is nearer to them than to any other agent).
+            grid (inf if none, e.g. for a cell without pixels). Used by the warm-start bound; it is not
+            the closest-pair distance when a cell has no pixel.
     """
 
     mass: np.ndarray

@@ -130,7 +130,7 @@ def _summary_table(summary: dict) -> str:
 
 def cmd_run(args) -> int:
     from . import backend
-    from .scenario import ScenarioError, load_scenario
+    from .scenario import ScenarioError, load_scenario, scenario_warnings
 
     out = Path(args.out)
     if out.exists() and not out.is_dir():
@@ -139,6 +139,8 @@ def cmd_run(args) -> int:
         scenario = load_scenario(args.scenario).with_overrides(args.resolution, args.t_end)
     except ScenarioError as exc:
         raise InputError(str(exc)) from None
+    for warning in scenario_warnings(scenario):
+        print(f"kltaichi: warning: {warning}", file=sys.stderr)
     try:
         backend.init(args.arch)
     except backend.BackendError as exc:

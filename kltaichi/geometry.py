@@ -143,6 +143,8 @@ class Corridor:
             elif spec["kind"] == "arc":
                 c = np.asarray(spec["centre"], float)
                 r0, r1 = np.linalg.norm(here - c), np.linalg.norm(to - c)
+                if r0 == 0:
+                    raise ValueError(f"piece {k}: the arc's centre is its start point (radius 0)")
                 if abs(r0 - r1) > 1e-9 * max(r0, 1.0):
                     raise ValueError(f"piece {k}: the arc's start and end are not equidistant from its centre "
                                      f"({r0:g} vs {r1:g})")

@@ -36,46 +36,70 @@ class Command:
 
 
 def saturate(u: np.ndarray, u_max: float | None) -> tuple[np.ndarray, np.ndarray]:
-    """Scale each u_i with ‖u_i‖ > u_max down to length u_max; return (u, which were scaled)."""
+    """Scale each u_i with ‖u_i‖ > u_max down to length u_max; return (u, which were scaled).
+
+    Speeds are formed with ``hypot``, so a huge command is limited, not overflowed to inf or 0."""
     if u_max is None:
         return u, np.zeros(len(u), dtype=bool)
-    speed = np.sqrt(np.sum(u * u, axis=1))
+    speed = np.hypot(u[:, 0], u[:, 1])
     over = speed > u_max
     scale = np.where(over, u_max / np.where(over, speed, 1.0), 1.0)
     return u * scale[:, None], over
 
 
-def autonomous(objective, gain: float) -> np.ndarray:
-    """u_i = −k ∂J/∂p_i = −k W_i (c̃_i − p_i), thesis eq. 4.28 (static targets)."""
-    return -gain * objective.gradient
+def _unit(g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(ĝ_i, ‖g_i‖) with ĝ_i = 0 where g_i = 0; norms by ``hypot`` (no under- or overflow of squares)."""
+    norm = np.hypot(g[:, 0], g[:, 1])
+    safe = np.where(norm > 0, norm, 1.0)
+    return np.where((norm > 0)[:, None], g / safe[:, None], 0.0), norm
 
 
-def non_autonomous(objective, positions: np.ndarray, gain: float, gradient_floor: float) -> tuple[np.ndarray, bool]:
+def autonomous(objective, gain: float) -> tuple[np.ndarray, np.ndarray]:
+    """u_i = −k ∂J/∂p_i = −k W_i (c̃_i − p_i), thesis eq. 4.28 (static targets), as (direction ĝ_i,
+    signed speed −k‖g_i‖)."""
+    direction, norm = _unit(objective.gradient)
+    return direction, -gain * norm
+
+
+def non_autonomous(objective, positions: np.ndarray, gain: float, gradient_floor: float):
     """u_i = g_i/‖g_i‖² (−k‖c̃_i − p_i‖² − λ_i ∂J/∂t), λ_i = ‖g_i‖²/Σ_j‖g_j‖², thesis eqs. 4.30–4.31.
 
-    Written as u_i = −k ‖c̃_i − p_i‖² g_i/‖g_i‖² − ∂J/∂t g_i / Σ_j‖g_j‖², which is the same law
-    without dividing by ‖g_i‖² in the drift term. Returns (u, drift_floored).
+    Returned as (direction ĝ_i, signed speed, drift_floored) with u_i = speed_i ĝ_i and
+    speed_i = −k‖c̃_i − p_i‖²/‖g_i‖ − ∂J/∂t ‖g_i‖/Σ_j‖g_j‖², the same law written without squaring
+    ‖g_i‖ (so a tiny gradient gives a large speed, not an overflow; u_max then limits it).
+    Σ_j‖g_j‖² is held at ``gradient_floor`` when it falls below it (flagged).
     """
-    g = objective.gradient
-    g2 = np.sum(g * g, axis=1)
+    direction, norm = _unit(objective.gradient)
     dist2 = np.sum((objective.combined_point - positions) ** 2, axis=1)
-    moving = g2 > 0
-    track = np.where(moving, -gain * dist2 / np.where(moving, g2, 1.0), 0.0)
-    total = float(np.sum(g2))
+    moving = norm > 0
+    track = np.where(moving, -gain * dist2 / np.where(moving, norm, 1.0), 0.0)
+    biggest = float(norm.max())
+    if biggest == 0.0:
+        return direction, np.zeros(len(norm)), objective.dJ_dt != 0.0
+    relative = norm / biggest
+    total = biggest * biggest * float(np.sum(relative * relative))  # Σ_j‖g_j‖², formed scaled
     floored = total < gradient_floor and objective.dJ_dt != 0.0
-    drift = -objective.dJ_dt / max(total, gradient_floor) if (total > 0 or floored) else 0.0
-    return (track + drift)[:, None] * g, floored
+    if floored:
+        drift = -objective.dJ_dt * norm / gradient_floor
+    else:
+        drift = -objective.dJ_dt * relative / (biggest * float(np.sum(relative * relative)))
+    return direction, track + drift, floored
 
 
 def command(law: str, objective, positions, gain: float, u_max: float | None = None,
             gradient_floor: float = 1e-12) -> Command:
     """The velocity command of ``law`` ("autonomous" or "non-autonomous"), speed-limited by u_max."""
     if law == "autonomous":
-        u, floored = autonomous(objective, gain), False
+        direction, speed = autonomous(objective, gain)
+        floored = False
     elif law == "non-autonomous":
-        u, floored = non_autonomous(objective, positions, gain, gradient_floor)
+        direction, speed, floored = non_autonomous(objective, positions, gain, gradient_floor)
     else:
         raise ValueError(f"law must be one of {LAWS}, got {law!r}")
-    u, saturated = saturate(u, u_max)
-    predicted = float(np.sum(objective.gradient * u) + objective.dJ_dt)
+    saturated = np.zeros(len(speed), dtype=bool) if u_max is None else np.abs(speed) > u_max
+    if u_max is not None:
+        speed = np.clip(speed, -u_max, u_max)
+    u = direction * speed[:, None]
+    _, norm = _unit(objective.gradient)
+    predicted = float(np.sum(norm * speed) + objective.dJ_dt)  # Σ g_i·u_i + ∂J/∂t
     return Command(u=u, saturated=saturated, drift_floored=floored, dJ_dt_predicted=predicted)

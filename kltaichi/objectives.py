@@ -90,7 +90,8 @@ class Objective:
     gradient [n, 2]: ∂J/∂p_i (4.26). weight [n, 2, 2]: W_i (4.26). combined_point [n, 2]: c̃_i (4.27).
     coverage_point [n, 2]: c_iᴴ = c_i. kl_point [n, 2]: c_iᴰ (4.24), or p_i where β = 0.
     mu_p [2], sigma_p [2, 2]: the agents' moments (4.3). sigma_p_regularised: Σ_P was singular.
-    stalled [n]: W_i = 0 (β = 0 and a massless cell): c̃_i is set to p_i and the agent has no gradient.
+    stalled [n]: W_i = 0 (β = 0 and a cell with no target mass, ``cells.degenerate``): c̃_i is set to
+    p_i and the agent has no gradient. A cell with a tiny but non-zero mass is not stalled.
     """
 
     H: float
@@ -141,18 +142,28 @@ def evaluate(positions, cells, target, alpha: float, beta: float) -> Objective:
         c_d = positions.copy()
     # W_i = α m_iᴴ I₂ − β/(n−1) Σ_d⁻¹ (4.26), negative (semi-)definite.
     kl_w = (beta / (n - 1)) * inv_d
-    weight = (alpha * -2.0 * mass)[:, None, None] * np.eye(2) - kl_w
-    # α m_iᴴ c_iᴴ − β/(n−1) Σ_d⁻¹ c_iᴰ, the right-hand side of (4.27)
-    rhs = (alpha * -2.0 * mass)[:, None] * c_h - c_d @ kl_w.T
-    det = weight[:, 0, 0] * weight[:, 1, 1] - weight[:, 0, 1] * weight[:, 1, 0]
-    stalled = ~(np.abs(det) > 0)
-    safe_det = np.where(stalled, 1.0, det)
-    # c̃_i = W_i⁻¹ rhs_i (4.27), with the explicit 2×2 inverse
-    ct_x = (weight[:, 1, 1] * rhs[:, 0] - weight[:, 0, 1] * rhs[:, 1]) / safe_det
-    ct_y = (-weight[:, 1, 0] * rhs[:, 0] + weight[:, 0, 0] * rhs[:, 1]) / safe_det
-    c_tilde = np.where(stalled[:, None], positions, np.column_stack([ct_x, ct_y]))
-    gradient = np.einsum("nij,nj->ni", weight, c_tilde - positions)  # ∂J/∂p_i = W_i(c̃_i − p_i) (4.26)
-    return Objective(H=H, D=D, J=alpha * H + beta * D, dH_dt=dH_dt, dD_dt=dD_dt,
-                     dJ_dt=alpha * dH_dt + beta * dD_dt, gradient=gradient, weight=weight,
+    coverage_w = alpha * -2.0 * mass  # α m_iᴴ (4.13)
+    weight = coverage_w[:, None, None] * np.eye(2) - kl_w
+    # ∂J/∂p_i = α m_iᴴ(c_iᴴ − p_i) − β/(n−1) Σ_d⁻¹(c_iᴰ − p_i) (4.26), formed directly: it must not go
+    # through c̃_i, whose W_i⁻¹ under- or overflows when a cell's mass is tiny
+    gradient = coverage_w[:, None] * (c_h - positions) - (c_d - positions) @ kl_w.T
+    # c̃_i = W_i⁻¹ (α m_iᴴ c_iᴴ − β/(n−1) Σ_d⁻¹ c_iᴰ) (4.27) = p_i + W_i⁻¹ ∂J/∂p_i.
+    if beta == 0:
+        # W_i = α m_iᴴ I: c̃_i = c_iᴴ (continuous Lloyd). A cell without target mass has W_i = 0: that
+        # agent is stalled (no gradient, c̃_i := p_i).
+        stalled = np.asarray(cells.degenerate, bool).copy()
+        c_tilde = np.where(stalled[:, None], positions, c_h)
+    else:
+        # W_i is negative definite; scale it by its largest entry so det W_i stays representable
+        stalled = np.zeros(n, bool)
+        scale = np.max(np.abs(weight), axis=(1, 2))
+        w = weight / scale[:, None, None]
+        g = gradient / scale[:, None]
+        det = w[:, 0, 0] * w[:, 1, 1] - w[:, 0, 1] * w[:, 1, 0]
+        c_tilde = positions + np.column_stack([(w[:, 1, 1] * g[:, 0] - w[:, 0, 1] * g[:, 1]) / det,
+                                               (-w[:, 1, 0] * g[:, 0] + w[:, 0, 0] * g[:, 1]) / det])
+    J = alpha * H + (beta * D if beta > 0 else 0.0)  # D may be inf (singular Σ_P) when it has no weight
+    return Objective(H=H, D=D, J=J, dH_dt=dH_dt, dD_dt=dD_dt,
+                     dJ_dt=alpha * dH_dt + (beta * dD_dt if beta > 0 else 0.0), gradient=gradient, weight=weight,
                      combined_point=c_tilde, coverage_point=c_h, kl_point=c_d, mu_p=mu_p,
                      sigma_p=sigma_p_raw, sigma_p_regularised=regularised, stalled=stalled)

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 import tomllib
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +21,12 @@ from .targets import GaussianPose, LinearSchedule, StaticTarget, covariance
 
 class ScenarioError(ValueError):
     """A scenario that cannot run; the message names the field and the fix."""
+
+
+#: Limits that keep a scenario within what one machine can run (and reject typos like 1e9 agents).
+MAX_RESOLUTION = 16384
+MAX_AGENTS = 1_000_000
+MAX_STEPS = 10_000_000
 
 
 @dataclass(frozen=True)
@@ -140,16 +146,22 @@ class Scenario:
         return self.target.schedule(self.geometry)
 
     def with_overrides(self, resolution: int | None = None, t_end: float | None = None) -> "Scenario":
-        s = self
+        """The scenario with a new grid resolution and/or end time, validated again as a whole (a
+        coarser grid can make the target narrower than a pixel, a shorter end time less than a step)."""
+        d = scenario_to_dict(self)
         if resolution is not None:
-            if resolution < 2:
-                raise ScenarioError(f"--resolution: must be an integer ≥ 2, got {resolution}")
-            s = replace(s, workspace=replace(s.workspace, resolution=int(resolution)))
+            d["workspace"]["resolution"] = resolution
         if t_end is not None:
-            if not (t_end > 0 and math.isfinite(t_end)):
-                raise ScenarioError(f"--t-end: must be a positive time, got {t_end}")
-            s = replace(s, time=replace(s.time, t_end=float(t_end)))
-        return s
+            d["time"]["t_end"] = t_end
+        try:
+            return scenario_from_dict(d, name=self.name)
+        except ScenarioError as exc:
+            used = []
+            if resolution is not None:
+                used.append(f"--resolution {resolution}")
+            if t_end is not None:
+                used.append(f"--t-end {t_end:g}")
+            raise ScenarioError(f"with {' '.join(used)}: {exc}") from None
 
 
 # ---------------------------------------------------------------------------------------------- reading
@@ -198,11 +210,8 @@ class _Table:
         if v is None:
             return None
         name = self._name(key)
-        try:
-            arr = np.array(v, dtype=float)
-        except (TypeError, ValueError):
-            raise ScenarioError(f"{name}: must be a list of {length} numbers, got {v!r}") from None
-        if arr.shape != (length,):
+        arr = _numbers(v, lambda shape: shape == (length,))
+        if arr is None:
             raise ScenarioError(f"{name}: must be a list of {length} numbers, got {v!r}")
         if not np.all(np.isfinite(arr)):
             raise ScenarioError(f"{name}: contains NaN or infinity ({v!r}); give finite numbers")
@@ -232,6 +241,26 @@ class _Table:
                                 f"(see the shipped scenarios/ files for the keys)")
 
 
+def _numbers(v, shape_ok) -> np.ndarray | None:
+    """``v`` as a float array if it is a (nested) list of real numbers (not strings or booleans) whose
+    shape passes ``shape_ok``; else None."""
+    def flat(x):
+        if isinstance(x, (list, tuple)):
+            for item in x:
+                yield from flat(item)
+        else:
+            yield x
+    if not isinstance(v, (list, tuple)):
+        return None
+    if not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in flat(v)):
+        return None
+    try:
+        arr = np.array(v, dtype=float)
+    except (TypeError, ValueError):
+        return None
+    return arr if shape_ok(arr.shape) else None
+
+
 def _spd(name, cov):
     c = np.array(cov, float)
     if abs(c[0, 1] - c[1, 0]) > 1e-12 * max(1.0, np.abs(c).max()):
@@ -246,11 +275,8 @@ def _matrix(t: _Table, key, required=False):
     v = t.raw(key, None, required)
     if v is None:
         return None
-    try:
-        m = np.array(v, dtype=float)
-    except (TypeError, ValueError):
-        m = None
-    if m is None or m.shape != (2, 2):
+    m = _numbers(v, lambda shape: shape == (2, 2))
+    if m is None:
         raise ScenarioError(f"{t._name(key)}: must be a 2×2 matrix [[a, b], [b, c]], got {v!r}")
     if not np.all(np.isfinite(m)):
         raise ScenarioError(f"{t._name(key)}: contains NaN or infinity; give finite numbers")
@@ -275,6 +301,44 @@ def _pose(t: _Table) -> GaussianPose:
     return pose
 
 
+def _check_target_resolution(target, geometry, workspace, time) -> None:
+    """Σ_d must stay finite and SPD along the schedule, with its smallest standard deviation at least one
+    pixel: a target narrower than a pixel has meaningless midpoint integrals."""
+    h = (workspace.extent[1] - workspace.extent[0]) / workspace.resolution
+    schedule = target.schedule(geometry)
+    if target.kind == "static":
+        times = [0.0]
+    else:
+        times = np.linspace(target.t0, target.t0 + target.duration, 65)
+    where = {"static": "target.start", "linear": "target", "path": "target.semi_axes"}[target.kind]
+    for t in times:
+        with np.errstate(over="ignore", invalid="ignore"):
+            cov = schedule.at(float(t)).cov
+        if not np.all(np.isfinite(cov)):
+            raise ScenarioError(f"{where}: the target's covariance overflows at t = {t:g} s; give realistic "
+                                f"standard deviations")
+        eig = np.linalg.eigvalsh(cov)
+        if not eig[0] > 0:
+            raise ScenarioError(f"{where}: the target's covariance is not positive definite at t = {t:g} s")
+        if math.sqrt(eig[0]) < h:
+            need = math.ceil((workspace.extent[1] - workspace.extent[0]) / math.sqrt(eig[0]))
+            raise ScenarioError(f"{where}: the target's smallest standard deviation {math.sqrt(eig[0]):.3g} at "
+                                f"t = {t:g} s is below the pixel side h = {h:.3g}; widen the target or set "
+                                f"workspace.resolution ≥ {need}")
+
+
+def scenario_warnings(s: "Scenario") -> list[str]:
+    """Choices that run but go against MATH.md §5; the CLI prints them as warnings."""
+    out = []
+    if s.law.kind == "autonomous" and s.target.kind != "static":
+        out.append("law.kind: the autonomous law (4.28) is derived for static targets; with a moving target "
+                   "J may increase (use \"non-autonomous\")")
+    if s.law.kind == "non-autonomous" and s.law.beta == 0 and s.law.u_max is None:
+        out.append("law.u_max: coverage-only non-autonomous control commands speeds ~1/m_i for agents far from "
+                   "the target and can diverge with explicit Euler (MATH.md §5); set a speed limit")
+    return out
+
+
 def _inside(extent, p):
     x0, x1, y0, y1 = extent
     return (p[:, 0] >= x0) & (p[:, 0] <= x1) & (p[:, 1] >= y0) & (p[:, 1] <= y1)
@@ -285,6 +349,9 @@ def scenario_from_dict(data: dict, name: str = "scenario") -> Scenario:
     top = _Table(data, "")
     name = top.raw("name", name)
     description = top.raw("description", "")
+    for key, value in (("name", name), ("description", description)):
+        if not isinstance(value, str):
+            raise ScenarioError(f"{key}: must be a string in quotes, got {value!r}")
 
     ws = top.table("workspace")
     extent = ws.vector("extent", 4, (0.0, 150.0, 0.0, 150.0))
@@ -292,18 +359,16 @@ def scenario_from_dict(data: dict, name: str = "scenario") -> Scenario:
         raise ScenarioError(f"workspace.extent: must be [xmin, xmax, ymin, ymax] with xmin < xmax and ymin < ymax, "
                             f"got {list(extent)}")
     workspace = Workspace(extent, ws.number("resolution", 600, integer=True, positive=True))
-    if workspace.resolution < 2:
-        raise ScenarioError(f"workspace.resolution: must be an integer ≥ 2, got {workspace.resolution}")
+    if not 2 <= workspace.resolution <= MAX_RESOLUTION:
+        raise ScenarioError(f"workspace.resolution: must be an integer from 2 to {MAX_RESOLUTION}, "
+                            f"got {workspace.resolution}")
     ws.finish()
 
     ag = top.table("agents", required=True)
     if ag.has("positions"):
         raw = ag.raw("positions")
-        try:
-            pos = np.array(raw, dtype=float)
-        except (TypeError, ValueError):
-            pos = None
-        if pos is None or pos.ndim != 2 or pos.shape[1] != 2 or len(pos) < 1:
+        pos = _numbers(raw, lambda shape: len(shape) == 2 and shape[1] == 2 and shape[0] >= 1)
+        if pos is None:
             raise ScenarioError("agents.positions: must be a list of [x, y] pairs, e.g. [[33, 17], [45, 35]]")
         if not np.all(np.isfinite(pos)):
             bad = int(np.argwhere(~np.isfinite(pos))[0, 0])
@@ -316,6 +381,8 @@ def scenario_from_dict(data: dict, name: str = "scenario") -> Scenario:
         agents = Agents(positions=tuple(map(tuple, pos.tolist())))
     else:
         count = ag.number("count", required=True, integer=True, positive=True)
+        if count > MAX_AGENTS:
+            raise ScenarioError(f"agents.count: at most {MAX_AGENTS} agents, got {count}")
         placement = ag.choice("placement", ("uniform", "gaussian"), "uniform")
         region = ag.vector("region", 4, extent)
         if not (extent[0] <= region[0] < region[1] <= extent[1] and extent[2] <= region[2] < region[3] <= extent[3]):
@@ -352,7 +419,7 @@ def scenario_from_dict(data: dict, name: str = "scenario") -> Scenario:
         geometry = Geometry(width=width, start=start, pieces=tuple(pieces))
         try:
             geometry.corridor()
-        except ValueError as exc:
+        except (ValueError, ArithmeticError) as exc:
             raise ScenarioError(f"geometry.pieces: {exc}") from None
 
     tg = top.table("target", required=True)
@@ -399,9 +466,13 @@ def scenario_from_dict(data: dict, name: str = "scenario") -> Scenario:
     tm = top.table("time", required=True)
     time = Time(dt=tm.number("dt", required=True, positive=True), t_end=tm.number("t_end", required=True, positive=True))
     tm.finish()
-    if time.steps < 1:
+    if time.t_end < time.dt * (1 - 1e-9):
         raise ScenarioError(f"time.t_end: {time.t_end} is shorter than one step time.dt = {time.dt}; "
                             f"make t_end ≥ dt")
+    if time.t_end / time.dt > MAX_STEPS:
+        raise ScenarioError(f"time.dt: {time.dt} gives {time.t_end / time.dt:.3g} steps to t_end = {time.t_end}; "
+                            f"at most {MAX_STEPS:g}: raise dt or lower t_end")
+    _check_target_resolution(target, geometry, workspace, time)
 
     out = top.table("output")
     output = Output(video=out.boolean("video", True), fps=out.number("fps", 30, integer=True, positive=True),

@@ -121,6 +121,22 @@ class Trajectory:
         return cls(arrays=arrays, scenario=scenario, info=info)
 
 
+def closest_pair_distance(positions: np.ndarray) -> float:
+    """The smallest distance between two agents, exactly: agents sorted by x, then offsets k = 1, 2, …
+    compared until every remaining x-gap exceeds the best distance found (O(n) per offset)."""
+    n = len(positions)
+    if n < 2:
+        return math.inf
+    p = positions[np.argsort(positions[:, 0], kind="stable")]
+    best = math.inf
+    for k in range(1, n):
+        gaps = p[k:, 0] - p[:-k, 0]
+        if gaps.min() >= best:
+            break
+        best = min(best, float(np.min(np.hypot(gaps, p[k:, 1] - p[:-k, 1]))))
+    return best
+
+
 def project(positions: np.ndarray, extent) -> np.ndarray:
     """Keep agents in Ω by projection onto the rectangle (the nearest point of Ω)."""
     x0, x1, y0, y1 = extent
@@ -178,7 +194,7 @@ def simulate(scenario: Scenario, progress: bool = False, grid: VoronoiGrid | Non
         rec["sigma_p_regularised"][k] = obj.sigma_p_regularised
         rec["stalled"][k] = obj.stalled
         rec["mass"][k] = cells.mass
-        rec["min_pair_distance"][k] = float(np.min(cells.neighbour_distance)) if n > 1 else math.inf
+        rec["min_pair_distance"][k] = closest_pair_distance(p)
         rec["mean_error"][k] = float(np.linalg.norm(target.mean - obj.mu_p))
         rec["cov_error"][k] = float(np.linalg.norm(target.cov - obj.sigma_p))
         e = p - target.mean

@@ -43,7 +43,8 @@ def test_agent_at_its_stationary_point_gets_no_tracking_term():
     p = np.zeros((2, 2))
     g = np.array([[0.0, 0.0], [1.0, 0.0]])
     ct = np.array([[0.0, 0.0], [-1.0, 0.0]])
-    u, floored = non_autonomous(fake_objective(g, ct, dJ_dt=2.0), p, gain=1.0, gradient_floor=1e-12)
+    direction, speed, floored = non_autonomous(fake_objective(g, ct, dJ_dt=2.0), p, gain=1.0, gradient_floor=1e-12)
+    u = direction * speed[:, None]
     assert not floored
     np.testing.assert_array_equal(u[0], [0.0, 0.0])
     assert np.all(np.isfinite(u))
@@ -69,6 +70,25 @@ def test_speed_limit_saturates_and_reports():
     np.testing.assert_array_equal(v[1:], u[1:])
     w, none = saturate(u, None)
     assert not none.any() and w is u
+
+
+def test_huge_commands_are_limited_not_lost():
+    """A command of 1e160 is saturated to u_max in its direction (no overflow of ‖u‖² to inf, or of the
+    scale factor to 0)."""
+    v, flag = saturate(np.array([[1e160, 0.0], [0.0, -1e200]]), 10.0)
+    np.testing.assert_allclose(v, [[10.0, 0.0], [0.0, -10.0]])
+    assert flag.all()
+
+
+def test_tiny_gradient_moves_at_the_speed_limit():
+    """‖g_i‖ = 1e-170 (a far agent's cell with a tiny mass): ‖g_i‖² underflows, but the law still
+    commands a large speed along −g_i, limited to u_max."""
+    p = np.zeros((2, 2))
+    g = np.array([[1e-170, 0.0], [0.0, 1.0]])
+    ct = np.array([[-5.0, 0.0], [0.0, -1.0]])
+    cmd = command("non-autonomous", fake_objective(g, ct, dJ_dt=0.0), p, gain=1.0, u_max=10.0)
+    np.testing.assert_allclose(cmd.u[0], [-10.0, 0.0])
+    assert cmd.saturated.tolist() == [True, False]
 
 
 def test_unknown_law():

@@ -172,3 +172,29 @@ def test_singular_agent_covariance_is_regularised(grid):
 def test_too_few_agents_for_covariance():
     with pytest.raises(objectives.DegenerateFormation, match="at least 2 agents"):
         agent_moments(np.array([[1.0, 2.0]]))
+
+
+def test_coverage_only_with_two_agents_has_a_finite_J(grid):
+    """β = 0 allows two agents, whose Σ_P is singular: D is reported as inf, J = αH stays finite."""
+    target = moving_target().at(0.0)
+    p = np.array([[10.0, 10.0], [60.0, 60.0]])
+    obj = evaluate(p, grid.integrate(p, target.mean, target.cov, with_labels=False), target, 10.0, 0.0)
+    assert obj.J == pytest.approx(10.0 * obj.H) and np.isfinite(obj.J) and np.isfinite(obj.dJ_dt)
+    assert np.all(np.isfinite(obj.gradient))
+
+
+def test_tiny_mass_cell_is_not_stalled():
+    """A far agent whose cell holds a tiny but non-zero mass (m ~ 1e-155, so m² underflows) keeps its
+    gradient and moves at the speed limit toward the target; only a cell with no mass is stalled."""
+    from kltaichi.laws import command
+
+    grid = kltaichi.VoronoiGrid(EXTENT, 600)
+    target = LinearSchedule(GaussianPose((20.0, 75.0), 1.0, 1.0, 0.0), GaussianPose((20.0, 75.0), 1.0, 1.0, 0.0),
+                            10.0).at(0.0)
+    p = np.array([[19.0, 75.0], [21.0, 75.0], [20.0, 76.0], [72.0, 75.5]])
+    cells = grid.integrate(p, target.mean, target.cov, with_labels=False)
+    assert 0 < cells.mass[3] < 1e-150
+    obj = evaluate(p, cells, target, 1.0, 0.0)
+    assert not obj.stalled[3] and np.all(obj.gradient[3] != 0)
+    cmd = command("non-autonomous", obj, p, gain=1.0, u_max=10.0)
+    assert np.hypot(*cmd.u[3]) == pytest.approx(10.0) and cmd.u[3][0] < 0

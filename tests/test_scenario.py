@@ -103,6 +103,13 @@ BAD = [
     ("unknown law", ("law", "kind"), "lloyd", "law.kind: must be one of"),
     ("misspelt key", ("law", "gian"), 1.0, "law.gian: unknown key"),
     ("bad resolution", ("workspace", "resolution"), 1.5, "workspace.resolution: must be an integer"),
+    ("huge resolution", ("workspace", "resolution"), 2_000_000_000, "workspace.resolution: must be an integer from 2"),
+    ("strings as numbers", ("target", "start", "mean"), ["30", "75"], "target.start.mean: must be a list of 2 numbers"),
+    ("booleans as coordinates", ("agents", "positions"), [[True, False], [1, 2], [3, 4]], "agents.positions: must be"),
+    ("name not a string", ("name",), {"a": 1}, "name: must be a string"),
+    ("too many steps", ("time", "dt"), 1e-300, "time.dt: 1e-300 gives"),
+    ("overflowing sigma", ("target", "end", "sigma_x"), 1e200, "covariance overflows"),
+    ("target narrower than a pixel", ("target", "end", "sigma_y"), 0.01, "below the pixel side h = 0.25"),
 ]
 
 
@@ -114,12 +121,12 @@ def test_bad_scenario_is_rejected(what, path, value, message):
     assert "\n" not in str(err.value)
 
 
-@pytest.mark.parametrize("what,path,value,message", BAD[:8], ids=[b[0] for b in BAD[:8]])
+@pytest.mark.parametrize("what,path,value,message", BAD, ids=[b[0] for b in BAD])
 def test_cli_rejects_bad_scenario_without_writing(tmp_path, what, path, value, message):
     """One line on stderr naming the field, exit status 2, no traceback, no output directory."""
     d = mutate(path, value)
     scenario = tmp_path / "bad.toml"
-    scenario.write_text(dumps_toml(d).replace("nan", "nan"))
+    scenario.write_text(dumps_toml(d))
     out = tmp_path / "out"
     res = run_cli("run", scenario, "--out", out, "--no-video", timeout=120)
     assert res.returncode == 2
@@ -129,11 +136,46 @@ def test_cli_rejects_bad_scenario_without_writing(tmp_path, what, path, value, m
     assert not out.exists()
 
 
+def test_more_bad_inputs():
+    d = base()
+    d["agents"] = {"count": 10 ** 12}
+    with pytest.raises(ScenarioError, match="agents.count: at most"):
+        scenario_from_dict(d)
+    with open(SCENARIOS / "thesis_5_2_2_tunnel.toml", "rb") as f:
+        tunnel = tomllib.load(f)
+    tunnel["geometry"]["pieces"][1]["centre"] = [40.0, 90.0]
+    with pytest.raises(ScenarioError, match="geometry.pieces: piece 1: the arc's centre is its start point"):
+        scenario_from_dict(tunnel)
+
+
+def test_overrides_are_validated_again():
+    s = load_scenario(SCENARIOS / "thesis_5_2_1_multi.toml")
+    with pytest.raises(ScenarioError, match=r"with --t-end 0.1: time.t_end: 0.1 is shorter than one step"):
+        s.with_overrides(t_end=0.1)
+    with pytest.raises(ScenarioError, match=r"with --resolution 10: target: .*set workspace.resolution ≥ 11"):
+        s.with_overrides(resolution=10)
+    assert s.with_overrides(resolution=150).workspace.resolution == 150
+
+
+def test_warnings_for_choices_against_the_spec():
+    from kltaichi.scenario import scenario_warnings
+
+    assert scenario_warnings(load_scenario(SCENARIOS / "thesis_5_2_1_multi.toml")) == []
+    d = base()
+    d["law"]["kind"] = "autonomous"
+    assert "static targets" in scenario_warnings(scenario_from_dict(d))[0]
+    d = base()
+    d["law"]["beta"] = 0.0
+    assert "u_max" in scenario_warnings(scenario_from_dict(d))[0]
+
+
 def test_cli_rejects_missing_file_and_bad_options(tmp_path):
     res = run_cli("run", tmp_path / "nope.toml", "--out", tmp_path / "o")
     assert res.returncode == 2 and "cannot be read" in res.stderr and "Traceback" not in res.stderr
     res = run_cli("run", SCENARIOS / "thesis_5_1.toml", "--out", tmp_path / "o", "--t-end", "-3")
     assert res.returncode == 2 and "--t-end" in res.stderr
+    res = run_cli("run", SCENARIOS / "thesis_5_1.toml", "--out", tmp_path / "o", "--t-end", "0.1")
+    assert res.returncode == 2 and "with --t-end 0.1" in res.stderr and "Traceback" not in res.stderr
     assert not (tmp_path / "o").exists()
 
 

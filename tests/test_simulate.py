@@ -154,3 +154,17 @@ def test_scale_500_converges_reduced():
     assert np.median(tr.dist_ct[-1]) < 0.2 * np.median(tr.dist_ct[0])
     assert tr.D[-1] < 1e-2 * tr.D[0]
     assert np.max(np.diff(tr.J)) <= 1e-5 * tr.J[0]
+
+
+def test_closest_pair_distance_is_exact():
+    """Against brute force, including coincident agents and agents whose cells hold no pixel."""
+    from kltaichi.simulate import closest_pair_distance
+
+    rng = np.random.default_rng(11)
+    for n in (2, 3, 10, 300):
+        p = rng.uniform(0, 150, size=(n, 2))
+        d = np.linalg.norm(p[:, None] - p[None], axis=-1) + np.diag(np.full(n, np.inf))
+        assert closest_pair_distance(p) == pytest.approx(d.min(), rel=1e-15)
+    assert closest_pair_distance(np.array([[10.0, 10.0], [10.0, 10.0], [50.0, 50.0]])) == 0.0
+    assert closest_pair_distance(np.array([[10.0, 10.0], [10.1, 10.0], [10.05, 10.0], [80.0, 80.0]])) == \
+        pytest.approx(0.05)
