@@ -26,8 +26,3 @@ def atomic_path(path):
             os.unlink(tmp)
         raise
 
-
-def atomic_write(path, data: bytes) -> None:
-    """Write ``data`` to ``path`` atomically."""
-    with atomic_path(path) as tmp, open(tmp, "wb") as f:
-        f.write(data)

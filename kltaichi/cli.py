@@ -132,9 +132,13 @@ def cmd_run(args) -> int:
     from . import backend
     from .scenario import ScenarioError, load_scenario, scenario_warnings
 
+    from .simulate import check_run_directory
+
     out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise InputError(f"--out: {out} exists and is not a directory; choose another path")
+    try:
+        check_run_directory(out)
+    except ValueError as exc:
+        raise InputError(f"--out: {exc}") from None
     try:
         scenario = load_scenario(args.scenario).with_overrides(args.resolution, args.t_end)
     except ScenarioError as exc:
@@ -225,7 +229,8 @@ def main(argv=None) -> int:
         print(f"kltaichi: error: {exc}", file=sys.stderr)
         return EXIT_INPUT
     except KeyboardInterrupt:
-        print("kltaichi: interrupted; nothing was written for the unfinished run", file=sys.stderr)
+        print("kltaichi: interrupted; files already complete were kept, the unfinished one was not written",
+              file=sys.stderr)
         return 130
     return EXIT_INPUT
 

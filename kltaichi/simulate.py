@@ -10,6 +10,9 @@ import csv
 import io
 import json
 import math
+import os
+import shutil
+import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -17,7 +20,6 @@ from pathlib import Path
 import numpy as np
 
 from . import backend
-from .atomic import atomic_write
 from .cells import VoronoiGrid
 from .laws import command
 from .objectives import evaluate
@@ -83,26 +85,44 @@ class Trajectory:
 
     # ------------------------------------------------------------------ persistence
     def save(self, directory) -> Path:
-        """Write trajectory.npz, metrics.csv, scenario.toml and summary.json into ``directory``.
+        """Write trajectory.npz, metrics.csv, scenario.toml and summary.json as the run directory.
 
-        Each file is written to a temporary name in the same directory and renamed into place, so a
-        reader never sees a half-written file and an interrupted save leaves the previous ones intact.
+        The files are written into a fresh temporary directory beside ``directory``, which then
+        replaces it by renames: a reader sees the previous run or this one, never a mixture, and files
+        of a previous run in that directory (an old video, old figures) do not survive. A directory
+        that holds anything but a kltaichi run is refused (see :func:`check_run_directory`).
         """
         d = Path(directory)
-        d.mkdir(parents=True, exist_ok=True)
-        buf = io.BytesIO()
-        np.savez_compressed(buf, **self.arrays)
-        atomic_write(d / "trajectory.npz", buf.getvalue())
-        text = io.StringIO()
-        writer = csv.writer(text, lineterminator="\n")
-        writer.writerow(SCALARS)
-        columns = [self.arrays[k] for k in SCALARS]
-        for row in zip(*columns):
-            writer.writerow([f"{float(v):.17g}" for v in row])
-        atomic_write(d / "metrics.csv", text.getvalue().encode())
-        atomic_write(d / "scenario.toml", (f"# Resolved scenario of this run (every default filled in).\n"
-                                           + dumps_toml(scenario_to_dict(self.scenario)) + "\n").encode())
-        atomic_write(d / "summary.json", (json.dumps(self.summary(), indent=2) + "\n").encode())
+        check_run_directory(d)
+        d.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{d.name}.", suffix=".tmp", dir=d.parent))
+        try:
+            umask = os.umask(0)
+            os.umask(umask)
+            os.chmod(tmp, 0o777 & ~umask)
+            buf = io.BytesIO()
+            np.savez_compressed(buf, **self.arrays)
+            (tmp / "trajectory.npz").write_bytes(buf.getvalue())
+            text = io.StringIO()
+            writer = csv.writer(text, lineterminator="\n")
+            writer.writerow(SCALARS)
+            for row in zip(*(self.arrays[k] for k in SCALARS)):
+                writer.writerow([f"{float(v):.17g}" for v in row])
+            (tmp / "metrics.csv").write_text(text.getvalue())
+            (tmp / "scenario.toml").write_text("# Resolved scenario of this run (every default filled in).\n"
+                                               + dumps_toml(scenario_to_dict(self.scenario)) + "\n")
+            (tmp / "summary.json").write_text(json.dumps(_json_safe(self.summary()), indent=2, allow_nan=False)
+                                              + "\n")
+            if d.exists():
+                old = d.parent / f".{d.name}.{os.getpid()}.old"
+                os.rename(d, old)
+                os.rename(tmp, d)
+                shutil.rmtree(old, ignore_errors=True)
+            else:
+                os.rename(tmp, d)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
         return d
 
     @classmethod
@@ -119,6 +139,26 @@ class Trajectory:
             summary = json.loads((d / "summary.json").read_text())
             info = {k: summary[k] for k in ("arch", "wall_s", "ms_per_step", "split_ms_per_step") if k in summary}
         return cls(arrays=arrays, scenario=scenario, info=info)
+
+
+def check_run_directory(directory) -> None:
+    """Raise ValueError unless ``directory`` is missing, empty, or a kltaichi run directory (it has a
+    summary.json): saving a run replaces the whole directory."""
+    d = Path(directory)
+    if d.exists() and not d.is_dir():
+        raise ValueError(f"{d} exists and is not a directory; choose another path")
+    if d.is_dir() and any(d.iterdir()) and not (d / "summary.json").is_file():
+        raise ValueError(f"{d} is not empty and holds no kltaichi run (no summary.json); a run replaces its "
+                         f"output directory, so choose a new or empty one")
+
+
+def _json_safe(value):
+    """Summary values with inf/NaN as null, so summary.json is valid JSON."""
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
 
 
 def closest_pair_distance(positions: np.ndarray) -> float:
