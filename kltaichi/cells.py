@@ -64,7 +64,8 @@ NEIGHBOUR_SLOTS = 48
 REPAIR_ROUNDS = 3
 #: Pixels between exact exp() restarts of the row recurrence for φ_d.
 CHUNK = 64
-_KEY_EMPTY = np.iinfo(np.int64).max
+#: Largest value of the kernels' float type ("no value yet"): kept in step with ``big`` in _kernels.
+_BIG = {np.float64: 1e300, np.float32: 1e38}
 _LABEL_MODES = ("auto", "jfa", "brute")
 
 
@@ -152,7 +153,11 @@ def _kernels(real):
     import taichi as ti
 
     ivec = ti.types.ndarray(dtype=ti.i32, ndim=1)
-    kvec = ti.types.ndarray(dtype=ti.i64, ndim=1)
+    # seeding keys: the bits of the squared distance in the kernels' own precision (f64 → i64, f32 → i32,
+    # so f32 runs need no 64-bit atomics, which some GPU backends lack)
+    key_t = ti.i64 if real == ti.f64 else ti.i32
+    kvec = ti.types.ndarray(dtype=key_t, ndim=1)
+    key_empty = 0x7FFFFFFFFFFFFFFF if real == ti.f64 else 0x7FFFFFFF
     rvec = ti.types.ndarray(dtype=real, ndim=1)
     big = 1e300 if real == ti.f64 else 1e38
     tiny = 1e-280 if real == ti.f64 else 1e-30
@@ -189,11 +194,11 @@ def _kernels(real):
                 labels[j * nx + i] = value
 
     @ti.func
-    def seed_key(pos: ti.template(), a: ti.i32, ci: ti.i32, cj: ti.i32, x0: real, y0: real, h: real) -> ti.i64:
+    def seed_key(pos: ti.template(), a: ti.i32, ci: ti.i32, cj: ti.i32, x0: real, y0: real, h: real) -> key_t:
         """The exact squared distance from agent a to pixel (ci, cj) as an integer that orders like it
-        (the bits of a non-negative f64)."""
+        (the bits of a non-negative float)."""
         d = dist2(pos, a, x0 + (ci + 0.5) * h, y0 + (cj + 0.5) * h)
-        return ti.bit_cast(ti.cast(d, ti.f64), ti.i64)
+        return ti.bit_cast(d, key_t)
 
     @ti.kernel
     def seed_keys(keys: kvec, owner: ivec, pos: rvec, n: ti.i32, nx: ti.i32, ny: ti.i32, x0: real, y0: real,
@@ -242,7 +247,7 @@ def _kernels(real):
             ci += di
             cj += dj
             if 0 <= ci < nx and 0 <= cj < ny:
-                keys[cj * nx + ci] = ti.i64(0x7FFFFFFFFFFFFFFF)
+                keys[cj * nx + ci] = key_t(key_empty)
                 owner[cj * nx + ci] = 0x7FFFFFFF
 
     @ti.kernel
@@ -657,8 +662,10 @@ class VoronoiGrid:
         pixels = self.ny * self.nx
         self._labels = [ti.ndarray(ti.i32, pixels), ti.ndarray(ti.i32, pixels)]  # double buffer, flat j·nx + i
         self._cur = 0
-        self._keys = ti.ndarray(ti.i64, pixels)  # seeding keys; kept at _KEY_EMPTY between calls
-        self._keys.from_numpy(np.full(pixels, _KEY_EMPTY, dtype=np.int64))
+        key_np = np.int64 if self._real_np == np.float64 else np.int32
+        self._keys = ti.ndarray(ti.i64 if key_np == np.int64 else ti.i32, pixels)  # empty between calls
+        self._keys.from_numpy(np.full(pixels, np.iinfo(key_np).max, dtype=key_np))
+        self._big = _BIG[self._real_np]
         self._owner = ti.ndarray(ti.i32, pixels)  # seeding: lowest index at the smallest distance
         self._owner.from_numpy(np.full(pixels, np.iinfo(np.int32).max, dtype=np.int32))
         self._n = 0
@@ -689,7 +696,7 @@ class VoronoiGrid:
         self._radius2 = ti.ndarray(real, n)
         self._radius2.from_numpy(np.zeros(n, dtype=self._real_np))
         self._neighbour2 = ti.ndarray(real, n)
-        self._neighbour2.from_numpy(np.full(n, 1e300 if self._real_np == np.float64 else 1e38, dtype=self._real_np))
+        self._neighbour2.from_numpy(np.full(n, _BIG[self._real_np], dtype=self._real_np))
         self._out = np.zeros(9 * n, dtype=self._real_np)
         self._labelled_n = 0  # agents in the current label image (0: none)
         self._labelled_positions = None  # and where they were
@@ -894,7 +901,7 @@ class VoronoiGrid:
             self._prev_reach_factor = math.inf
         else:
             with np.errstate(divide="ignore", invalid="ignore"):
-                factor = np.where(neighbour < 1e150, (radius + neighbour) / neighbour, 1.0)
+                factor = np.where(out[:, 8] < 0.5 * self._big, (radius + neighbour) / neighbour, 1.0)
             self._prev_reach_factor = float(np.max(factor)) if n > 1 else 1.0
 
         mass = out[:, 0]
@@ -907,7 +914,7 @@ class VoronoiGrid:
         return CellIntegrals(mass=mass.copy(), centroid=centroid, coverage=out[:, 3].copy(),
                              coverage_rate=out[:, 4].copy(), pixel_count=count, degenerate=degenerate,
                              labels=labels, labelling=tag, first_moment=moment,
-                             neighbour_distance=np.where(out[:, 8] < 1e150, neighbour, np.inf))
+                             neighbour_distance=np.where(out[:, 8] < 0.5 * self._big, neighbour, np.inf))
 
     def label(self, positions, *, track: bool = True) -> np.ndarray:
         """Labels only, for drawing: (ny, nx) nearest-agent image of ``positions``, no integrals.
