@@ -49,6 +49,10 @@ def test_record_shapes(runs):
                                .agents.initial_positions())
     np.testing.assert_allclose(tr.t[[0, -1]], [0.0, 150.0])
     np.testing.assert_allclose(tr.mu_d[-1], [80.0, 75.0])
+    # row k is the state at t_k and the command there: p_{k+1} = Π_Ω(p_k + u_k Δt), explicit Euler
+    np.testing.assert_array_equal(tr.positions[1:], np.stack([project(tr.positions[k] + tr.velocities[k] * 0.2,
+                                                                      (0, 150, 0, 150)) for k in range(T - 1)]))
+    np.testing.assert_allclose(tr.mu_P, tr.positions.mean(axis=1), rtol=1e-13)
 
 
 def test_autonomous_J_decreases_every_step(runs):
