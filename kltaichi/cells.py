@@ -56,6 +56,8 @@ REPAIR_NS = 5.0
 JFA_CALL_NS = 5e5
 #: Largest move (pixels, per coordinate) between two label() calls that is tracked by the repair sweep alone.
 TRACK_MAX_MOVE = 2.0
+#: Repair rounds when tracking labels for drawing (each ~REPAIR_NS per pixel).
+TRACK_ROUNDS = 1
 #: Largest such move tracked by short JFA passes and the repair sweep; beyond it, a full labelling.
 TRACK_MAX_WARM_MOVE = 4.0
 #: Capacity of each agent's neighbour list in the repair pass (beyond it: exact scans in that cell).
@@ -777,12 +779,15 @@ class VoronoiGrid:
             first = self.warm_first_step(self.warm_start_reach(positions))
         if self.labelling == "auto":
             pixels = self.nx * self.ny
-            runs = self._prev_runs if self._prev_runs is not None else self.ny * (1 + 2 * math.sqrt(n))
             passes = len(self.jfa_steps(first)) if first else len(self.jfa_steps())
-            sweep_cost = SWEEP_PIXEL_NS * pixels + SWEEP_EVENT_NS * math.sqrt(n) * runs
-            if sweep_cost <= (JFA_PASS_NS * passes + REPAIR_NS) * pixels + JFA_CALL_NS:
+            if self._sweep_ns_per_pixel(n) * pixels <= (JFA_PASS_NS * passes + REPAIR_NS) * pixels + JFA_CALL_NS:
                 return "brute", 0
         return ("jfa-warm", first) if first else ("jfa-full", 0)
+
+    def _sweep_ns_per_pixel(self, n: int) -> float:
+        """The cost model's estimate of the exact row sweep, ns per pixel (see :meth:`_choose`)."""
+        runs = self._prev_runs if self._prev_runs is not None else self.ny * (1 + 2 * math.sqrt(n))
+        return SWEEP_PIXEL_NS + SWEEP_EVENT_NS * math.sqrt(n) * runs / (self.nx * self.ny)
 
     def _label(self, pos: np.ndarray, n: int, mode: str, first: int) -> None:
         k = self._k
@@ -807,14 +812,14 @@ class VoronoiGrid:
             self._cur = 1 - self._cur
         self._repair(pos, n)
 
-    def _repair(self, pos: np.ndarray, n: int) -> None:
+    def _repair(self, pos: np.ndarray, n: int, rounds: int = 0) -> None:
         """Neighbour lists read off the labels (plus each agent's own pixel owner), then the restricted
         row sweep; again while a sweep changed labels (new adjacencies may have appeared), at most
         REPAIR_ROUNDS times."""
         k = self._k
         x0, y0, h, nx, ny = self.extent[0], self.extent[2], self.h, self.nx, self.ny
         labels = self._labels[self._cur]
-        for _ in range(REPAIR_ROUNDS):
+        for _ in range(rounds or REPAIR_ROUNDS):
             k["fill_ints"](self._nbr, -1, NEIGHBOUR_SLOTS * n)
             k["fill_ints"](self._nbr_count, 0, n)
             k["find_neighbours"](labels, self._nbr, self._nbr_count, nx, ny, NEIGHBOUR_SLOTS)
@@ -919,12 +924,13 @@ class VoronoiGrid:
     def label(self, positions, *, track: bool = True) -> np.ndarray:
         """Labels only, for drawing: (ny, nx) nearest-agent image of ``positions``, no integrals.
 
-        Where the exact row sweep is the cheaper method it is used. Otherwise, with ``track``, when the
-        same agents were labelled last and none moved more than TRACK_MAX_MOVE pixels since, only the
-        repair rounds are run from the previous labels (no JFA passes), which is exact while each
-        agent's Voronoi neighbours stay among those its cell touched in the previous image (the small
-        moves between consecutive frames of a recorded run); moves of up to TRACK_MAX_WARM_MOVE pixels
-        get short JFA passes first; larger ones a full labelling. Since it replaces the label image,
+        With ``track``, when the same agents were labelled last and none moved more than
+        TRACK_MAX_MOVE pixels since, and it is cheaper than the exact row sweep, only the repair rounds
+        are run from the previous labels (no JFA passes): exact while each agent's Voronoi neighbours
+        stay among those its cell touched in the previous image (the small moves between consecutive
+        frames of a recorded run), otherwise off by a few pixels, which a drawing does not show.
+        Otherwise the exact sweep where it is the cheaper method; short JFA passes and the repair for
+        moves up to TRACK_MAX_WARM_MOVE pixels; a full labelling beyond. Since it replaces the label image,
         the next :meth:`integrate` starts without a warm start.
         """
         pos = self._check_positions(positions)
@@ -937,10 +943,10 @@ class VoronoiGrid:
         move = (float(np.max(np.abs(pos - last))) / self.h
                 if track and last is not None and len(last) == n and self._labelled_n == n else math.inf)
         cold = "brute" if self.labelling == "brute" else self._choose(n, pos)[0]
-        if cold == "brute":
+        if move <= TRACK_MAX_MOVE and self.labelling != "brute" and REPAIR_NS < self._sweep_ns_per_pixel(n):
+            self._repair(kpos, n, rounds=TRACK_ROUNDS)
+        elif cold == "brute":
             self._label(kpos, n, "brute", 0)
-        elif move <= TRACK_MAX_MOVE:
-            self._repair(kpos, n)
         elif move <= TRACK_MAX_WARM_MOVE:
             # moderate moves: short passes carry the labels about as far as the agents moved, and the
             # repair rounds that end every JFA labelling correct the rest

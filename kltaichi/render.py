@@ -12,6 +12,8 @@ Colours are the Okabe–Ito palette, which reads for colour-blind viewers.
 from __future__ import annotations
 
 import math
+import queue
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -321,12 +323,32 @@ def render_video(trajectory, path, fps: int = 30, every: int = 1, size=(1280, 72
         writer = imageio.get_writer(tmp, format="FFMPEG", mode="I", fps=fps, codec="libx264", pixelformat="yuv420p",
                                     macro_block_size=2, ffmpeg_log_level="error",
                                     output_params=["-preset", "veryfast", "-crf", "20"])
+        # A writer thread feeds the encoder while the next frame is drawn (a short queue bounds memory).
+        frames: queue.Queue = queue.Queue(maxsize=3)
+        failure: list[BaseException] = []
+
+        def feed():
+            while (frame := frames.get()) is not None:
+                if not failure:
+                    try:
+                        writer.append_data(frame)
+                    except BaseException as exc:  # noqa: BLE001 - re-raised in the drawing thread
+                        failure.append(exc)
+
+        feeder = threading.Thread(target=feed, daemon=True)
+        feeder.start()
         try:
             for done, k in enumerate(rows, 1):
-                writer.append_data(renderer.frame(k))
+                if failure:
+                    raise failure[0]
+                frames.put(renderer.frame(k))
                 bar.update(done)
         finally:
+            frames.put(None)
+            feeder.join()
             writer.close()
+        if failure:
+            raise failure[0]
     bar.close()
     seconds = time.perf_counter() - t0
     return {"frames": len(rows), "seconds": seconds, "fps": len(rows) / seconds, "size": f"{size[0]}x{size[1]}"}
