@@ -196,7 +196,7 @@ class FrameRenderer:
         self.Y = ys[::-1, None].astype(np.float32)  # image rows run top to bottom
         self.glyphs = _Glyphs(int(20 * size[1] / 720))
         self.px_per_unit = L.width / (xmax - xmin)
-        marker = max(3, int(round(min(9 * size[1] / 720, 0.22 * L.width / math.sqrt(max(n, 1))))))
+        marker = self._marker_radius(trajectory.positions[-1], 9 * size[1] / 720)
         self.tri_fill_r, self.tri_fill_c, self.tri_edge_r, self.tri_edge_c = _triangle_offsets(marker)
         self.ring_r, self.ring_c = _disc_ring(max(2, marker - 2))
         self.start_px = self.to_pixels(trajectory.positions[0])
@@ -209,6 +209,18 @@ class FrameRenderer:
         contour_colour = np.array(TARGET) * 0.5 + 255 * 0.5
         self._lut = np.vstack([shade, contour_colour, BOUNDARY]).astype(np.uint8)  # codes: bins, +0, +1
         self._band_lut = np.searchsorted([confidence_radius2(c) for c in CONTOUR_LEVELS], m2).astype(np.int8)
+
+    def _marker_radius(self, final: np.ndarray, largest: float) -> int:
+        """Marker half-size in pixels: 40% of the median distance between neighbouring agents at the end
+        (where they are densest), between 2 and ``largest``."""
+        n = len(final)
+        if n < 2:
+            return int(largest)
+        sample = final[np.random.default_rng(0).choice(n, min(n, 2000), replace=False)]
+        d = np.linalg.norm(sample[:, None, :] - final[None, :, :], axis=-1)
+        d[d == 0] = np.inf
+        nearest = np.median(d.min(axis=1)) * self.px_per_unit
+        return int(max(2, min(largest, round(0.4 * nearest))))
 
     # ---------------------------------------------------------------- coordinates
     def to_pixels(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
