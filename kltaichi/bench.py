@@ -90,10 +90,14 @@ def bench_cells(sizes, repeats: int, reference: bool, reference_limit: int, work
 
 
 def parse_sizes(text: str):
+    """'8x600,100x1024' → ((8, 600), (100, 1024)): agents × pixels along x."""
     try:
-        return tuple(tuple(int(v) for v in item.lower().split("x")) for item in text.split(","))
+        sizes = tuple(tuple(int(v) for v in item.lower().split("x")) for item in text.split(","))
     except ValueError:
+        sizes = ()
+    if not sizes or any(len(s) != 2 or s[0] < 1 or s[1] < 2 for s in sizes):
         raise argparse.ArgumentTypeError(f"sizes must look like 8x600,100x1024 (agents x resolution), got {text!r}")
+    return sizes
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -301,7 +301,7 @@ def _pose(t: _Table) -> GaussianPose:
     return pose
 
 
-def _check_target_resolution(target, geometry, workspace, time) -> None:
+def _check_target_resolution(target, geometry, workspace) -> None:
     """Σ_d must stay finite and SPD along the schedule, with its smallest standard deviation at least one
     pixel: a target narrower than a pixel has meaningless midpoint integrals."""
     h = (workspace.extent[1] - workspace.extent[0]) / workspace.resolution
@@ -472,7 +472,7 @@ def scenario_from_dict(data: dict, name: str = "scenario") -> Scenario:
     if time.t_end / time.dt > MAX_STEPS:
         raise ScenarioError(f"time.dt: {time.dt} gives {time.t_end / time.dt:.3g} steps to t_end = {time.t_end}; "
                             f"at most {MAX_STEPS:g}: raise dt or lower t_end")
-    _check_target_resolution(target, geometry, workspace, time)
+    _check_target_resolution(target, geometry, workspace)
 
     out = top.table("output")
     output = Output(video=out.boolean("video", True), fps=out.number("fps", 30, integer=True, positive=True),

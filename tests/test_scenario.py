@@ -1,7 +1,6 @@
 """Scenario files and the command line: validation (one test per kind of bad input), the shipped
 files, and `kltaichi run` end to end as a subprocess."""
 
-import copy
 import dataclasses
 import json
 import os
