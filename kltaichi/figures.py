@@ -11,7 +11,8 @@ from pathlib import Path
 import numpy as np
 
 from .atomic import atomic_path
-from .render import AGENT, AGENTS_ELLIPSE, OKABE_ITO, TARGET, WALL, ellipse_points
+from .geometry import confidence_radius2, ellipse_points
+from .render import AGENT, AGENTS_ELLIPSE, CONTOUR_LEVELS, OKABE_ITO, TARGET, WALL
 
 FIGURES = ("snapshots", "indices", "moments", "moment_errors", "distances")
 #: Above this many agents, per-agent curves become a median and a 5–95% band.
@@ -71,7 +72,7 @@ def snapshots(trajectory, rows=None, resolution: int = 300):
         inv = np.linalg.inv(tr.Sigma_d[k])
         E = np.stack([X - tr.mu_d[k][0], Y - tr.mu_d[k][1]], axis=-1)
         m2 = np.einsum("...i,ij,...j->...", E, inv, E)
-        ax.contour(X, Y, m2, levels=[-2 * np.log(1 - c) for c in (0.25, 0.5, 0.75)], colors=[_rgb(TARGET)],
+        ax.contour(X, Y, m2, levels=[confidence_radius2(c) for c in CONTOUR_LEVELS], colors=[_rgb(TARGET)],
                    linewidths=0.6, alpha=0.7)
         for w, wall in enumerate(walls):
             ax.plot(*wall.T, color=_rgb(WALL), lw=2.0, label="walls" if w == 0 else None)

@@ -15,11 +15,24 @@ import numpy as np
 
 
 # ---------------------------------------------------------------------------------------------- ellipses
-def confidence_scale(c: float) -> float:
-    """k(c) = √(−2 ln(1 − c)): the c-level ellipse of N(μ, Σ) has semi-axes k(c)·(std devs) (eqs. 4.4–4.6)."""
+def confidence_radius2(c: float) -> float:
+    """Mahalanobis radius² of the c-level contour of a bivariate Gaussian: −2 ln(1 − c) (MATH.md §6, 4.4–4.6)."""
     if not 0.0 < c < 1.0:
         raise ValueError(f"confidence must lie strictly between 0 and 1, got {c}")
-    return math.sqrt(-2.0 * math.log(1.0 - c))
+    return -2.0 * math.log(1.0 - c)
+
+
+def confidence_scale(c: float) -> float:
+    """k(c) = √(−2 ln(1 − c)): the c-level ellipse of N(μ, Σ) has semi-axes k(c)·(std devs) (eqs. 4.4–4.6)."""
+    return math.sqrt(confidence_radius2(c))
+
+
+def ellipse_points(mean, cov, c: float = 0.95, count: int = 720) -> np.ndarray:
+    """(count, 2) points of the c-level confidence ellipse (q−μ)ᵀΣ⁻¹(q−μ) = −2 ln(1−c) (MATH.md §6)."""
+    w, v = np.linalg.eigh(np.asarray(cov, float))
+    theta = np.linspace(0.0, 2.0 * np.pi, count, endpoint=False)
+    unit = np.stack([np.cos(theta), np.sin(theta)], axis=1)
+    return np.asarray(mean, float) + (unit * np.sqrt(np.maximum(w, 0.0) * confidence_radius2(c))) @ v.T
 
 
 def rotation(theta: float) -> np.ndarray:
@@ -218,15 +231,20 @@ class Corridor:
             best_off = np.where(better, off, best_off)
         return best_s.reshape(q.shape[:-1]), best_off.reshape(q.shape[:-1])
 
+    def clearance(self, q):
+        """(signed wall distance, inside) of points q from one projection: see :meth:`wall_distance`
+        and :meth:`inside`."""
+        s, off = self.project(q)
+        wall = self.width / 2 - np.abs(off)
+        return wall, (wall > 0) & (s >= 0.0) & (s <= self.length)
+
     def wall_distance(self, q):
         """Signed distance to the nearer wall, width/2 − |lateral offset|: positive between the walls."""
-        _, off = self.project(q)
-        return self.width / 2 - np.abs(off)
+        return self.clearance(q)[0]
 
     def inside(self, q):
         """True where q lies in the corridor: between the walls and between its two open ends."""
-        s, off = self.project(q)
-        return (np.abs(off) < self.width / 2) & (s >= 0.0) & (s <= self.length)
+        return self.clearance(q)[1]
 
     def walls(self, samples_per_unit: float = 2.0):
         """Two (k, 2) polylines: the left and right walls over [0, L]."""

@@ -11,7 +11,6 @@ Colours are the Okabe–Ito palette, which reads for colour-blind viewers.
 
 from __future__ import annotations
 
-import math
 import queue
 import threading
 from dataclasses import dataclass
@@ -20,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from .atomic import atomic_path
+from .geometry import confidence_radius2, ellipse_points  # noqa: F401 (re-exported)
 from .progress import Progress
 
 OKABE_ITO = {"orange": (230, 159, 0), "sky": (86, 180, 233), "green": (0, 158, 115), "yellow": (240, 228, 66),
@@ -35,19 +35,6 @@ WALL = (40, 40, 40)
 SIZES = {"1280x720": (1280, 720), "1920x1080": (1920, 1080)}
 #: Confidence levels of the thin target contours; the 95% ellipse is drawn thick.
 CONTOUR_LEVELS = (0.25, 0.5, 0.75)
-
-
-def confidence_radius2(c: float) -> float:
-    """Mahalanobis radius² of the c-level contour of a bivariate Gaussian: −2 ln(1 − c) (MATH.md §6, 4.4–4.6)."""
-    return -2.0 * math.log(1.0 - c)
-
-
-def ellipse_points(mean, cov, c: float = 0.95, count: int = 720) -> np.ndarray:
-    """(count, 2) points of the c-level confidence ellipse (q−μ)ᵀΣ⁻¹(q−μ) = −2 ln(1−c) (MATH.md §6)."""
-    w, v = np.linalg.eigh(np.asarray(cov, float))
-    theta = np.linspace(0.0, 2.0 * np.pi, count, endpoint=False)
-    unit = np.stack([np.cos(theta), np.sin(theta)], axis=1)
-    return np.asarray(mean, float) + (unit * np.sqrt(np.maximum(w, 0.0) * confidence_radius2(c))) @ v.T
 
 
 @dataclass(frozen=True)

@@ -21,6 +21,7 @@ import numpy as np
 
 from . import backend
 from .cells import VoronoiGrid
+from .geometry import confidence_radius2
 from .laws import command
 from .objectives import evaluate
 from .scenario import Scenario, dumps_toml, scenario_from_dict, scenario_to_dict
@@ -207,7 +208,7 @@ def simulate(scenario: Scenario, progress: bool = False, grid: VoronoiGrid | Non
     if corridor is not None:
         rec["wall_distance"] = np.zeros((rows, n))
         rec["outside_count"] = np.zeros(rows, int)
-    chi2_95 = -2.0 * math.log(0.05)  # Mahalanobis² of the 95% ellipse (MATH.md §6)
+    chi2_95 = confidence_radius2(0.95)  # Mahalanobis² of the 95% ellipse (MATH.md §6)
     host = 0.0
     grid_before = dict(grid.timings)
     bar = Progress(rows, f"{scenario.name}: {n} agents, {steps} steps", enabled=progress)
@@ -240,8 +241,8 @@ def simulate(scenario: Scenario, progress: bool = False, grid: VoronoiGrid | Non
         e = p - target.mean
         rec["in_target_ellipse"][k] = bool(np.all(np.einsum("ni,ij,nj->n", e, np.linalg.inv(target.cov), e) <= chi2_95))
         if corridor is not None:
-            rec["wall_distance"][k] = corridor.wall_distance(p)
-            rec["outside_count"][k] = int(np.sum(~corridor.inside(p)))
+            rec["wall_distance"][k], inside = corridor.clearance(p)
+            rec["outside_count"][k] = int(np.sum(~inside))
         if k < steps:
             p = project(p + cmd.u * tm.dt, ws.extent)
         host += time.perf_counter() - h0
