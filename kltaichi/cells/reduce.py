@@ -625,7 +625,14 @@ def reduction_kernels(real) -> dict:
                 col_prev = -1
                 col_here = column_label(labels, row, nx, 0, inner_row)
                 strip_start = -1  # first pixel of the open strip of uncut pixels, −1 when none is open
-                for i in range(nx + 1):  # i = nx: past the row's end, to close the last strip and run
+                i = 0
+                while i <= nx:  # i = nx: past the row's end, to close the last strip and run
+                    if strip_start >= 0 and col_prev == lab and col_here == lab:
+                        # inside an open strip: skip every pixel whose right-hand column is lab's too (its
+                        # 3×3 window is then uniform, it starts no run and meets no other label below)
+                        while i + 1 < nx and labels[row + i + 1] == lab and labels[row - nx + i + 1] == lab \
+                                and labels[row + nx + i + 1] == lab:
+                            i += 1
                     c = -1
                     uncut = False
                     if i < nx:
@@ -666,6 +673,7 @@ def reduction_kernels(real) -> dict:
                     elif i < nx:  # for cut_blocks, in this block's own stretch of the list
                         cuts[b * rows_per_block * nx + ncut] = row + i
                         ncut += 1
+                    i += 1
             cut_count[b] = ncut
 
     @ti.kernel
