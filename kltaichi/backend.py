@@ -51,6 +51,39 @@ def _arch_name(ti_arch) -> str:
     return {"x64": "cpu", "arm64": "cpu"}.get(name, name)
 
 
+def _memoise_source_positions() -> None:
+    """Cache the source-position text that Taichi's frontend formats for every AST node it compiles.
+
+    Taichi 1.7 builds a caret-annotated source excerpt (with ``textwrap``) for each statement and
+    expression of a kernel, on every compilation, even when nothing fails. A ``ti.func`` is
+    re-transformed at each call site, so the same excerpts are formatted again and again: that is
+    about 60% of the sub-pixel kernels' first-call build. The text depends only on the node's place in
+    its source, so it is memoised by that place; every message stays exactly as Taichi writes it.
+    Skipped (and harmless) if this Taichi has no such method.
+    """
+    try:
+        from taichi.lang.ast.ast_transformer_utils import ASTTransformerContext
+    except ImportError:  # pragma: no cover - another Taichi layout
+        return
+    original = getattr(ASTTransformerContext, "get_pos_info", None)
+    if original is None or getattr(original, "_kltaichi_memoised", False):
+        return
+    cache: dict = {}
+
+    def get_pos_info(self, node):
+        body = getattr(node, "body", None)
+        key = (self.file, self.lineno_offset, self.indent, getattr(self.func, "func", self.func).__name__,
+               type(node).__name__, node.lineno, node.end_lineno, node.col_offset, node.end_col_offset,
+               body[0].lineno if isinstance(body, list) and body else None)
+        text = cache.get(key)
+        if text is None:
+            text = cache[key] = original(self, node)
+        return text
+
+    get_pos_info._kltaichi_memoised = True
+    ASTTransformerContext.get_pos_info = get_pos_info
+
+
 def _try_init(ti, arch_name: str, precision: str) -> str | None:
     """Initialise on one arch without fallback; return the arch name in use or None if unavailable."""
     real = ti.f64 if precision == "f64" else ti.f32
@@ -88,6 +121,7 @@ def init(arch: str = "cpu", precision: str = "f64") -> str:
     os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "false")
     import taichi as ti
 
+    _memoise_source_positions()
     candidates = (*AUTO_ORDER, "cpu") if arch == "auto" else (arch,)
     for name in candidates:
         prec = "f32" if (arch == "auto" and name == "metal") else precision
