@@ -282,18 +282,23 @@ def reduction_kernels(real) -> dict:
                 or dist2(pos, a, x + hh, y + hh) <= own[2] or dist2(pos, a, x - hh, y + hh) <= own[3])
 
     @ti.func
-    def has_rival(pos: ti.template(), bstart: ti.template(), bids: ti.template(), c: ti.i32, x: real, y: real,
-                  h: real, nbx: ti.i32, nby: ti.i32, bx0: real, by0: real, bside: real) -> ti.i32:
+    def has_rival(pos: ti.template(), bstart: ti.template(), bids: ti.template(), c: ti.i32, guess: ti.i32,
+                  x: real, y: real, h: real, nbx: ti.i32, nby: ti.i32, bx0: real, by0: real, bside: real) -> ti.i32:
         """Whether a cell other than V_c may meet the pixel of centre (x, y): some agent b within
         ‖centre − p_c‖ + √2 h whose half-plane {‖q − p_b‖ ≤ ‖q − p_c‖} holds a corner (the candidate test
-        of :func:`cut_pixel`, stopping at the first such agent). False proves the pixel lies in V_c."""
+        of :func:`cut_pixel`, stopping at the first such agent). False proves the pixel lies in V_c.
+        ``guess`` (a neighbouring pixel's label other than c, or −1) is tried first: a pixel next to
+        another label is usually cut, and then one test settles it (a "true" only sends the pixel to
+        :func:`cut_pixel`, which finds its candidates itself)."""
         hh = 0.5 * h
+        own = corner_dist2(pos, c, x, y, hh, 1e-9 * h * h)
+        found = 0
+        if guess >= 0 and guess != c:
+            found = reaches_corner(pos, guess, x, y, hh, own)
         radius = ti.sqrt(dist2(pos, c, x, y)) + 1.4142135623730951 * h * (1.0 + 1e-6)
         r2max = radius * radius
         qi0, qi1 = bucket_span(x, radius, bx0, bside, nbx)
         qj0, qj1 = bucket_span(y, radius, by0, bside, nby)
-        own = corner_dist2(pos, c, x, y, hh, 1e-9 * h * h)
-        found = 0
         bj = qj0
         while bj <= qj1 and found == 0:
             bi = qi0
@@ -644,8 +649,17 @@ def reduction_kernels(real) -> dict:
                         col_prev = col_here
                         col_here = col_next
                         if not uncut:  # the window does not prove it: look for a cell that reaches the pixel
-                            uncut = has_rival(pos, bstart, bids, c, x0 + (i + 0.5) * h, y, h, nbx, nby, bx0, by0,
-                                              bside) == 0
+                            guess = -1  # a label next to the pixel other than c, tried first
+                            if i + 1 < nx and labels[row + i + 1] != c:
+                                guess = labels[row + i + 1]
+                            elif i > 0 and labels[row + i - 1] != c:
+                                guess = labels[row + i - 1]
+                            elif j + 1 < ny and labels[row + nx + i] != c:
+                                guess = labels[row + nx + i]
+                            elif j > 0 and labels[row - nx + i] != c:
+                                guess = labels[row - nx + i]
+                            uncut = has_rival(pos, bstart, bids, c, guess, x0 + (i + 0.5) * h, y, h, nbx, nby, bx0,
+                                              by0, bside) == 0
                     if strip_start >= 0 and (not uncut or c != lab):  # a strip is one cell's
                         acc += strip_integrals(g, x0 + strip_start * h, x0 + i * h, y, h, pos[2 * lab],
                                                pos[2 * lab + 1])
