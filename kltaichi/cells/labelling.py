@@ -287,7 +287,8 @@ def labelling_kernels(real) -> dict:
             y = y0 + (j + 0.5) * h
             next_scan = -big
             best = -1
-            for i in range(nx):
+            i = 0
+            while i < nx:
                 x = x0 + (i + 0.5) * h
                 if x >= next_scan:
                     # nearest agent: outward scan in x order from x
@@ -331,7 +332,18 @@ def labelling_kernels(real) -> dict:
                             crossing = ti.min(crossing, x + (da - bd) / (2.0 * gap))
                         m += 1
                     next_scan = crossing - margin
-                labels[j * nx + i] = best
+                # b holds every pixel up to the next one with x ≥ next_scan: find it (estimated, then
+                # checked with the same x as above) and fill the run in one tight loop
+                stop = nx
+                if next_scan <= x0 + (nx - 0.5) * h:
+                    stop = ti.cast(ti.max(ti.min((next_scan - x0) / h - 0.5, nx - 1.0), i + 1.0), ti.i32)
+                    while stop > i + 1 and x0 + (stop - 1 + 0.5) * h >= next_scan:
+                        stop -= 1
+                    while stop < nx and x0 + (stop + 0.5) * h < next_scan:
+                        stop += 1
+                for k in range(j * nx + i, j * nx + stop):
+                    labels[k] = best
+                i = stop
 
     kernels = dict(fill_ints=fill_ints, copy_labels=copy_labels, fill_labels=fill_labels, seed_keys=seed_keys,
                    merge_seeds=merge_seeds, clear_keys=clear_keys, jfa_pass=jfa_pass, brute_labels=brute_labels,
