@@ -258,8 +258,12 @@ def reduction_kernels(real) -> dict:
             vals = region_integrals(g, gaussian_at(g, cx, cy), area, cx, cy, jxx, jxy, jyy, pos[2 * a],
                                     pos[2 * a + 1])
             add_slot(sums, stamps, b * n + a, stamp, vals)
-            ti.atomic_min(rows[2 * a], b)
-            ti.atomic_max(rows[2 * a + 1], b)
+            # the block range only narrows, so a plain read that already covers b stays true; the
+            # atomics are needed only for a cell that has no labelled pixel in this block (a sliver)
+            if rows[2 * a] > b:
+                ti.atomic_min(rows[2 * a], b)
+            if rows[2 * a + 1] < b:
+                ti.atomic_max(rows[2 * a + 1], b)
 
     @ti.func
     def bucket_span(v: real, radius: real, lo: real, side: real, count: ti.i32):
