@@ -61,7 +61,7 @@ def build_parser() -> argparse.ArgumentParser:
                      help="grid pixels along x, overriding workspace.resolution (pixel side = width/N length units)")
     run.add_argument("--quadrature", choices=["subpixel", "midpoint"],
                      help="rule for the cell integrals, overriding workspace.quadrature: 'subpixel' (default; pixels "
-                          "cut by a cell boundary are split exactly, error O(h^4)) or 'midpoint' (each pixel wholly "
+                          "cut by a cell boundary are split exactly, error O(h^5)) or 'midpoint' (each pixel wholly "
                           "to the agent nearest its centre, error O(h) per boundary pixel); docs/model.md §2.1")
     run.add_argument("--t-end", type=_positive_time, metavar="T",
                      help="end time in seconds, overriding time.t_end")

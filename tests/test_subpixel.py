@@ -4,7 +4,7 @@ Ground truth is :func:`kltaichi.reference.polygon_integrals` (scipy's Voronoi ce
 agents, integrated by a degree-15 triangle rule, converged to rounding: ``tests/test_reference.py``).
 The 500-agent states are positions recorded from ``scenarios/scale_500.toml`` (t = 12 s, mid-run, and
 t = 150 s, converged) in ``tests/data/scale_500_states.npz``. Tolerances are those the rule must meet
-in f64 (the issue's acceptance figures); the rule's error is O(h⁴), about 1e-10 relative at 600².
+in f64 (the issue's acceptance figures); the rule's error is O(h⁵) (O(h⁴) for Ḣ_i), about 1e-11 relative at 600².
 """
 
 from __future__ import annotations
@@ -53,9 +53,10 @@ def integrate_both(p, mean, cov, mean_rate=MEAN_RATE, cov_rate=COV_RATE, res=600
 
 @pytest.mark.parametrize("case", ["random", "thesis-P0"])
 def test_eight_agents_match_exact_polygons(case):
-    """8 agents at 600²: mass rel. err ≤ 1e-8, centroid err ≤ 1e-6, H_i rel. err ≤ 1e-8 (≤ 3e-8 in the tail
-    cells of the thesis's start), Ḣ_i (moving target)
-    ≤ 1e-7 of the largest |Ḣ_i|; the midpoint rule is ~1e-3 / 1e-2 off on the same cells."""
+    """8 agents at 600²: mass rel. err ≤ 1e-8, centroid err ≤ 1e-6, H_i rel. err ≤ 1e-8, Ḣ_i (moving target)
+    ≤ 1e-7 of the largest |Ḣ_i|; the midpoint rule is ~1e-3 / 1e-2 off on the same cells. The thesis's start
+    has cells far in the target's tail (agents 2.5-4σ below it, holding 6e-6 to 5e-4 of its mass), where
+    the third-order term of the cut pixels matters: without it their H_i errors reach 2.4e-8."""
     if case == "random":
         p, mean, cov = np.random.default_rng(8).uniform(5.0, 145.0, size=(8, 2)), MEAN, COV
     else:
@@ -64,10 +65,7 @@ def test_eight_agents_match_exact_polygons(case):
     mass, centroid, coverage, rate = errors(cells, ref)
     assert mass.max() <= 1e-8, mass
     assert centroid.max() <= 1e-6, centroid
-    # H_i: ≤ 1e-8 for random agents; two cells of the thesis's start (agents 2.5-4σ below the target,
-    # 5e-4 and 7e-5 of its mass) are at 1.1e-8 and 2.4e-8: the pixels their boundaries cut carry the
-    # polygon rule's O(h⁵) error, which falls 16× per doubling of the grid
-    assert coverage.max() <= (1e-8 if case == "random" else 3e-8), coverage
+    assert coverage.max() <= 1e-8, coverage
     assert rate <= 1e-7
     midpoint = kltaichi.VoronoiGrid(EXTENT, 600, quadrature="midpoint").integrate(p, mean, cov, MEAN_RATE, COV_RATE)
     assert errors(midpoint, ref)[0].max() > 100 * mass.max()  # the comparison is not vacuous
@@ -86,15 +84,17 @@ def test_scale_500_states_match_exact_polygons(k):
     assert rate <= 1e-7
 
 
-def test_mass_error_falls_at_fourth_order():
-    """The total mass error over the cells of 8 agents falls at observed order ≥ 3.5 from 150² to 300²
-    (the midpoint rule: about 1 at cut pixels)."""
+def test_errors_fall_at_the_rules_orders():
+    """Over the cells of 8 agents, from 150² to 300²: the total mass and H_i errors fall at observed order
+    ≥ 4.5 (the cut pixels keep the third-order term, docs/model.md §2.1: O(h⁵)), the Ḣ_i error (second
+    order at cut pixels) at ≥ 3.5; the issue asks ≥ 3.5 for the mass. The midpoint rule: about 1."""
     p = np.random.default_rng(81).uniform(5.0, 145.0, size=(8, 2))
-    ref = polygon_integrals(p, EXTENT, MEAN, COV)
-    err = {res: np.abs(kltaichi.VoronoiGrid(EXTENT, res).integrate(p, MEAN, COV).mass - ref["mass"]).sum()
-           for res in (150, 300)}
-    order = np.log2(err[150] / err[300])
-    assert order >= 3.5, (err, order)
+    ref = polygon_integrals(p, EXTENT, MEAN, COV, MEAN_RATE, COV_RATE)
+    cells = {res: kltaichi.VoronoiGrid(EXTENT, res).integrate(p, MEAN, COV, MEAN_RATE, COV_RATE) for res in (150, 300)}
+    for key, least in (("mass", 4.5), ("coverage", 4.5), ("coverage_rate", 3.5)):
+        err = {res: np.abs(getattr(c, key) - ref[key]).sum() for res, c in cells.items()}
+        order = np.log2(err[150] / err[300])
+        assert order >= least, (key, err, order)
 
 
 def test_sliver_cell_gets_its_exact_mass():

@@ -63,7 +63,7 @@ class VoronoiGrid(LabellingMixin, MethodChoiceMixin):
             label is the agent nearest that centre, and it is integrated by the ``quadrature`` rule.
         labelling: "auto" (brute force when it is cheaper than JFA, otherwise JFA), "jfa" or "brute".
         warm_start: allow warm-started JFA when it is safe (see :meth:`warm_start_reach`).
-        quadrature: "subpixel" (default: exact cuts of the pixels by the cell boundaries, error O(h⁴),
+        quadrature: "subpixel" (default: exact cuts of the pixels by the cell boundaries, error O(h⁵),
             docs/model.md §2.1) or "midpoint" (each pixel wholly to the agent nearest its centre, φ_d at
             the centre; error O(h) per boundary pixel).
 

@@ -23,6 +23,8 @@ CANDIDATES = 16
 ERFCX_CHEBYSHEV = (-0.6513268598908547, 0.6419697923564901, 0.019476473204185822, -0.009561514786808696, -0.0009465953444820353, 0.00036683949785295785, 4.252332480683497e-05, -2.0278578112577386e-05, -1.6242900047043562e-06, 1.3036558355667433e-06, 1.5626441699532624e-08, -8.523809586352723e-08, 6.529054323570931e-09, 5.059343429707625e-09, -9.913642072050286e-10, -2.2736503474548161e-10, 9.646769384958323e-11, 2.3940431568914755e-12, -6.886083007046495e-12, 8.945431190742051e-13, 3.13074990421205e-13, -1.1264084717143942e-13, 2.435474147951291e-16, 7.15908151171167e-15, -1.536346459004248e-15, -9.126272896624343e-17, -3.449641036856549e-17, 1.0519314891757497e-17, -5.390632132990972e-17)
 #: Vertex capacity of a clipped polygon: the square's 4 plus one per clipping half-plane.
 POLYGON_VERTICES = CANDIDATES + 4
+#: Raw moment sums kept per polygon (see polygon_edge): area, first, second and third moments.
+RAW_MOMENTS = 10
 
 _KERNELS: dict = {}
 
@@ -178,14 +180,19 @@ def reduction_kernels(real) -> dict:
 
     @ti.func
     def region_integrals(g: ti.template(), phi: real, area: real, cx: real, cy: real, jxx: real, jxy: real,
-                         jyy: real, px: real, py: real):
-        """∫_P g ≈ A g(c) + ½ tr(∇²g(c) J) (docs/model.md §2.1) for the five integrands of one cell,
-        g = φ_d, xφ_d, yφ_d, ‖q − p‖²φ_d (eq. 4.8) and ‖q − p‖² ∂φ_d/∂t (eq. 4.33), over a region P of
-        area A, centroid c and central second moment J; ``phi`` = φ_d(c) (eq. 4.7), p = (px, py).
+                         jyy: real, k30: real, k21: real, k12: real, k03: real, px: real, py: real):
+        """∫_P g ≈ A g(c) + ½ tr(∇²g(c) J) + ⅙ ∇³g(c)·K (docs/model.md §2.1) for the five integrands of one
+        cell, g = φ_d, xφ_d, yφ_d, ‖q − p‖²φ_d (eq. 4.8) and ‖q − p‖² ∂φ_d/∂t (eq. 4.33), over a region P of
+        area A, centroid c, central second moment J and central third moments K = (k30, k21, k12, k03)
+        (k_ab = ∫(x − c_x)^a (y − c_y)^b); ``phi`` = φ_d(c) (eq. 4.7), p = (px, py).
 
         With g = sφ: tr(∇²g J) = s tr(∇²φ J) + 2∇sᵀJ∇φ + φ tr(∇²s J), where ∇φ = −φw,
         ∇²φ = φ(wwᵀ − Σ⁻¹), w = Σ⁻¹(c − μ_d), and ∂φ_d/∂t = ρφ with ρ = wᵀμ̇ + ½(wᵀΣ̇w − tr Σ⁻¹Σ̇)
-        (eqs. 4.34–4.35), ∇ρ = Σ⁻¹(μ̇ + Σ̇w), ∇²ρ = Σ⁻¹Σ̇Σ⁻¹. Exact for quadratic g.
+        (eqs. 4.34–4.35), ∇ρ = Σ⁻¹(μ̇ + Σ̇w), ∇²ρ = Σ⁻¹Σ̇Σ⁻¹. The third-order term (zero for a centrally
+        symmetric region such as a whole pixel) uses ∂³φ = φ(−w⊗w⊗w + 3 sym(Σ⁻¹⊗w)) and is kept for the
+        first four integrands, where it is what a cut pixel in the target's tail contributes most: with
+        A₃ = ∇³φ·K and B = (∇²φ·K)_m, ∇³(sφ)·K is A₃ for s = 1, c_m A₃ + 3B_m for s = x_m, and
+        ‖d‖²A₃ + 6 d·B − 6φ Σ_k w_k(K_xxk + K_yyk) for s = ‖q − p‖², d = c − p.
         """
         ixx, ixy, iyy = g[2], g[3], g[4]
         ex = cx - g[0]
@@ -212,7 +219,16 @@ def reduction_kernels(real) -> dict:
         tk = g[12] * jxx + 2.0 * g[13] * jxy + g[14] * jyy  # tr(Σ⁻¹Σ̇Σ⁻¹ J)
         hess_s = 2.0 * rho * trj + 4.0 * (dx * (jxx * rx + jxy * ry) + dy * (jxy * rx + jyy * ry)) + r2 * tk
         rate = r2 * rho * m + (2.0 * dx * rho + r2 * rx) * jgx + (2.0 * dy * rho + r2 * ry) * jgy + 0.5 * phi * hess_s
-        return ti.Vector([m, cx * m + jgx, cy * m + jgy, coverage, rate], dt=real)
+        # third order: K contracted with ∇³φ (a3), with ∇²φ along each axis (bx, by), and with Σ⁻¹
+        www = k30 * wx * wx * wx + 3.0 * wy * wx * (k21 * wx + k12 * wy) + k03 * wy * wy * wy
+        swk = wx * (ixx * k30 + 2.0 * ixy * k21 + iyy * k12) + wy * (ixx * k21 + 2.0 * ixy * k12 + iyy * k03)
+        a3 = phi * (3.0 * swk - www) / 6.0
+        hxx, hxy, hyy = wx * wx - ixx, wx * wy - ixy, wy * wy - iyy
+        bx = phi * (hxx * k30 + 2.0 * hxy * k21 + hyy * k12) / 6.0
+        by = phi * (hxx * k21 + 2.0 * hxy * k12 + hyy * k03) / 6.0
+        k3 = r2 * a3 + 6.0 * (dx * bx + dy * by) - phi * (wx * (k30 + k12) + wy * (k21 + k03))
+        return ti.Vector([m + a3, cx * (m + a3) + jgx + 3.0 * bx, cy * (m + a3) + jgy + 3.0 * by, coverage + k3,
+                          rate], dt=real)
 
     @ti.func
     def gaussian_at(g: ti.template(), x: real, y: real) -> real:
@@ -224,16 +240,22 @@ def reduction_kernels(real) -> dict:
     @ti.func
     def polygon_edge(raw: ti.template(), ax: real, ay: real, bx: real, by: real):
         """Add the edge (a → b) of a counter-clockwise polygon to its raw moment sums: 2A, 6A c_x, 6A c_y,
-        12∫x², 12∫y², 24∫xy (shoelace forms, coordinates relative to the pixel centre)."""
+        12∫x², 12∫y², 24∫xy, 20∫x³, 20∫y³, 60∫x²y, 60∫xy² (shoelace forms, coordinates relative to the
+        pixel centre)."""
         cr = ax * by - bx * ay
-        return raw + cr * ti.Vector([1.0, ax + bx, ay + by, ax * ax + ax * bx + bx * bx, ay * ay + ay * by + by * by,
-                                     ax * by + 2.0 * ax * ay + 2.0 * bx * by + bx * ay], dt=real)
+        ax2, bx2, ay2, by2 = ax * ax, bx * bx, ay * ay, by * by
+        return raw + cr * ti.Vector([1.0, ax + bx, ay + by, ax2 + ax * bx + bx2, ay2 + ay * by + by2,
+                                     ax * by + 2.0 * ax * ay + 2.0 * bx * by + bx * ay,
+                                     (ax + bx) * (ax2 + bx2), (ay + by) * (ay2 + by2),
+                                     ax2 * (3.0 * ay + by) + 2.0 * ax * bx * (ay + by) + bx2 * (ay + 3.0 * by),
+                                     ay2 * (3.0 * ax + bx) + 2.0 * ay * by * (ax + bx) + by2 * (ax + 3.0 * bx)],
+                                    dt=real)
 
     @ti.func
     def square_raw(h: real):
         """The raw moment sums of :func:`polygon_edge` for the whole pixel."""
         hh = 0.5 * h
-        raw = ti.Vector([0.0] * 6, dt=real)
+        raw = ti.Vector([0.0] * RAW_MOMENTS, dt=real)
         raw = polygon_edge(raw, -hh, -hh, hh, -hh)
         raw = polygon_edge(raw, hh, -hh, hh, hh)
         raw = polygon_edge(raw, hh, hh, -hh, hh)
@@ -253,10 +275,16 @@ def reduction_kernels(real) -> dict:
             jxx = raw[3] / 12.0 - area * ccx * ccx
             jyy = raw[4] / 12.0 - area * ccy * ccy
             jxy = raw[5] / 24.0 - area * ccx * ccy
+            # central third moments from the raw ones (∫x², ∫xy, ∫y² from the sums above)
+            ixx_, iyy_, ixy_ = raw[3] / 12.0, raw[4] / 12.0, raw[5] / 24.0
+            k30 = raw[6] / 20.0 - 3.0 * ccx * ixx_ + 2.0 * area * ccx * ccx * ccx
+            k03 = raw[7] / 20.0 - 3.0 * ccy * iyy_ + 2.0 * area * ccy * ccy * ccy
+            k21 = raw[8] / 60.0 - 2.0 * ccx * ixy_ - ccy * ixx_ + 2.0 * area * ccx * ccx * ccy
+            k12 = raw[9] / 60.0 - 2.0 * ccy * ixy_ - ccx * iyy_ + 2.0 * area * ccx * ccy * ccy
             cx = x + ccx
             cy = y + ccy
-            vals = region_integrals(g, gaussian_at(g, cx, cy), area, cx, cy, jxx, jxy, jyy, pos[2 * a],
-                                    pos[2 * a + 1])
+            vals = region_integrals(g, gaussian_at(g, cx, cy), area, cx, cy, jxx, jxy, jyy, k30, k21, k12, k03,
+                                    pos[2 * a], pos[2 * a + 1])
             add_slot(sums, stamps, b * n + a, stamp, vals)
             # the block range only narrows, so a plain read that already covers b stays true; the
             # atomics are needed only for a cell that has no labelled pixel in this block (a sliver)
@@ -273,17 +301,15 @@ def reduction_kernels(real) -> dict:
         return first, last
 
     @ti.func
-    def corner_dist2(pos: ti.template(), c: ti.i32, x: real, y: real, hh: real, slack: real):
-        """‖k − p_c‖² + slack at the four corners k of the pixel of centre (x, y) and half-side hh."""
-        return ti.Vector([dist2(pos, c, x - hh, y - hh), dist2(pos, c, x + hh, y - hh),
-                          dist2(pos, c, x + hh, y + hh), dist2(pos, c, x - hh, y + hh)], dt=real) + slack
-
-    @ti.func
-    def reaches_corner(pos: ti.template(), a: ti.i32, x: real, y: real, hh: real, own: ti.template()) -> ti.i32:
-        """Whether the half-plane {‖q − p_a‖ ≤ ‖q − p_c‖} holds a corner of the pixel (``own`` from
-        :func:`corner_dist2` for agent c): a half-plane that holds no corner misses the whole square."""
-        return (dist2(pos, a, x - hh, y - hh) <= own[0] or dist2(pos, a, x + hh, y - hh) <= own[1]
-                or dist2(pos, a, x + hh, y + hh) <= own[2] or dist2(pos, a, x - hh, y + hh) <= own[3])
+    def reaches_square(pos: ti.template(), a: ti.i32, c: ti.i32, da: real, dc: real, h: real) -> ti.i32:
+        """Whether the half-plane {‖q − p_a‖ ≤ ‖q − p_c‖} holds a corner of the pixel of side h whose centre
+        is at squared distances da from p_a and dc from p_c: a half-plane that holds no corner misses the
+        whole square. f(q) = ‖q − p_a‖² − ‖q − p_c‖² is linear, f(q) = f(centre) + 2(q − centre)·(p_c − p_a),
+        so its least corner value is da − dc − h(|Δx| + |Δy|), Δ = p_c − p_a. The slack (1e-9 h², plus the
+        rounding of da and dc) only ever admits more candidates."""
+        ddx = ti.abs(pos[2 * c] - pos[2 * a])
+        ddy = ti.abs(pos[2 * c + 1] - pos[2 * a + 1])
+        return da - dc - h * (ddx + ddy) <= 1e-9 * h * h + 1e-15 * (da + dc)
 
     @ti.func
     def has_rival(pos: ti.template(), bstart: ti.template(), bids: ti.template(), c: ti.i32, guess: ti.i32,
@@ -294,12 +320,11 @@ def reduction_kernels(real) -> dict:
         ``guess`` (a neighbouring pixel's label other than c, or −1) is tried first: a pixel next to
         another label is usually cut, and then one test settles it (a "true" only sends the pixel to
         :func:`cut_pixel`, which finds its candidates itself)."""
-        hh = 0.5 * h
-        own = corner_dist2(pos, c, x, y, hh, 1e-9 * h * h)
+        dc = dist2(pos, c, x, y)
         found = 0
         if guess >= 0 and guess != c:
-            found = reaches_corner(pos, guess, x, y, hh, own)
-        radius = ti.sqrt(dist2(pos, c, x, y)) + 1.4142135623730951 * h * (1.0 + 1e-6)
+            found = reaches_square(pos, guess, c, dist2(pos, guess, x, y), dc, h)
+        radius = ti.sqrt(dc) + 1.4142135623730951 * h * (1.0 + 1e-6)
         r2max = radius * radius
         qi0, qi1 = bucket_span(x, radius, bx0, bside, nbx)
         qj0, qj1 = bucket_span(y, radius, by0, bside, nby)
@@ -310,7 +335,8 @@ def reduction_kernels(real) -> dict:
                 bk = bj * nbx + bi
                 for s in range(bstart[bk], bstart[bk + 1]):
                     a = bids[s]
-                    if a != c and dist2(pos, a, x, y) <= r2max and reaches_corner(pos, a, x, y, hh, own):
+                    da = dist2(pos, a, x, y)
+                    if a != c and da <= r2max and reaches_square(pos, a, c, da, dc, h):
                         found = 1
                 bi += 1
             bj += 1
@@ -336,17 +362,18 @@ def reduction_kernels(real) -> dict:
         cand = ti.Vector([0] * CANDIDATES, dt=ti.i32)
         cand[0] = c
         nc = 1
-        radius = ti.sqrt(dist2(pos, c, x, y)) + 1.4142135623730951 * h * (1.0 + 1e-6)
+        dc = dist2(pos, c, x, y)
+        radius = ti.sqrt(dc) + 1.4142135623730951 * h * (1.0 + 1e-6)
         r2max = radius * radius
         qi0, qi1 = bucket_span(x, radius, bx0, bside, nbx)
         qj0, qj1 = bucket_span(y, radius, by0, bside, nby)
-        own = corner_dist2(pos, c, x, y, hh, 1e-9 * h * h)
         for bj in range(qj0, qj1 + 1):
             for bi in range(qi0, qi1 + 1):
                 bk = bj * nbx + bi
                 for s in range(bstart[bk], bstart[bk + 1]):
                     a = bids[s]
-                    if a != c and dist2(pos, a, x, y) <= r2max and reaches_corner(pos, a, x, y, hh, own):
+                    da = dist2(pos, a, x, y)
+                    if a != c and da <= r2max and reaches_square(pos, a, c, da, dc, h):
                         if nc < CANDIDATES:
                             cand[nc] = a
                             nc += 1
@@ -361,8 +388,8 @@ def reduction_kernels(real) -> dict:
             oy = pos[2 * o + 1] - y
             nxv = ox - ax
             nyv = oy - ay
-            raw_a = ti.Vector([0.0] * 6, dt=real)  # side of a: (o − a)·u ≤ rhs
-            raw_o = ti.Vector([0.0] * 6, dt=real)
+            raw_a = ti.Vector([0.0] * RAW_MOMENTS, dt=real)  # side of a: (o − a)·u ≤ rhs
+            raw_o = ti.Vector([0.0] * RAW_MOMENTS, dt=real)
             if nxv == 0.0 and nyv == 0.0:  # coincident agents: the lower index keeps the pixel
                 if a < o:
                     raw_a = square_raw(h)
@@ -466,7 +493,7 @@ def reduction_kernels(real) -> dict:
                             if nv < 3:
                                 nv = 0
                 if nv >= 3:
-                    raw = ti.Vector([0.0] * 6, dt=real)
+                    raw = ti.Vector([0.0] * RAW_MOMENTS, dt=real)
                     for v in range(nv):
                         w = v + 1
                         if w == nv:
@@ -715,7 +742,7 @@ def reduction_kernels(real) -> dict:
                 c = labels[k]
                 if cut_pixel(g, pos, sums, stamps, rows, bstart, bids, overflow, stamp, b, n, c, x, y, h,
                              nbx, nby, bx0, by0, bside) == 1:
-                    vals = region_integrals(g, gaussian_at(g, x, y), h * h, x, y, moment, 0.0, moment,
+                    vals = region_integrals(g, gaussian_at(g, x, y), h * h, x, y, moment, 0.0, moment, 0.0, 0.0, 0.0, 0.0,
                                             pos[2 * c], pos[2 * c + 1])
                     add_slot(sums, stamps, b * n + c, stamp, vals)
 
