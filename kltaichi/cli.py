@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 
 EXIT_INPUT = 2
+EXIT_DIVERGED = 3
 
 
 class InputError(Exception):
@@ -49,12 +50,15 @@ def build_parser() -> argparse.ArgumentParser:
 
     run = sub.add_parser(
         "run", help="simulate a scenario file and write the record, metrics and summary",
-        description="Simulate SCENARIO (a TOML file, see scenarios/) and write into DIR: trajectory.npz (every "
-                    "recorded series), metrics.csv (the scalar series), scenario.toml (the resolved scenario) and "
-                    "summary.json (final figures, arch, timings).")
+        description="Simulate SCENARIO (a TOML file, see scenarios/) and write into DIR: trajectory.h5 (every "
+                    "recorded series, streamed during the run: HDF5, readable by h5py, pandas, MATLAB and Julia), "
+                    "metrics.csv (the scalar series), scenario.toml (the resolved scenario) and summary.json (final "
+                    "figures, arch, timings). A checkpoint is written about every 10 s (output.checkpoint_every); "
+                    "Ctrl-C or SIGTERM stops at the end of the current step, and `kltaichi resume DIR` continues. "
+                    "Exit status: 0 done, 2 bad input, 3 the state diverged, 130/143 interrupted.")
     run.add_argument("scenario", metavar="SCENARIO", help="path of the scenario TOML file")
-    run.add_argument("--out", metavar="DIR", required=True, help="output directory (created if missing; files in "
-                     "it are replaced atomically)")
+    run.add_argument("--out", metavar="DIR", required=True, help="output directory (created if missing; a previous "
+                     "run in it is replaced when this one starts; a directory holding other files is refused)")
     run.add_argument("--arch", default="cpu", choices=["cpu", "cuda", "vulkan", "metal", "auto"],
                      help="Taichi backend (default cpu; auto = first GPU backend available, else cpu)")
     run.add_argument("--resolution", type=_int_at_least(2, "pixels"), metavar="N",
@@ -65,9 +69,20 @@ def build_parser() -> argparse.ArgumentParser:
                           "to the agent nearest its centre, error O(h) per boundary pixel); docs/model.md §2.1")
     run.add_argument("--t-end", type=_positive_time, metavar="T",
                      help="end time in seconds, overriding time.t_end")
-    run.add_argument("--no-video", action="store_true", help="do not write animation.mp4")
-    run.add_argument("--no-figures", action="store_true", help="do not write the figure set")
-    run.add_argument("--quiet", action="store_true", help="no progress bar and no summary table")
+    run.add_argument("--checkpoint-every", type=_int_at_least(1, "steps"), metavar="N",
+                     help="steps between checkpoints, overriding output.checkpoint_every (default: about every 10 s "
+                          "of wall time)")
+    _finish_options(run)
+
+    resume = sub.add_parser(
+        "resume", help="continue an interrupted run from its last checkpoint",
+        description="Continue the run in DIR (stopped by Ctrl-C, SIGTERM, kill or a crash) from its last checkpoint, "
+                    "on the arch and precision it started with. The result equals an uninterrupted run bit for bit. "
+                    "A finished run is left as it is (exit 0); a DIR whose scenario.toml was edited is refused.")
+    resume.add_argument("directory", metavar="DIR", help="output directory of an interrupted `kltaichi run`")
+    resume.add_argument("--checkpoint-every", type=_int_at_least(1, "steps"), metavar="N",
+                        help="steps between checkpoints from now on (default: the run's setting)")
+    _finish_options(resume)
 
     render = sub.add_parser(
         "render", help="render DIR/animation.mp4 from a saved run (no new simulation)",
@@ -90,6 +105,12 @@ def build_parser() -> argparse.ArgumentParser:
                                        description=bench.__doc__,
                                        formatter_class=argparse.RawDescriptionHelpFormatter))
     return parser
+
+
+def _finish_options(parser) -> None:
+    parser.add_argument("--no-video", action="store_true", help="do not write animation.mp4")
+    parser.add_argument("--no-figures", action="store_true", help="do not write the figure set")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar and no summary table")
 
 
 def _video_size(text: str):
@@ -154,10 +175,67 @@ def cmd_run(args) -> int:
         backend.init(args.arch)
     except backend.BackendError as exc:
         raise InputError(f"--arch: {exc}") from None
-    from .simulate import simulate
+    from .simulate import run
 
-    trajectory = simulate(scenario, progress=not args.quiet)
-    trajectory.save(out)  # the record first: a failing figure or video never loses the run
+    return _streamed(lambda: run(scenario, out, progress=not args.quiet, checkpoint_every=args.checkpoint_every),
+                     args, out)
+
+
+def cmd_resume(args) -> int:
+    from . import backend, record
+    from .simulate import read_run_scenario, resume
+
+    d = Path(args.directory)
+    if not d.is_dir():
+        raise InputError(f"{d}: no such run directory")
+    summary = d / record.SUMMARY
+    if summary.is_file() and not (d / record.CHECKPOINT).exists():
+        import json
+
+        try:
+            status = json.loads(summary.read_text()).get("status", "finished")
+        except (ValueError, AttributeError, UnicodeDecodeError):
+            raise InputError(f"{summary}: not valid JSON; the file is damaged") from None
+        print(f"kltaichi resume: {d} holds a {status} run; nothing to resume")
+        return 0
+    try:
+        read_run_scenario(d)
+        state = record.read_checkpoint(d)
+    except record.RunFileError as exc:
+        raise InputError(str(exc)) from None
+    now = record.versions()
+    if state["versions"] != now:
+        print(f"kltaichi: warning: the run started with kltaichi {state['versions'].get('kltaichi')} / taichi "
+              f"{state['versions'].get('taichi')} and resumes with {now['kltaichi']} / {now['taichi']}; the result may "
+              f"differ from an uninterrupted run", file=sys.stderr)
+    try:
+        backend.init(state.get("arch", "cpu"), state.get("precision", "f64"))
+    except backend.BackendError as exc:
+        raise InputError(f"the run started on {state.get('arch')}: {exc}") from None
+    if not args.quiet:
+        print(f"kltaichi resume: {d} from step {state['step']}")
+    return _streamed(lambda: resume(d, progress=not args.quiet, checkpoint_every=args.checkpoint_every), args, d)
+
+
+def _streamed(start, args, out: Path) -> int:
+    """Run a streamed simulation, then the figures and the video; report interruption and divergence."""
+    from . import record
+    from .simulate import RunInterrupted
+
+    try:
+        trajectory = start()
+    except RunInterrupted as stop:
+        print(f"kltaichi: {stop}; checkpoint written, continue with: kltaichi resume {out}", file=sys.stderr)
+        return stop.exit_status
+    except record.RunFileError as exc:
+        raise InputError(str(exc)) from None
+    info = trajectory.info
+    if info.get("status") == "diverged":
+        print(f"kltaichi: error: the state diverged at step {info['diverged_step']} "
+              f"(t = {info['diverged_step'] * trajectory.scenario.time.dt:g} s): {info['diverged_reason']}; the record "
+              f"up to the last finite step is in {out}/", file=sys.stderr)
+        return EXIT_DIVERGED
+    scenario = trajectory.scenario
     if scenario.output.figures and not args.no_figures:
         from .figures import write_figures
 
@@ -173,7 +251,7 @@ def cmd_run(args) -> int:
     if not args.quiet:
         print(f"kltaichi run: {scenario.name} → {out}/")
         print(_summary_table(trajectory.summary()))
-    dropped = trajectory.info.get("quadrature_overflow", 0)
+    dropped = info.get("quadrature_overflow", 0)
     if dropped:
         print(f"kltaichi: warning: the sub-pixel rule dropped {dropped} candidate agents at pixels cut by more cells "
               f"than it holds (cells smaller than a pixel); raise workspace.resolution", file=sys.stderr)
@@ -181,17 +259,18 @@ def cmd_run(args) -> int:
 
 
 def _load_run(directory):
-    from .scenario import ScenarioError
+    from . import record
     from .simulate import Trajectory
 
-    d = Path(directory)
-    if not (d / "trajectory.npz").is_file() or not (d / "scenario.toml").is_file():
-        raise InputError(f"{d}: not a run directory (no trajectory.npz and scenario.toml); "
-                         f"make one with `kltaichi run SCENARIO --out {d}`")
     try:
-        return Trajectory.load(d)
-    except ScenarioError as exc:
-        raise InputError(f"{d / 'scenario.toml'}: {exc}") from None
+        trajectory = Trajectory.load(directory)
+        trajectory.arrays["positions"]  # read now, so that damage shows before anything is written
+    except record.RunFileError as exc:
+        raise InputError(str(exc)) from None
+    except Exception as exc:  # noqa: BLE001 - a record that validated but fails to read is damaged
+        raise InputError(f"{Path(directory) / record.RECORD}: unreadable ({type(exc).__name__}); the record is "
+                         f"damaged") from None
+    return trajectory
 
 
 def cmd_render(args) -> int:
@@ -226,6 +305,8 @@ def main(argv=None) -> int:
     try:
         if args.command == "run":
             return cmd_run(args)
+        if args.command == "resume":
+            return cmd_resume(args)
         if args.command == "render":
             return cmd_render(args)
         if args.command == "figures":

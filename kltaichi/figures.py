@@ -40,8 +40,9 @@ def _save(fig, path: Path) -> None:
 
 
 def snapshot_rows(trajectory, count: int = 4) -> list[int]:
-    """Record rows of ``count`` snapshot times spread over the run (first and last included)."""
-    T = len(trajectory.t)
+    """Rows of the per-agent series at ``count`` snapshot times spread over the run (first and last
+    included)."""
+    T = len(trajectory.agent_steps)
     return sorted(set(int(round(v)) for v in np.linspace(0, T - 1, count)))
 
 
@@ -62,31 +63,33 @@ def snapshots(trajectory, rows=None, resolution: int = 300):
     n = tr.positions.shape[1]
     size = 28 if n <= MANY_AGENTS else max(2.0, 600.0 / n)
     walls = tr.scenario.geometry.corridor().walls() if tr.scenario.geometry is not None else []
+    steps = tr.agent_steps
     for ax, k in zip(axes, rows):
+        s = steps[k]  # the step of per-agent row k, for the scalar series
         labels = grid.label(tr.positions[k], track=False)
         edges = np.zeros(labels.shape, bool)
         edges[:, :-1] |= labels[:, :-1] != labels[:, 1:]
         edges[:-1, :] |= labels[:-1, :] != labels[1:, :]
         ax.imshow(np.ma.masked_where(~edges, edges), extent=extent, origin="lower", cmap="gray_r", vmin=0,
                   vmax=1.6, interpolation="nearest", alpha=0.9)
-        inv = np.linalg.inv(tr.Sigma_d[k])
-        E = np.stack([X - tr.mu_d[k][0], Y - tr.mu_d[k][1]], axis=-1)
+        inv = np.linalg.inv(tr.Sigma_d[s])
+        E = np.stack([X - tr.mu_d[s][0], Y - tr.mu_d[s][1]], axis=-1)
         m2 = np.einsum("...i,ij,...j->...", E, inv, E)
         ax.contour(X, Y, m2, levels=[confidence_radius2(c) for c in CONTOUR_LEVELS], colors=[_rgb(TARGET)],
                    linewidths=0.6, alpha=0.7)
         for w, wall in enumerate(walls):
             ax.plot(*wall.T, color=_rgb(WALL), lw=2.0, label="walls" if w == 0 else None)
-        e = ellipse_points(tr.mu_d[k], tr.Sigma_d[k])
+        e = ellipse_points(tr.mu_d[s], tr.Sigma_d[s])
         ax.plot(*np.vstack([e, e[:1]]).T, color=_rgb(TARGET), lw=1.6, label="target 95% ellipse")
-        if np.linalg.det(tr.Sigma_P[k]) > 0:
-            e = ellipse_points(tr.mu_P[k], tr.Sigma_P[k])
+        if np.linalg.det(tr.Sigma_P[s]) > 0:
+            e = ellipse_points(tr.mu_P[s], tr.Sigma_P[s])
             ax.plot(*np.vstack([e, e[:1]]).T, color=_rgb(AGENTS_ELLIPSE), lw=1.4, ls="--",
                     label="agents' 95% ellipse")
         ax.scatter(*tr.positions[0].T, s=size, facecolors="none", edgecolors="black", linewidths=0.6,
                    label="start points")
         ax.scatter(*tr.positions[k].T, s=size * 1.4, marker="^", color=_rgb(AGENT), edgecolors="black",
                    linewidths=0.4, zorder=3, label="agents")
-        ax.set_title(f"t = {tr.t[k]:.1f} s", fontsize=9)
+        ax.set_title(f"t = {tr.t[s]:.1f} s", fontsize=9)
         ax.set_xlim(xmin, xmax)
         ax.set_ylim(ymin, ymax)
         ax.set_aspect("equal")
@@ -164,16 +167,17 @@ def distances(trajectory):
     axes = np.atleast_1d(fig.subplots(len(panels), 1, sharex=True))
     n = tr.positions.shape[1]
     floor = 1e-12
+    t = tr.t_agents
     for ax, (key, label) in zip(axes, panels):
         d = np.maximum(tr.arrays[key], floor)
         if n <= MANY_AGENTS:
             colours = [np.array(OKABE_ITO[c]) / 255 for c in OKABE_ITO]
             for i in range(n):
-                ax.semilogy(tr.t, d[:, i], lw=0.8, color=colours[i % len(colours)])
+                ax.semilogy(t, d[:, i], lw=0.8, color=colours[i % len(colours)])
         else:
             lo, med, hi = np.percentile(d, [5, 50, 95], axis=1)
-            ax.fill_between(tr.t, lo, hi, color=_rgb(OKABE_ITO["sky"]), alpha=0.5, lw=0, label="5–95% of agents")
-            ax.semilogy(tr.t, med, color=_rgb(OKABE_ITO["blue"]), lw=1.2, label="median")
+            ax.fill_between(t, lo, hi, color=_rgb(OKABE_ITO["sky"]), alpha=0.5, lw=0, label="5–95% of agents")
+            ax.semilogy(t, med, color=_rgb(OKABE_ITO["blue"]), lw=1.2, label="median")
             ax.set_yscale("log")
             ax.legend(fontsize=7, frameon=False)
         ax.set_ylabel(label + " (length)", fontsize=8)

@@ -151,6 +151,7 @@ class FrameRenderer:
         from .cells import VoronoiGrid
 
         self.tr = trajectory
+        self.steps = trajectory.agent_steps  # step of each per-agent row (frames are per-agent rows)
         self.every = every
         self._previous_row = None
         self.trails, self.tint_cells, self.trail_length = trails, tint_cells, trail_length
@@ -236,7 +237,8 @@ class FrameRenderer:
     def labels(self, k: int) -> np.ndarray:
         """The engine's label image for row k, flipped to image orientation (row 0 at the top)."""
         if self.tint_cells:
-            cells = self.grid.integrate(self.tr.positions[k], self.tr.mu_d[k], self.tr.Sigma_d[k])
+            s = self.steps[k]
+            cells = self.grid.integrate(self.tr.positions[k], self.tr.mu_d[s], self.tr.Sigma_d[s])
             self._mass = cells.mass
             return cells.labels[::-1]
         # consecutive frames: labels tracked from the previous frame's (see VoronoiGrid.label)
@@ -245,8 +247,9 @@ class FrameRenderer:
     def plot_image(self, k: int) -> np.ndarray:
         """The plot rectangle's RGB content (ny, nx, 3) at record row k."""
         tr = self.tr
+        s = self.steps[k]  # the step of per-agent row k, for the scalar series
         labels = self.labels(k)
-        mean, cov = tr.mu_d[k], tr.Sigma_d[k]
+        mean, cov = tr.mu_d[s], tr.Sigma_d[s]
         inv = np.linalg.inv(cov).astype(np.float32)
         ex, ey = self.X[0] - np.float32(mean[0]), self.Y[:, 0] - np.float32(mean[1])
         # Mahalanobis² (ny, nx) of the target, as two rank-one terms and an outer product
@@ -269,8 +272,8 @@ class FrameRenderer:
             img = (img * (1 - 0.35 * t) + np.array(OKABE_ITO["yellow"], np.float32) * 0.35 * t).astype(np.uint8)
         thick = max(2, round(self.layout.height / 300))
         self._curve(img, ellipse_points(mean, cov, 0.95, 1440), TARGET, thickness=thick)
-        if np.all(np.isfinite(tr.Sigma_P[k])) and np.linalg.det(tr.Sigma_P[k]) > 0:
-            self._curve(img, ellipse_points(tr.mu_P[k], tr.Sigma_P[k], 0.95, 1440), AGENTS_ELLIPSE,
+        if np.all(np.isfinite(tr.Sigma_P[s])) and np.linalg.det(tr.Sigma_P[s]) > 0:
+            self._curve(img, ellipse_points(tr.mu_P[s], tr.Sigma_P[s], 0.95, 1440), AGENTS_ELLIPSE,
                         thickness=thick, dash=24)
         if self.trails and k > 0:
             lo = max(0, k - self.trail_length)
@@ -294,7 +297,8 @@ class FrameRenderer:
         tr = self.tr
         col = L.col0 + L.width + int(0.035 * L.size[0])
         row = int(0.42 * L.size[1])
-        for line in (f"t = {tr.t[k]:.2f} s", f"H = {tr.H[k]:.5g}", f"D = {tr.D[k]:.4e}", f"J = {tr.J[k]:.5g}"):
+        s = self.steps[k]
+        for line in (f"t = {tr.t[s]:.2f} s", f"H = {tr.H[s]:.5g}", f"D = {tr.D[s]:.4e}", f"J = {tr.J[s]:.5g}"):
             self.glyphs.draw(out, line, row, col)
             row += self.glyphs.height
         return out
@@ -313,7 +317,7 @@ def render_video(trajectory, path, fps: int = 30, every: int = 1, size=(1280, 72
     if size[0] % 2 or size[1] % 2:
         raise ValueError(f"frame size must be even for yuv420p, got {size}")
     renderer = FrameRenderer(trajectory, size=size, trails=trails, tint_cells=tint_cells, every=every)
-    rows = range(0, len(trajectory.t), max(1, every))
+    rows = range(0, len(trajectory.agent_steps), max(1, every))
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     bar = Progress(len(rows), f"rendering {path.name}", enabled=progress)

@@ -131,6 +131,8 @@ class Output:
     fps: int = 30
     every: int = 1
     figures: bool = True
+    record_every: int = 1
+    checkpoint_every: int | None = None
 
 
 @dataclass(frozen=True)
@@ -488,7 +490,9 @@ def scenario_from_dict(data: dict, name: str = "scenario") -> Scenario:
     out = top.table("output")
     output = Output(video=out.boolean("video", True), fps=out.number("fps", 30, integer=True, positive=True),
                     every=out.number("every", 1, integer=True, positive=True),
-                    figures=out.boolean("figures", True))
+                    figures=out.boolean("figures", True),
+                    record_every=out.number("record_every", 1, integer=True, positive=True),
+                    checkpoint_every=out.number("checkpoint_every", None, integer=True, positive=True))
     out.finish()
     top.finish()
     return Scenario(name=name, workspace=workspace, agents=agents, target=target, law=law, time=time,

@@ -2,6 +2,12 @@
 
 No plotting here. Row k of every recorded series holds the state at t_k = k·Δt and the quantities
 evaluated there (the velocity commanded at t_k, J at t_k, ...); the first row is the initial state.
+
+:func:`simulate` keeps the record in memory. :func:`run` streams it into a run directory
+(``trajectory.h5``, see :mod:`kltaichi.record`) with checkpoints, stops cleanly on SIGINT or SIGTERM
+(:class:`RunInterrupted`), and :func:`resume` continues such a run; the result equals an uninterrupted run
+bit for bit. Both stop at a diverging state (a non-finite position, velocity or J, or an impossible speed)
+and keep the record up to the last finite step (``info["status"] == "diverged"``).
 """
 
 from __future__ import annotations
@@ -12,6 +18,7 @@ import json
 import math
 import os
 import shutil
+import signal
 import tempfile
 import time
 from dataclasses import dataclass, field
@@ -19,37 +26,60 @@ from pathlib import Path
 
 import numpy as np
 
-from . import backend
+from . import backend, record
 from .cells import VoronoiGrid
 from .geometry import confidence_radius2
 from .laws import command
 from .objectives import evaluate
-from .scenario import Scenario, dumps_toml, scenario_from_dict, scenario_to_dict
+from .scenario import Scenario, ScenarioError, dumps_toml, scenario_from_dict, scenario_to_dict
 from .progress import Progress
 
 #: Scalar series (T,) written to metrics.csv, in this order.
 SCALARS = ("t", "H", "D", "J", "dJdt", "dJdt_partial", "min_pair_distance", "saturated_count", "drift_floored",
            "sigma_p_regularised", "mean_error", "cov_error")
-#: Every array stored in trajectory.npz with its shape (T steps + 1 rows, n agents).
+#: Every recorded series with its shape: T = steps + 1 rows (one per step), T_a rows for the per-agent series
+#: (every ``output.record_every`` steps and the last one; T_a = T by default), n agents.
 ARRAYS = {
-    "t": "(T,)", "positions": "(T, n, 2)", "velocities": "(T, n, 2)", "H": "(T,)", "D": "(T,)", "J": "(T,)",
+    "t": "(T,)", "positions": "(T_a, n, 2)", "velocities": "(T_a, n, 2)", "H": "(T,)", "D": "(T,)", "J": "(T,)",
     "dJdt": "(T,) J̇ along the commanded velocities: Σ ∂J/∂p_i·u_i + ∂J/∂t",
     "dJdt_partial": "(T,) ∂J/∂t (agents held fixed), eqs. 4.32–4.37",
     "mu_P": "(T, 2)", "Sigma_P": "(T, 2, 2)", "mu_d": "(T, 2)", "Sigma_d": "(T, 2, 2)",
-    "dist_cH": "(T, n) ‖p_i − c_iᴴ‖", "dist_cD": "(T, n) ‖p_i − c_iᴰ‖ (0 where β = 0)",
-    "dist_ct": "(T, n) ‖p_i − c̃_i‖", "saturated": "(T, n) bool, u_max acted", "mass": "(T, n) m_i",
+    "dist_cH": "(T_a, n) ‖p_i − c_iᴴ‖", "dist_cD": "(T_a, n) ‖p_i − c_iᴰ‖ (0 where β = 0)",
+    "dist_ct": "(T_a, n) ‖p_i − c̃_i‖", "saturated": "(T_a, n) bool, u_max acted", "mass": "(T_a, n) m_i",
     "min_pair_distance": "(T,)", "saturated_count": "(T,)", "drift_floored": "(T,) bool",
-    "sigma_p_regularised": "(T,) bool", "stalled": "(T, n) bool", "mean_error": "(T,) ‖μ_d − μ_P‖",
+    "sigma_p_regularised": "(T,) bool", "stalled": "(T_a, n) bool", "mean_error": "(T,) ‖μ_d − μ_P‖",
     "cov_error": "(T,) ‖Σ_d − Σ_P‖_F",
     "in_target_ellipse": "(T,) bool, every agent inside the target's 95% ellipse",
-    "wall_distance": "(T, n) signed distance to the nearer corridor wall, > 0 between the walls (with a geometry)",
+    "agent_step": "(T_a,) step index of each row of the per-agent series",
+    "t_agents": "(T_a,) time of each row of the per-agent series",
+    "wall_distance": "(T_a, n) signed distance to the nearer corridor wall, > 0 between the walls (with a geometry)",
+    "min_wall_distance": "(T,) least wall_distance over the agents (with a geometry)",
     "outside_count": "(T,) agents outside the corridor (with a geometry)",
 }
+#: A speed beyond this many workspace diagonals per step is divergence when the scenario sets no u_max.
+SPEED_BOUND_DIAGONALS = 100.0
+#: Default wall time between checkpoints of a streamed run, seconds.
+CHECKPOINT_WALL_S = 10.0
+#: Exit statuses of a stopped run (the shell's 128 + signal number).
+EXIT_SIGNAL = {signal.SIGINT: 130, signal.SIGTERM: 143}
+
+
+class RunInterrupted(Exception):
+    """A streamed run stopped at a signal after writing a checkpoint; ``step`` is where it resumes."""
+
+    def __init__(self, signum: int, step: int, steps: int, directory: Path):
+        super().__init__(f"interrupted by {signal.Signals(signum).name} at step {step} of {steps}")
+        self.signum, self.step, self.steps, self.directory = signum, step, steps, directory
+
+    @property
+    def exit_status(self) -> int:
+        return EXIT_SIGNAL.get(self.signum, 128 + self.signum)
 
 
 @dataclass
 class Trajectory:
-    """A recorded run: ``arrays`` (see :data:`ARRAYS`), the resolved ``scenario`` and run ``info``."""
+    """A recorded run: ``arrays`` (see :data:`ARRAYS`; a dict, or a lazy mapping for a run read from disk),
+    the resolved ``scenario`` and run ``info``."""
 
     arrays: dict
     scenario: Scenario
@@ -61,32 +91,54 @@ class Trajectory:
             return arrays[name]
         raise AttributeError(name)
 
+    @property
+    def agent_steps(self) -> np.ndarray:
+        """Step index of each row of the per-agent series (all steps unless ``output.record_every`` > 1)."""
+        if "agent_step" in self.arrays:
+            return np.asarray(self.arrays["agent_step"])
+        return np.arange(len(self.arrays["t"]))
+
+    @property
+    def t_agents(self) -> np.ndarray:
+        """Time of each row of the per-agent series."""
+        return np.asarray(self.arrays["t"])[self.agent_steps]
+
     def summary(self) -> dict:
-        """Final-state figures of merit plus the run's info (arch, wall time, ms per step)."""
+        """Final-state figures of merit plus the run's info (status, arch, wall time, ms per step)."""
         a = self.arrays
+        J = np.asarray(a["J"])
+        saturated_count = np.asarray(a["saturated_count"])
+        dist_ct = np.asarray(a["dist_ct"][-1])
+        corridor = {}
+        if "min_wall_distance" in a:
+            corridor = {"min_wall_clearance": float(np.min(a["min_wall_distance"])),
+                        "final_outside_count": int(a["outside_count"][-1])}
+        elif "wall_distance" in a:  # runs recorded before min_wall_distance existed
+            corridor = {"min_wall_clearance": float(np.min(a["wall_distance"])),
+                        "final_outside_count": int(a["outside_count"][-1])}
         return {
             "scenario": self.scenario.name,
+            "status": self.info.get("status", "finished"),
             "agents": int(a["positions"].shape[1]),
             "steps": int(len(a["t"]) - 1),
             "t_end": float(a["t"][-1]),
-            "H": float(a["H"][-1]), "D": float(a["D"][-1]), "J": float(a["J"][-1]),
+            "H": float(a["H"][-1]), "D": float(a["D"][-1]), "J": float(J[-1]),
             "alpha_H": float(self.scenario.law.alpha * a["H"][-1]),
             "beta_D": float(self.scenario.law.beta * a["D"][-1]),
             "mean_error": float(a["mean_error"][-1]), "cov_error": float(a["cov_error"][-1]),
-            "mean_dist_ct": float(np.mean(a["dist_ct"][-1])), "max_dist_ct": float(np.max(a["dist_ct"][-1])),
-            "J_increases": int(np.sum(np.diff(a["J"]) > 1e-9 * np.abs(a["J"][:-1]))),
-            "saturation_count": int(np.sum(a["saturated"])),
-            "steps_saturated": int(np.sum(np.any(a["saturated"], axis=1))),
+            "mean_dist_ct": float(np.mean(dist_ct)), "max_dist_ct": float(np.max(dist_ct)),
+            "J_increases": int(np.sum(np.diff(J) > 1e-9 * np.abs(J[:-1]))),
+            "saturation_count": int(np.sum(saturated_count)),
+            "steps_saturated": int(np.sum(saturated_count > 0)),
             "drift_floored_steps": int(np.sum(a["drift_floored"])),
             "min_pair_distance": float(np.min(a["min_pair_distance"])),
-            **({"min_wall_clearance": float(np.min(a["wall_distance"])),
-                "final_outside_count": int(a["outside_count"][-1])} if "wall_distance" in a else {}),
-            **self.info,
+            **corridor,
+            **{k: v for k, v in self.info.items() if k != "status"},
         }
 
     # ------------------------------------------------------------------ persistence
     def save(self, directory) -> Path:
-        """Write trajectory.npz, metrics.csv, scenario.toml and summary.json as the run directory.
+        """Write trajectory.h5, metrics.csv, scenario.toml and summary.json as the run directory.
 
         The files are written into a fresh temporary directory beside ``directory``, which then
         replaces it by renames: a reader sees the previous run or this one, never a mixture, and files
@@ -101,19 +153,13 @@ class Trajectory:
             umask = os.umask(0)
             os.umask(umask)
             os.chmod(tmp, 0o777 & ~umask)
-            buf = io.BytesIO()
-            np.savez_compressed(buf, **self.arrays)
-            (tmp / "trajectory.npz").write_bytes(buf.getvalue())
-            text = io.StringIO()
-            writer = csv.writer(text, lineterminator="\n")
-            writer.writerow(SCALARS)
-            for row in zip(*(self.arrays[k] for k in SCALARS)):
-                writer.writerow([f"{float(v):.17g}" for v in row])
-            (tmp / "metrics.csv").write_text(text.getvalue())
-            (tmp / "scenario.toml").write_text("# Resolved scenario of this run (every default filled in).\n"
-                                               + dumps_toml(scenario_to_dict(self.scenario)) + "\n")
-            (tmp / "summary.json").write_text(json.dumps(_json_safe(self.summary()), indent=2, allow_nan=False)
-                                              + "\n")
+            arrays = {k: np.asarray(v) for k, v in self.arrays.items()}
+            layout = {k: (v.shape[1:], v.dtype.type) for k, v in arrays.items()}
+            writer = record.RecordWriter(tmp / record.RECORD, layout, ARRAYS, _record_attrs(self.scenario))
+            writer._buffers = {k: list(v) for k, v in arrays.items()}
+            writer.commit()
+            _write_scenario(tmp, self.scenario)
+            _write_results(tmp, self)
             if d.exists():
                 old = d.parent / f".{d.name}.{os.getpid()}.old"
                 os.rename(d, old)
@@ -128,28 +174,85 @@ class Trajectory:
 
     @classmethod
     def load(cls, directory) -> "Trajectory":
-        """Read a run written by :meth:`save`."""
-        import tomllib
-
+        """Read a run directory (``trajectory.h5`` lazily, or a legacy ``trajectory.npz``); every problem
+        is a :class:`kltaichi.record.RunFileError` naming the file."""
         d = Path(directory)
-        with np.load(d / "trajectory.npz") as z:
-            arrays = {k: z[k] for k in z.files}
-        scenario = scenario_from_dict(tomllib.loads((d / "scenario.toml").read_text()))
+        if not d.is_dir():
+            raise record.RunFileError(f"{d}: no such run directory; make one with `kltaichi run SCENARIO --out {d}`")
+        scenario = read_run_scenario(d)
+        arrays = record.read_record(d)
         info = {}
-        if (d / "summary.json").exists():
-            summary = json.loads((d / "summary.json").read_text())
-            info = {k: summary[k] for k in ("arch", "quadrature", "wall_s", "ms_per_step", "split_ms_per_step")
-                    if k in summary}
+        path = d / record.SUMMARY
+        if path.exists():
+            try:
+                summary = json.loads(path.read_text())
+                if not isinstance(summary, dict):
+                    raise ValueError("not a JSON object")
+            except (ValueError, UnicodeDecodeError) as exc:
+                raise record.RunFileError(f"{path}: not valid JSON ({record._short(exc)}); the file is damaged") \
+                    from None
+            info = {k: summary[k] for k in ("status", "diverged_step", "diverged_reason", "arch", "precision",
+                                            "resolution", "quadrature", "quadrature_overflow", "wall_s",
+                                            "ms_per_step", "split_ms_per_step", "versions") if k in summary}
         return cls(arrays=arrays, scenario=scenario, info=info)
+
+
+def read_run_scenario(directory) -> Scenario:
+    """The resolved scenario of a run directory (a :class:`kltaichi.record.RunFileError` if it is missing or
+    does not validate)."""
+    import tomllib
+
+    path = Path(directory) / record.SCENARIO
+    try:
+        return scenario_from_dict(tomllib.loads(path.read_text(encoding="utf-8")))
+    except FileNotFoundError:
+        raise record.RunFileError(f"{path}: missing; not a run directory") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise record.RunFileError(f"{path}: not valid TOML ({record._short(exc)}); the file is damaged") from None
+    except ScenarioError as exc:
+        raise record.RunFileError(f"{path}: {exc}") from None
+
+
+def _record_attrs(scenario: Scenario) -> dict:
+    return {"scenario": scenario.name, "dt": scenario.time.dt, "steps": scenario.time.steps,
+            "record_every": scenario.output.record_every, **{f"version_{k}": v for k, v in record.versions().items()}}
+
+
+def _write_scenario(directory: Path, scenario: Scenario) -> None:
+    with record.atomic_path(directory / record.SCENARIO) as tmp:
+        Path(tmp).write_text("# Resolved scenario of this run (every default filled in).\n"
+                             + dumps_toml(scenario_to_dict(scenario)) + "\n")
+
+
+def _write_results(directory: Path, trajectory: Trajectory) -> None:
+    """metrics.csv and summary.json, each replaced atomically."""
+    text = io.StringIO()
+    writer = csv.writer(text, lineterminator="\n")
+    writer.writerow(SCALARS)
+    columns = [np.asarray(trajectory.arrays[k]) for k in SCALARS]
+    for row in zip(*columns):
+        writer.writerow([f"{float(v):.17g}" for v in row])
+    with record.atomic_path(directory / record.METRICS) as tmp:
+        Path(tmp).write_text(text.getvalue())
+    with record.atomic_path(directory / record.SUMMARY) as tmp:
+        Path(tmp).write_text(json.dumps(_json_safe(trajectory.summary()), indent=2, allow_nan=False) + "\n")
+
+
+RUN_FILES = (record.RECORD, record.LEGACY_RECORD, record.CHECKPOINT, record.SCENARIO, record.SUMMARY, record.METRICS)
 
 
 def check_run_directory(directory) -> None:
     """Raise ValueError unless ``directory`` is missing, empty, or a kltaichi run directory (it has a
-    summary.json): saving a run replaces the whole directory."""
+    summary.json or a checkpoint): a new run replaces the whole directory."""
     d = Path(directory)
     if d.exists() and not d.is_dir():
         raise ValueError(f"{d} exists and is not a directory; choose another path")
-    if d.is_dir() and any(d.iterdir()) and not (d / "summary.json").is_file():
+    for parent in d.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise ValueError(f"{parent} is a file, so {d} cannot be created; choose another path")
+            break
+    if d.is_dir() and any(d.iterdir()) and not ((d / record.SUMMARY).is_file() or (d / record.CHECKPOINT).is_file()):
         raise ValueError(f"{d} is not empty and holds no kltaichi run (no summary.json); a run replaces its "
                          f"output directory, so choose a new or empty one")
 
@@ -185,76 +288,301 @@ def project(positions: np.ndarray, extent) -> np.ndarray:
     return np.column_stack([np.clip(positions[:, 0], x0, x1), np.clip(positions[:, 1], y0, y1)])
 
 
-def simulate(scenario: Scenario, progress: bool = False, grid: VoronoiGrid | None = None) -> Trajectory:
-    """Run ``scenario`` with explicit Euler p ← Π_Ω(p + u Δt) (docs/model.md §5) and record every step."""
-    arch = backend.current().arch
-    ws, law, tm = scenario.workspace, scenario.law, scenario.time
-    grid = grid or VoronoiGrid(ws.extent, ws.resolution, quadrature=ws.quadrature)
-    schedule = scenario.schedule()
-    corridor = scenario.geometry.corridor() if scenario.geometry is not None else None
-    p = project(scenario.agents.initial_positions(), ws.extent)
-    n, steps = len(p), tm.steps
-    rows = steps + 1
-    rec = {
-        "t": np.arange(rows) * tm.dt, "positions": np.zeros((rows, n, 2)), "velocities": np.zeros((rows, n, 2)),
-        "H": np.zeros(rows), "D": np.zeros(rows), "J": np.zeros(rows), "dJdt": np.zeros(rows),
-        "dJdt_partial": np.zeros(rows), "mu_P": np.zeros((rows, 2)), "Sigma_P": np.zeros((rows, 2, 2)),
-        "mu_d": np.zeros((rows, 2)), "Sigma_d": np.zeros((rows, 2, 2)), "dist_cH": np.zeros((rows, n)),
-        "dist_cD": np.zeros((rows, n)), "dist_ct": np.zeros((rows, n)), "saturated": np.zeros((rows, n), bool),
-        "mass": np.zeros((rows, n)), "min_pair_distance": np.zeros(rows), "saturated_count": np.zeros(rows, int),
-        "drift_floored": np.zeros(rows, bool), "sigma_p_regularised": np.zeros(rows, bool),
-        "stalled": np.zeros((rows, n), bool), "mean_error": np.zeros(rows), "cov_error": np.zeros(rows),
-        "in_target_ellipse": np.zeros(rows, bool),
-    }
-    if corridor is not None:
-        rec["wall_distance"] = np.zeros((rows, n))
-        rec["outside_count"] = np.zeros(rows, int)
-    chi2_95 = confidence_radius2(0.95)  # Mahalanobis² of the 95% ellipse (docs/model.md §6)
-    host = 0.0
-    overflow = 0  # candidate agents the sub-pixel rule dropped (cells smaller than a pixel): see the summary
-    grid_before = dict(grid.timings)
-    bar = Progress(rows, f"{scenario.name}: {n} agents, {steps} steps", enabled=progress)
-    wall0 = time.perf_counter()
-    for k in range(rows):
-        t = k * tm.dt
-        target = schedule.at(t)
-        cells = grid.integrate(p, target.mean, target.cov, target.mean_rate, target.cov_rate, with_labels=False)
+def agent_steps(steps: int, every: int) -> np.ndarray:
+    """The steps at which the per-agent series are recorded: 0, every, 2·every, … and always the last."""
+    rows = np.arange(0, steps + 1, every)
+    return rows if rows[-1] == steps else np.append(rows, steps)
+
+
+class _Loop:
+    """One run's fixed parts (grid, schedule, corridor) and its step: the state p at step k → that step's
+    recorded row and the next state (docs/model.md §5)."""
+
+    def __init__(self, scenario: Scenario, grid: VoronoiGrid | None):
+        ws = scenario.workspace
+        self.scenario = scenario
+        self.grid = grid or VoronoiGrid(ws.extent, ws.resolution, quadrature=ws.quadrature)
+        self.schedule = scenario.schedule()
+        self.corridor = scenario.geometry.corridor() if scenario.geometry is not None else None
+        self.chi2_95 = confidence_radius2(0.95)  # Mahalanobis² of the 95% ellipse (docs/model.md §6)
+        self.steps = scenario.time.steps
+        self.recorded = set(agent_steps(self.steps, scenario.output.record_every).tolist())
+        x0, x1, y0, y1 = ws.extent
+        law = scenario.law
+        self.speed_bound = (law.u_max * (1.0 + 1e-9) if law.u_max is not None
+                            else SPEED_BOUND_DIAGONALS * math.hypot(x1 - x0, y1 - y0) / scenario.time.dt)
+        #: Generator for any randomness drawn inside the loop; its state is checkpointed and restored.
+        self.rng = np.random.default_rng([scenario.agents.seed, 1])
+        self.overflow = 0  # candidate agents the sub-pixel rule dropped (cells smaller than a pixel)
+        self.host = 0.0
+
+    def layout(self, n: int) -> dict:
+        """Each recorded series → (row shape, dtype)."""
+        f, b, i = np.float64, np.bool_, np.int64
+        out = {"t": ((), f), "H": ((), f), "D": ((), f), "J": ((), f), "dJdt": ((), f), "dJdt_partial": ((), f),
+               "mu_P": ((2,), f), "Sigma_P": ((2, 2), f), "mu_d": ((2,), f), "Sigma_d": ((2, 2), f),
+               "min_pair_distance": ((), f), "saturated_count": ((), i), "drift_floored": ((), b),
+               "sigma_p_regularised": ((), b), "mean_error": ((), f), "cov_error": ((), f),
+               "in_target_ellipse": ((), b),
+               "positions": ((n, 2), f), "velocities": ((n, 2), f), "dist_cH": ((n,), f), "dist_cD": ((n,), f),
+               "dist_ct": ((n,), f), "saturated": ((n,), b), "mass": ((n,), f), "stalled": ((n,), b),
+               "agent_step": ((), i), "t_agents": ((), f)}
+        if self.corridor is not None:
+            out.update({"wall_distance": ((n,), f), "min_wall_distance": ((), f), "outside_count": ((), i)})
+        return out
+
+    def step(self, k: int, p: np.ndarray):
+        """(row, next positions, divergence reason or None) at step k from positions p."""
+        law, dt = self.scenario.law, self.scenario.time.dt
+        t = k * dt
+        target = self.schedule.at(t)
+        cells = self.grid.integrate(p, target.mean, target.cov, target.mean_rate, target.cov_rate, with_labels=False)
         h0 = time.perf_counter()
         obj = evaluate(p, cells, target, law.alpha, law.beta)
         cmd = command(law.kind, obj, p, law.gain, law.u_max, law.gradient_floor)
-        rec["positions"][k] = p
-        rec["velocities"][k] = cmd.u
-        rec["H"][k], rec["D"][k], rec["J"][k] = obj.H, obj.D, obj.J
-        rec["dJdt"][k], rec["dJdt_partial"][k] = cmd.dJ_dt_predicted, obj.dJ_dt
-        rec["mu_P"][k], rec["Sigma_P"][k] = obj.mu_p, obj.sigma_p
-        rec["mu_d"][k], rec["Sigma_d"][k] = target.mean, target.cov
-        rec["dist_cH"][k] = np.linalg.norm(p - obj.coverage_point, axis=1)
-        rec["dist_cD"][k] = np.linalg.norm(p - obj.kl_point, axis=1)
-        rec["dist_ct"][k] = np.linalg.norm(p - obj.combined_point, axis=1)
-        rec["saturated"][k] = cmd.saturated
-        rec["saturated_count"][k] = int(cmd.saturated.sum())
-        rec["drift_floored"][k] = cmd.drift_floored
-        rec["sigma_p_regularised"][k] = obj.sigma_p_regularised
-        rec["stalled"][k] = obj.stalled
-        rec["mass"][k] = cells.mass
-        overflow += cells.quadrature_overflow
-        rec["min_pair_distance"][k] = closest_pair_distance(p)
-        rec["mean_error"][k] = float(np.linalg.norm(target.mean - obj.mu_p))
-        rec["cov_error"][k] = float(np.linalg.norm(target.cov - obj.sigma_p))
+        speed = np.hypot(cmd.u[:, 0], cmd.u[:, 1]) if len(p) else np.zeros(0)
+        reason = None
+        if not np.all(np.isfinite(p)):
+            reason = "a position is not finite"
+        elif not np.all(np.isfinite(cmd.u)):
+            reason = "a commanded velocity is not finite"
+        elif not math.isfinite(obj.J):
+            reason = f"J is not finite ({obj.J})"
+        elif speed.max(initial=0.0) > self.speed_bound:
+            a = int(np.argmax(speed))
+            reason = (f"agent {a} commanded {speed[a]:.4g} length/s, beyond "
+                      f"{'law.u_max' if law.u_max is not None else 'any reachable speed'} ({self.speed_bound:.4g})")
+        if reason is not None:
+            self.host += time.perf_counter() - h0
+            return None, None, reason
         e = p - target.mean
-        rec["in_target_ellipse"][k] = bool(np.all(np.einsum("ni,ij,nj->n", e, np.linalg.inv(target.cov), e) <= chi2_95))
-        if corridor is not None:
-            rec["wall_distance"][k], inside = corridor.clearance(p)
-            rec["outside_count"][k] = int(np.sum(~inside))
-        if k < steps:
-            p = project(p + cmd.u * tm.dt, ws.extent)
-        host += time.perf_counter() - h0
-        bar.update(k + 1, f"J={obj.J:.4g}")
+        row = {
+            "t": t, "H": obj.H, "D": obj.D, "J": obj.J, "dJdt": cmd.dJ_dt_predicted, "dJdt_partial": obj.dJ_dt,
+            "mu_P": obj.mu_p, "Sigma_P": obj.sigma_p, "mu_d": target.mean, "Sigma_d": target.cov,
+            "min_pair_distance": closest_pair_distance(p), "saturated_count": int(cmd.saturated.sum()),
+            "drift_floored": cmd.drift_floored, "sigma_p_regularised": obj.sigma_p_regularised,
+            "mean_error": float(np.linalg.norm(target.mean - obj.mu_p)),
+            "cov_error": float(np.linalg.norm(target.cov - obj.sigma_p)),
+            "in_target_ellipse": bool(np.all(np.einsum("ni,ij,nj->n", e, np.linalg.inv(target.cov), e)
+                                             <= self.chi2_95)),
+            "positions": p, "velocities": cmd.u,
+            "dist_cH": np.linalg.norm(p - obj.coverage_point, axis=1),
+            "dist_cD": np.linalg.norm(p - obj.kl_point, axis=1),
+            "dist_ct": np.linalg.norm(p - obj.combined_point, axis=1),
+            "saturated": cmd.saturated, "mass": cells.mass, "stalled": obj.stalled, "agent_step": k, "t_agents": t,
+        }
+        self.overflow += cells.quadrature_overflow
+        if self.corridor is not None:
+            clearance, inside = self.corridor.clearance(p)
+            row.update(wall_distance=clearance, min_wall_distance=float(np.min(clearance)),
+                       outside_count=int(np.sum(~inside)))
+        p_next = project(p + cmd.u * dt, self.scenario.workspace.extent) if k < self.steps else p
+        self.host += time.perf_counter() - h0
+        return row, p_next, None
+
+
+def _info(loop: _Loop, wall: float, rows: int, grid_time: dict, status: str, diverged=None) -> dict:
+    split = {key: 1e3 * grid_time[key] / max(rows, 1) for key in ("labelling", "reduction")}
+    split["host_law"] = 1e3 * loop.host / max(rows, 1)
+    info = {"status": status, "arch": backend.current().arch, "precision": backend.current().precision,
+            "resolution": loop.scenario.workspace.resolution,
+            "quadrature": getattr(loop.grid, "quadrature", loop.scenario.workspace.quadrature),
+            "quadrature_overflow": loop.overflow, "wall_s": wall, "ms_per_step": 1e3 * wall / max(rows, 1),
+            "split_ms_per_step": split, "versions": record.versions()}
+    if diverged is not None:
+        info["diverged_step"], info["diverged_reason"] = diverged
+    return info
+
+
+def simulate(scenario: Scenario, progress: bool = False, grid: VoronoiGrid | None = None) -> Trajectory:
+    """Run ``scenario`` with explicit Euler p ← Π_Ω(p + u Δt) (docs/model.md §5) and record every step in
+    memory (per-agent series every ``output.record_every`` steps). A diverging state ends the record at the
+    last finite step, with ``info["status"] = "diverged"``. For long or large runs use :func:`run`."""
+    loop = _Loop(scenario, grid)
+    p = project(scenario.agents.initial_positions(), scenario.workspace.extent)
+    n, steps = len(p), loop.steps
+    rows, kept = steps + 1, agent_steps(steps, scenario.output.record_every)
+    layout = loop.layout(n)
+    rec = {key: np.zeros(((len(kept) if key in record.AGENT_SERIES or key in ("agent_step", "t_agents") else rows),
+                          *shape), dtype=dtype) for key, (shape, dtype) in layout.items()}
+    grid_before = dict(loop.grid.timings)
+    bar = Progress(rows, f"{scenario.name}: {n} agents, {steps} steps", enabled=progress)
+    wall0 = time.perf_counter()
+    done, agent_done, diverged = 0, 0, None
+    for k in range(rows):
+        row, p_next, reason = loop.step(k, p)
+        if reason is not None:
+            diverged = (k, reason)
+            break
+        for key, value in row.items():
+            if key in record.AGENT_SERIES or key in ("agent_step", "t_agents"):
+                if k in loop.recorded:
+                    rec[key][agent_done] = value
+            else:
+                rec[key][k] = value
+        agent_done += k in loop.recorded
+        done = k + 1
+        p = p_next
+        bar.update(k + 1, f"J={row['J']:.4g}")
     wall = time.perf_counter() - wall0
     bar.close()
-    split = {key: 1e3 * (grid.timings[key] - grid_before[key]) / rows for key in ("labelling", "reduction")}
-    split["host_law"] = 1e3 * host / rows
-    info = {"arch": arch, "precision": backend.current().precision, "resolution": ws.resolution,
-            "quadrature": getattr(grid, "quadrature", ws.quadrature), "quadrature_overflow": overflow,
-            "wall_s": wall, "ms_per_step": 1e3 * wall / rows, "split_ms_per_step": split}
+    if diverged is not None:
+        rec = _truncate_record(rec, done, agent_done)
+    grid_time = {key: loop.grid.timings[key] - grid_before[key] for key in ("labelling", "reduction")}
+    info = _info(loop, wall, max(done, 1), grid_time, "diverged" if diverged else "finished", diverged)
     return Trajectory(arrays=rec, scenario=scenario, info=info)
+
+
+def _truncate_record(rec: dict, done: int, agent_done: int) -> dict:
+    """The record cut at the last finite step (empty if the first step diverged)."""
+    out = {}
+    for key, value in rec.items():
+        per_agent = key in record.AGENT_SERIES or key in ("agent_step", "t_agents")
+        out[key] = value[:agent_done] if per_agent else value[:done]
+    return out
+
+
+# ---------------------------------------------------------------------------------------------- streamed runs
+class _Signals:
+    """While active, SIGINT and SIGTERM only set ``received`` (the run stops at the end of its step)."""
+
+    def __init__(self):
+        self.received = None
+        self._old = {}
+
+    def __enter__(self):
+        import threading
+
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._old[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def _handle(self, signum, frame):  # noqa: ARG002 - signal handler signature
+        if self.received is None:
+            self.received = signum
+
+    def __exit__(self, *exc):
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+        return False
+
+
+def _prepare_directory(directory: Path) -> None:
+    """Empty a previous run out of ``directory`` (refusing one that holds other files) and create it."""
+    check_run_directory(directory)
+    if directory.is_dir():
+        for child in directory.iterdir():
+            if child.is_dir() and not child.is_symlink():
+                shutil.rmtree(child)
+            else:
+                child.unlink()
+    directory.mkdir(parents=True, exist_ok=True)
+
+
+def run(scenario: Scenario, directory, progress: bool = False, grid: VoronoiGrid | None = None,
+        checkpoint_every: int | None = None) -> Trajectory:
+    """Run ``scenario`` into ``directory``, streaming the record to ``trajectory.h5`` with checkpoints (see
+    :mod:`kltaichi.record`). A previous run in the directory is replaced as soon as this one starts.
+
+    Returns the run read back lazily. Raises :class:`RunInterrupted` after a SIGINT/SIGTERM (the directory
+    can then be continued with :func:`resume`); a diverging state ends the run with status "diverged".
+    ``checkpoint_every`` (steps) overrides ``output.checkpoint_every``.
+    """
+    directory = Path(directory)
+    loop = _Loop(scenario, grid)
+    p = project(scenario.agents.initial_positions(), scenario.workspace.extent)
+    _prepare_directory(directory)
+    _write_scenario(directory, scenario)
+    writer = record.RecordWriter(directory / record.RECORD, loop.layout(len(p)), ARRAYS, _record_attrs(scenario))
+    return _stream(loop, directory, writer, p, 0, {"wall": 0.0, "host": 0.0, "labelling": 0.0, "reduction": 0.0,
+                                                    "overflow": 0}, progress, checkpoint_every)
+
+
+def resume(directory, progress: bool = False, grid: VoronoiGrid | None = None,
+           checkpoint_every: int | None = None) -> Trajectory:
+    """Continue the interrupted run in ``directory`` from its last checkpoint; the result equals an
+    uninterrupted run bit for bit. A :class:`kltaichi.record.RunFileError` if there is nothing to continue
+    or the directory does not match its checkpoint."""
+    directory = Path(directory)
+    scenario = read_run_scenario(directory)
+    state = record.read_checkpoint(directory)
+    if state["scenario_hash"] != record.scenario_hash(scenario):
+        raise record.RunFileError(f"{directory / record.SCENARIO}: does not match the checkpoint's scenario (it was "
+                                  f"edited after the run started); restore it or start a new run")
+    loop = _Loop(scenario, grid)
+    n = len(state["positions"])
+    try:
+        writer = record.RecordWriter(directory / record.RECORD, loop.layout(n), ARRAYS, {},
+                                     existing=(int(state["rows"]), int(state["agent_rows"])))
+    except record.RunFileError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - h5py reports damage as OSError/KeyError
+        raise record.RunFileError(f"{directory / record.RECORD}: unreadable ({record._short(exc)}); the record is "
+                                  f"damaged, start the run again") from None
+    loop.rng.bit_generator.state = state["rng_state"]
+    acc = state["accumulators"]
+    loop.overflow = int(acc["overflow"])
+    return _stream(loop, directory, writer, state["positions"], int(state["step"]), acc, progress, checkpoint_every)
+
+
+def _stream(loop: _Loop, directory: Path, writer, p, k0: int, acc: dict, progress: bool,
+            checkpoint_every: int | None) -> Trajectory:
+    scenario, steps = loop.scenario, loop.steps
+    rows = steps + 1
+    every = checkpoint_every or scenario.output.checkpoint_every
+    loop.host = float(acc["host"])
+    grid_before = dict(loop.grid.timings)
+    bar = Progress(rows, f"{scenario.name}: {len(p)} agents, {steps} steps", enabled=progress)
+    wall0 = time.perf_counter()
+    last_checkpoint = wall0
+    diverged = None
+    hash_ = record.scenario_hash(scenario)
+
+    def checkpoint(step, positions):
+        committed = writer.commit()
+        grid_time = {key: loop.grid.timings[key] - grid_before[key] + float(acc[key])
+                     for key in ("labelling", "reduction")}
+        record.write_checkpoint(directory, {
+            "positions": positions, "step": step, "rows": committed[0], "agent_rows": committed[1],
+            "scenario_hash": hash_, "versions": record.versions(), "rng_state": loop.rng.bit_generator.state,
+            "arch": backend.current().arch, "precision": backend.current().precision,
+            "accumulators": {"wall": float(acc["wall"]) + time.perf_counter() - wall0, "host": loop.host,
+                             "overflow": loop.overflow, **grid_time}})
+
+    with _Signals() as signals:
+        for k in range(k0, rows):
+            row, p_next, reason = loop.step(k, p)
+            if reason is not None:
+                diverged = (k, reason)
+                break
+            writer.append(row, k in loop.recorded)
+            bar.update(k + 1, f"J={row['J']:.4g}")
+            if k == steps:
+                break
+            p = p_next
+            now = time.perf_counter()
+            if signals.received is not None:
+                checkpoint(k + 1, p)
+                bar.close()
+                raise RunInterrupted(signals.received, k + 1, steps, directory)
+            if (every is not None and (k + 1) % every == 0) or (every is None and now - last_checkpoint
+                                                                   >= CHECKPOINT_WALL_S):
+                checkpoint(k + 1, p)
+                last_checkpoint = time.perf_counter()
+        writer.commit()
+    bar.close()
+    wall = float(acc["wall"]) + time.perf_counter() - wall0
+    done = writer.rows
+    grid_time = {key: loop.grid.timings[key] - grid_before[key] + float(acc[key]) for key in ("labelling", "reduction")}
+    info = _info(loop, wall, max(done, 1), grid_time, "diverged" if diverged else "finished", diverged)
+    if done == 0:  # diverged at the first step: nothing to record, the summary says why
+        with record.atomic_path(directory / record.SUMMARY) as tmp:
+            Path(tmp).write_text(json.dumps(_json_safe({"scenario": scenario.name, "steps": 0, **info}), indent=2)
+                                 + "\n")
+        (directory / record.CHECKPOINT).unlink(missing_ok=True)
+        return Trajectory(arrays={}, scenario=scenario, info=info)
+    trajectory = Trajectory(arrays=record.read_record(directory), scenario=scenario, info=info)
+    _write_results(directory, trajectory)
+    (directory / record.CHECKPOINT).unlink(missing_ok=True)
+    return trajectory

@@ -188,8 +188,12 @@ def test_cli_run_end_to_end(tmp_path):
     assert summary["steps"] == 10 and summary["arch"] == "cpu" and summary["agents"] == 8
     resolved = load_scenario(out / "scenario.toml")
     assert resolved.workspace.resolution == 150 and resolved.time.t_end == 2.0
-    with np.load(out / "trajectory.npz") as z:
-        assert z["positions"].shape == (11, 8, 2)
+    import h5py
+
+    with h5py.File(out / "trajectory.h5", "r") as f:
+        assert f["positions"].shape == (11, 8, 2) and f["J"].shape == (11,)
+        assert f["positions"].attrs["units"] == "length"
+    assert not (out / "checkpoint.npz").exists()  # a finished run keeps no checkpoint
 
 
 def test_cli_help_explains_options():

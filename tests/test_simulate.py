@@ -38,7 +38,7 @@ def runs():
 def test_record_shapes(runs):
     tr = runs["thesis_5_2_1_multi"]
     T, n = 751, 8
-    assert set(ARRAYS) - {"wall_distance", "outside_count"} <= set(tr.arrays)  # those two need a geometry
+    assert set(ARRAYS) - {"wall_distance", "min_wall_distance", "outside_count"} <= set(tr.arrays)  # need a geometry
     assert tr.positions.shape == (T, n, 2) and tr.velocities.shape == (T, n, 2)
     for key in ("t", "H", "D", "J", "dJdt", "min_pair_distance"):
         assert tr.arrays[key].shape == (T,)
@@ -140,7 +140,7 @@ def test_trajectory_round_trip(runs, tmp_path):
     tr = runs["thesis_5_1"]
     tr.save(tmp_path / "run")
     files = sorted(p.name for p in (tmp_path / "run").iterdir())
-    assert files == ["metrics.csv", "scenario.toml", "summary.json", "trajectory.npz"]  # no temp files left
+    assert files == ["metrics.csv", "scenario.toml", "summary.json", "trajectory.h5"]  # no temp files left
     back = Trajectory.load(tmp_path / "run")
     assert back.scenario == tr.scenario
     for key, value in tr.arrays.items():
@@ -156,7 +156,7 @@ def test_save_replaces_the_whole_run_directory(runs, tmp_path):
     runs["thesis_5_1"].save(out)
     (out / "animation.mp4").write_bytes(b"old video")
     runs["thesis_5_2_1_multi"].save(out)
-    assert sorted(p.name for p in out.iterdir()) == ["metrics.csv", "scenario.toml", "summary.json", "trajectory.npz"]
+    assert sorted(p.name for p in out.iterdir()) == ["metrics.csv", "scenario.toml", "summary.json", "trajectory.h5"]
     assert Trajectory.load(out).scenario.name == "thesis_5_2_1_multi"
     assert [p.name for p in tmp_path.iterdir()] == ["run"]  # no temporary directories left
     other = tmp_path / "mine"
