@@ -1,0 +1,442 @@
+"""Runs that survive: the streamed HDF5 record, checkpoints and resume, signals, the divergence guard and
+damaged run directories (kltaichi.record, kltaichi.simulate.run/resume, the CLI)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from kltaichi import record
+from kltaichi.scenario import dumps_toml, load_scenario, scenario_from_dict, scenario_to_dict
+from kltaichi.simulate import Trajectory, resume, run, simulate
+
+sim = sys.modules["kltaichi.simulate"]  # the module (kltaichi.simulate the attribute is the function)
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENARIOS = ROOT / "scenarios"
+
+
+def small(t_end=30.0, **output) -> dict:
+    """thesis_5_2_1_multi on a 150² grid for t_end seconds, no video or figures."""
+    d = scenario_to_dict(load_scenario(SCENARIOS / "thesis_5_2_1_multi.toml"))
+    d["workspace"]["resolution"] = 150
+    d["time"]["t_end"] = t_end
+    d["output"].update(video=False, figures=False, **output)
+    return d
+
+
+def write_scenario(path: Path, d: dict) -> Path:
+    path.write_text(dumps_toml(d) + "\n")
+    return path
+
+
+def cli(*args, timeout=300, **popen):
+    env = dict(os.environ, KLTAICHI_ARCH="cpu")
+    return subprocess.run([sys.executable, "-m", "kltaichi.cli", *map(str, args)], capture_output=True, text=True,
+                          timeout=timeout, env=env, cwd=ROOT, **popen)
+
+
+def start_cli(*args):
+    env = dict(os.environ, KLTAICHI_ARCH="cpu")
+    return subprocess.Popen([sys.executable, "-m", "kltaichi.cli", *map(str, args)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=env, cwd=ROOT)
+
+
+def datasets(directory: Path) -> dict:
+    with h5py.File(directory / "trajectory.h5", "r") as f:
+        return {k: f[k][:] for k in f}
+
+
+def assert_same_record(a: Path, b: Path):
+    da, db = datasets(a), datasets(b)
+    assert sorted(da) == sorted(db)
+    for key in da:
+        assert da[key].shape == db[key].shape, key
+        np.testing.assert_array_equal(da[key], db[key], err_msg=key)  # bit for bit
+
+
+def wait_for_checkpoint(directory: Path, step: int, proc, timeout=120.0) -> int:
+    """Poll the checkpoint until it is at ``step`` or later; return its step."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        assert proc.poll() is None, proc.communicate()
+        try:
+            at = record.read_checkpoint(directory)["step"]
+            if at >= step:
+                return at
+        except record.RunFileError:
+            pass
+        time.sleep(0.005)
+    raise AssertionError("no checkpoint in time")
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """The uninterrupted streamed run of small() (and its in-memory twin)."""
+    base = tmp_path_factory.mktemp("reference")
+    scenario = scenario_from_dict(small(), name="small")
+    run(scenario, base / "run")
+    return base / "run", simulate(scenario)
+
+
+# ---------------------------------------------------------------------------------------------- the record
+def test_streamed_record_equals_the_in_memory_run(reference):
+    directory, memory = reference
+    back = Trajectory.load(directory)
+    for key, value in memory.arrays.items():
+        np.testing.assert_array_equal(back.arrays[key], value, err_msg=key)
+    summary = json.loads((directory / "summary.json").read_text())
+    assert summary["status"] == "finished" and summary["steps"] == 150
+    assert summary["J"] == memory.summary()["J"]
+    with h5py.File(directory / "trajectory.h5", "r") as f:
+        assert f.attrs["format"] == "kltaichi-record" and f.attrs["rows"] == 151
+        assert f["positions"].chunks[0] >= 1 and f["positions"].maxshape == (None, 8, 2)
+        assert f["velocities"].attrs["units"] == "length/s" and "bool" == f["saturated"].attrs["kltaichi_dtype"]
+        assert f["saturated"].dtype == np.uint8  # readable as numbers by every HDF5 reader
+    assert not (directory / "checkpoint.npz").exists()
+
+
+def test_record_every_thins_the_per_agent_series(tmp_path):
+    scenario = scenario_from_dict(small(t_end=10.0, record_every=4), name="thin")
+    tr = run(scenario, tmp_path / "run")
+    steps = list(range(0, 51, 4)) + [50]
+    assert tr.agent_steps.tolist() == steps and tr.t_agents[-1] == pytest.approx(10.0)
+    assert tr.positions.shape == (len(steps), 8, 2) and tr.J.shape == (51,)
+    full = simulate(scenario_from_dict(small(t_end=10.0), name="full"))
+    np.testing.assert_array_equal(tr.positions, full.positions[steps])
+    np.testing.assert_array_equal(tr.J, full.J)
+    memory = simulate(scenario)
+    np.testing.assert_array_equal(memory.positions, tr.positions)
+    from kltaichi.figures import write_figures
+    from kltaichi.render import FrameRenderer
+
+    assert len(write_figures(tr, tmp_path / "run")) > 0
+    frame = FrameRenderer(tr, size=(640, 360)).frame(len(steps) - 1)
+    assert frame.shape == (360, 640, 3)
+
+
+def test_peak_memory_does_not_hold_the_whole_record(tmp_path, monkeypatch):
+    """The writer holds only the rows since its last commit."""
+    scenario = scenario_from_dict(small(t_end=10.0, checkpoint_every=5), name="mem")
+    pending = []
+    original = record.RecordWriter.commit
+
+    def commit(self):
+        pending.append(self.pending)
+        return original(self)
+
+    monkeypatch.setattr(record.RecordWriter, "commit", commit)
+    run(scenario, tmp_path / "run")
+    assert max(pending) <= 5
+
+
+def test_legacy_npz_runs_still_load(tmp_path, reference):
+    _, memory = reference
+    d = tmp_path / "old"
+    d.mkdir()
+    legacy = {k: v for k, v in memory.arrays.items() if k not in ("agent_step", "t_agents", "min_wall_distance")}
+    np.savez_compressed(d / "trajectory.npz", **legacy)
+    sim._write_scenario(d, memory.scenario)
+    back = Trajectory.load(d)
+    np.testing.assert_array_equal(back.positions, memory.positions)
+    assert back.agent_steps.tolist() == list(range(151))
+    assert back.summary()["J"] == memory.summary()["J"]
+
+
+# ---------------------------------------------------------------------------------------------- resume
+@pytest.mark.slow
+def test_kill_9_then_resume_is_bit_identical(tmp_path, reference):
+    """kill -9 at several random steps (checkpoints every 7 steps), then `kltaichi resume`: the record equals
+    the uninterrupted run's bit for bit."""
+    directory = reference[0]
+    path = write_scenario(tmp_path / "small.toml", small())
+    out = tmp_path / "run"
+    rng = np.random.default_rng(9)
+    targets = sorted(rng.choice(np.arange(10, 140), size=3, replace=False).tolist())
+    proc = start_cli("run", path, "--out", out, "--quiet", "--checkpoint-every", 7)
+    at = wait_for_checkpoint(out, targets[0], proc)
+    proc.kill()
+    proc.wait()
+    assert not (out / "summary.json").exists()
+    for target in targets[1:]:
+        proc = start_cli("resume", out, "--quiet", "--checkpoint-every", 7)
+        at = wait_for_checkpoint(out, max(target, at + 1), proc)
+        proc.kill()
+        proc.wait()
+    res = cli("resume", out, "--quiet")
+    assert res.returncode == 0, res.stderr
+    assert_same_record(out, directory)
+    assert json.loads((out / "summary.json").read_text())["J"] == json.loads((directory / "summary.json").read_text())["J"]
+
+
+def test_a_crash_between_commit_and_checkpoint_is_truncated(tmp_path, reference, monkeypatch):
+    """Rows written after the last checkpoint (a crash after the record's commit, before the checkpoint
+    file) are cut on resume, and the result is still bit-identical."""
+    scenario = scenario_from_dict(small(), name="small")
+    calls = []
+    original = record.write_checkpoint
+
+    def crashing(directory, state):
+        calls.append(state["step"])
+        if len(calls) == 3:
+            raise KeyboardInterrupt  # stands for the process dying here
+        original(directory, state)
+
+    monkeypatch.setattr(record, "write_checkpoint", crashing)
+    with pytest.raises(KeyboardInterrupt):
+        run(scenario, tmp_path / "run", checkpoint_every=10)
+    monkeypatch.setattr(record, "write_checkpoint", original)
+    with h5py.File(tmp_path / "run" / "trajectory.h5", "r") as f:
+        assert f["J"].shape[0] == 30  # committed, though the checkpoint says 20
+    assert record.read_checkpoint(tmp_path / "run")["step"] == 20
+    resume(tmp_path / "run")
+    assert_same_record(tmp_path / "run", reference[0])
+
+
+@pytest.mark.parametrize("sig, status", [(signal.SIGINT, 130), (signal.SIGTERM, 143)], ids=["SIGINT", "SIGTERM"])
+def test_signal_stops_cleanly_and_resumes(tmp_path, reference, sig, status):
+    path = write_scenario(tmp_path / "small.toml", small())
+    out = tmp_path / "run"
+    proc = start_cli("run", path, "--out", out, "--quiet", "--checkpoint-every", 5)
+    wait_for_checkpoint(out, 20, proc)
+    proc.send_signal(sig)
+    stdout, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == status, stderr
+    assert "Traceback" not in stderr
+    line = stderr.strip().splitlines()[-1]
+    assert f"interrupted by {sig.name} at step" in line and f"kltaichi resume {out}" in line
+    assert (out / "checkpoint.npz").exists() and not (out / "summary.json").exists()
+    step = record.read_checkpoint(out)["step"]
+    with h5py.File(out / "trajectory.h5", "r") as f:
+        assert f["J"].shape[0] == step  # the record is flushed to the checkpoint's step
+    res = cli("resume", out, "--quiet")
+    assert res.returncode == 0, res.stderr
+    assert_same_record(out, reference[0])
+
+
+def test_a_record_read_mid_run_is_a_consistent_prefix(tmp_path, reference):
+    path = write_scenario(tmp_path / "small.toml", small())
+    out = tmp_path / "run"
+    proc = start_cli("run", path, "--out", out, "--quiet", "--checkpoint-every", 3)
+    seen = []
+    while proc.poll() is None:
+        try:
+            tr = Trajectory.load(out)
+            seen.append({k: np.asarray(tr.arrays[k]) for k in ("t", "J", "positions", "mu_d", "agent_step")})
+        except record.RunFileError:
+            pass  # not started yet
+        time.sleep(0.01)
+    assert proc.returncode == 0, proc.communicate()
+    final = datasets(reference[0])
+    assert len(seen) >= 3
+    for snapshot in seen:
+        rows = len(snapshot["t"])
+        assert len(snapshot["J"]) == rows and len(snapshot["positions"]) == rows and len(snapshot["mu_d"]) == rows
+        for key, value in snapshot.items():
+            np.testing.assert_array_equal(value, final[key][:rows], err_msg=key)
+
+
+def test_resume_refusals_and_messages(tmp_path, reference):
+    # a finished run: said so, exit 0, nothing changed
+    res = cli("resume", reference[0])
+    assert res.returncode == 0 and "holds a finished run; nothing to resume" in res.stdout
+    # an interrupted run whose scenario was edited
+    scenario = scenario_from_dict(small(), name="small")
+    out = tmp_path / "run"
+    with pytest.raises(sim.RunInterrupted):
+        _interrupt_after(scenario, out, 12)
+    text = (out / "scenario.toml").read_text()
+    (out / "scenario.toml").write_text(text.replace("gain = 1.0", "gain = 2.0"))
+    res = cli("resume", out)
+    assert res.returncode == 2 and "does not match the checkpoint's scenario" in res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1 and "Traceback" not in res.stderr
+    (out / "scenario.toml").write_text(text)
+    # a checkpoint from another package version: a warning, then the run continues
+    state = record.read_checkpoint(out)
+    state["versions"] = {"kltaichi": "0.0.1", "taichi": "1.7.0"}
+    record.write_checkpoint(out, state)
+    res = cli("resume", out, "--quiet")
+    assert res.returncode == 0, res.stderr
+    assert "warning: the run started with kltaichi 0.0.1" in res.stderr
+    assert_same_record(out, reference[0])
+    # no checkpoint and no summary
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    sim._write_scenario(empty, scenario)
+    res = cli("resume", empty)
+    assert res.returncode == 2 and "checkpoint.npz: missing" in res.stderr
+
+
+def _interrupt_after(scenario, out, steps):
+    """run() stopped as a signal would stop it, after ``steps`` steps."""
+    original = sim._Loop.step
+    count = [0]
+
+    def step(self, k, p):
+        count[0] += 1
+        if count[0] == steps:
+            os.kill(os.getpid(), signal.SIGINT)
+        return original(self, k, p)
+
+    sim._Loop.step = step
+    try:
+        return run(scenario, out)
+    finally:
+        sim._Loop.step = original
+
+
+# ---------------------------------------------------------------------------------------------- divergence
+_COMMAND = sim.command
+
+
+def _nan_at(step):
+    """The law's command, with a NaN velocity at the given step."""
+    original = _COMMAND
+
+    def command(kind, obj, p, *args):
+        cmd = original(kind, obj, p, *args)
+        if _nan_at.k == step:
+            cmd.u[2] = np.nan
+        _nan_at.k += 1
+        return cmd
+    _nan_at.k = 0
+    return command
+
+
+def test_divergence_keeps_the_record_to_the_last_finite_step(tmp_path, monkeypatch):
+    scenario = scenario_from_dict(small(t_end=10.0), name="small")
+    monkeypatch.setattr(sim, "command", _nan_at(7))
+    tr = simulate(scenario)
+    assert tr.info["status"] == "diverged" and tr.info["diverged_step"] == 7
+    assert "velocity is not finite" in tr.info["diverged_reason"] and tr.J.shape == (7,)
+    monkeypatch.setattr(sim, "command", _nan_at(7))
+    streamed = run(scenario, tmp_path / "run")
+    assert streamed.info["status"] == "diverged"
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["status"] == "diverged" and summary["diverged_step"] == 7 and summary["steps"] == 6
+    np.testing.assert_array_equal(Trajectory.load(tmp_path / "run").positions, tr.positions)
+
+
+def test_cli_divergence_exits_3_with_one_line(tmp_path):
+    d = small(t_end=2.0)
+    d["law"]["gain"] = 1e12  # commands ~1e13 length/s: beyond any reachable speed
+    res = cli("run", write_scenario(tmp_path / "wild.toml", d), "--out", tmp_path / "run", "--quiet")
+    assert res.returncode == 3, res.stderr
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and "the state diverged at step 0" in lines[0] and "beyond any reachable speed" in lines[0]
+    assert json.loads((tmp_path / "run" / "summary.json").read_text())["status"] == "diverged"
+
+
+def test_speed_beyond_u_max_is_divergence(monkeypatch):
+    d = small(t_end=2.0)
+    d["law"]["u_max"] = 5.0
+    original = _COMMAND
+
+    def command(*args):
+        cmd = original(*args)
+        cmd.u[0] = [6.0, 0.0]  # a law that ignored its own limit
+        return cmd
+
+    monkeypatch.setattr(sim, "command", command)
+    tr = simulate(scenario_from_dict(d))
+    assert tr.info["status"] == "diverged" and "beyond law.u_max" in tr.info["diverged_reason"]
+
+
+# ---------------------------------------------------------------------------------------------- damaged inputs
+def _damage_cases(base: Path):
+    """(name, function that damages a copy of the run directory)."""
+    def missing_record(d):
+        (d / "trajectory.h5").unlink()
+
+    def truncated(d):
+        data = (d / "trajectory.h5").read_bytes()
+        (d / "trajectory.h5").write_bytes(data[: len(data) // 3])
+
+    def corrupt(d):
+        (d / "trajectory.h5").write_bytes(os.urandom(4096))
+
+    def wrong_shape(d):
+        with h5py.File(d / "trajectory.h5", "r+") as f:
+            del f["positions"]
+            f.create_dataset("positions", data=np.zeros((151, 8, 3)))
+
+    def unknown_format(d):
+        with h5py.File(d / "trajectory.h5", "r+") as f:
+            f.attrs["format"] = "something-else"
+
+    def missing_series(d):
+        with h5py.File(d / "trajectory.h5", "r+") as f:
+            del f["mu_d"]
+
+    def short_series(d):
+        with h5py.File(d / "trajectory.h5", "r+") as f:
+            f["J"].resize(40, axis=0)
+
+    def bad_scenario(d):
+        (d / "scenario.toml").write_text("[workspace\nextent = 1")
+
+    def bad_npz(d):
+        (d / "trajectory.h5").unlink()
+        (d / "trajectory.npz").write_bytes(b"PK\x03\x04 not really a zip")
+
+    def bad_summary(d):
+        (d / "summary.json").write_text("{not json")
+
+    return [("missing record", missing_record, "trajectory.h5"), ("truncated", truncated, "trajectory.h5"),
+            ("corrupt", corrupt, "trajectory.h5"), ("wrong shape", wrong_shape, "positions"),
+            ("unknown format", unknown_format, "unknown format"), ("missing series", missing_series, "'mu_d'"),
+            ("short series", short_series, "J has 40 rows"), ("bad scenario", bad_scenario, "scenario.toml"),
+            ("legacy npz damaged", bad_npz, "trajectory.npz"), ("bad summary", bad_summary, "summary.json")]
+
+
+def _snapshot(d: Path) -> dict:
+    return {p.name: p.read_bytes() for p in sorted(d.iterdir())}
+
+
+@pytest.mark.parametrize("case", range(10), ids=[c[0] for c in _damage_cases(Path("."))])
+@pytest.mark.parametrize("command", ["render", "figures"])
+def test_damaged_run_directory_gives_one_line(tmp_path, reference, case, command):
+    import shutil
+
+    d = tmp_path / "run"
+    shutil.copytree(reference[0], d)
+    name, damage, what = _damage_cases(d)[case]
+    damage(d)
+    before = _snapshot(d)
+    res = cli(command, d)
+    assert res.returncode == 2, (res.stdout, res.stderr)
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in res.stderr, res.stderr
+    assert what in lines[0], lines[0]
+    assert _snapshot(d) == before  # nothing written, nothing changed
+
+
+def test_damaged_checkpoint_gives_one_line(tmp_path):
+    scenario = scenario_from_dict(small(), name="small")
+    out = tmp_path / "run"
+    with pytest.raises(sim.RunInterrupted):
+        _interrupt_after(scenario, out, 12)
+    for damage in (b"", b"garbage", (out / "checkpoint.npz").read_bytes()[:100]):
+        (out / "checkpoint.npz").write_bytes(damage)
+        before = _snapshot(out)
+        res = cli("resume", out)
+        assert res.returncode == 2 and "checkpoint.npz: unreadable" in res.stderr, res.stderr
+        assert len(res.stderr.strip().splitlines()) == 1
+        assert _snapshot(out) == before
+    (out / "checkpoint.npz").unlink()
+    (out / "trajectory.h5").write_bytes(b"x" * 100)
+    state = {"positions": np.zeros((8, 2)), "step": 12, "rows": 12, "agent_rows": 12,
+             "scenario_hash": record.scenario_hash(scenario), "versions": record.versions(),
+             "rng_state": np.random.default_rng(0).bit_generator.state, "accumulators": {}}
+    record.write_checkpoint(out, state)
+    res = cli("resume", out)
+    assert res.returncode == 2 and "trajectory.h5" in res.stderr and "Traceback" not in res.stderr, res.stderr
