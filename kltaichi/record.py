@@ -96,7 +96,8 @@ def _open(path: Path, mode: str):
         try:
             return h5py.File(path, mode)
         except (BlockingIOError, OSError) as exc:
-            locked = "lock" in str(exc).lower() or isinstance(exc, BlockingIOError)
+            text = str(exc).lower()
+            locked = isinstance(exc, BlockingIOError) or "unable to lock file" in text or "errno = 11" in text
             if not locked or time.monotonic() > deadline:
                 raise
             time.sleep(0.02)

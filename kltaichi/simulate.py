@@ -507,6 +507,10 @@ def resume(directory, progress: bool = False, grid: VoronoiGrid | None = None,
     directory = Path(directory)
     scenario = read_run_scenario(directory)
     state = record.read_checkpoint(directory)
+    for name in RUN_FILES:  # half-written temporary files of a process killed while replacing one
+        stem, suffix = os.path.splitext(name)
+        for partial in directory.glob(f".{stem}.*{suffix}"):
+            partial.unlink(missing_ok=True)
     if state["scenario_hash"] != record.scenario_hash(scenario):
         raise record.RunFileError(f"{directory / record.SCENARIO}: does not match the checkpoint's scenario (it was "
                                   f"edited after the run started); restore it or start a new run")
