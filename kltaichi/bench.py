@@ -1,4 +1,4 @@
-"""Benchmarks: ``kltaichi bench cells`` and ``kltaichi bench accuracy`` (also ``python -m kltaichi.bench``).
+"""Benchmarks: ``kltaichi bench cells``, ``accuracy`` and ``record`` (also ``python -m kltaichi.bench``).
 
 ``cells``: speed of the grid engine against the NumPy/SciPy reference.
 
@@ -14,6 +14,13 @@ resolution against the exact-polygon reference (:func:`kltaichi.reference.polygo
 to rounding), with the ms per call of each (median of ``--repeats`` after a warm-up) and of the
 reference; then, from the midpoint rule's observed order, the resolution (and the time per call, scaled
 by the pixel count) at which it would reach the sub-pixel rule's error at 600².
+
+``record``: what the streamed record costs. Memory: the peak resident size of a separate process that runs
+``--record-size`` (default 1000 agents at 300², the scale scenario's weights) for each of ``--steps``
+(default 300 and 3000), streamed into trajectory.h5 as ``kltaichi run`` does, and kept in memory as
+``simulate()`` does. Time: ``thesis_5_2_1_multi`` run in this process kept in memory, streamed with the
+default checkpoints (every ~10 s), and streamed with a checkpoint every 50 steps; median of ``--repeats``
+runs each, interleaved, after a warm-up run, as ratios to the in-memory run.
 """
 
 from __future__ import annotations
@@ -184,10 +191,97 @@ def _int_list(text: str):
     return values
 
 
+_CHILD = ("import sys; from kltaichi import init, load_scenario; from kltaichi.simulate import run, simulate; "
+          "init('cpu'); s = load_scenario(sys.argv[1]); "
+          "run(s, sys.argv[2]) if sys.argv[3] == 'streamed' else simulate(s)")
+
+
+def _peak_rss_mb(scenario_path, out_dir, mode: str) -> tuple[float, float]:
+    """(peak resident MB, wall s) of a fresh process running the scenario ``mode`` = streamed | memory."""
+    import os
+    import subprocess
+
+    t0 = time.perf_counter()
+    proc = subprocess.Popen([sys.executable, "-c", _CHILD, str(scenario_path), str(out_dir), mode],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    _, status, usage = os.wait4(proc.pid, 0)
+    wall = time.perf_counter() - t0
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    if proc.returncode != 0:
+        raise RuntimeError(f"the benchmark run failed: {proc.stderr.read().decode()[-400:]}")
+    return usage.ru_maxrss / 1024.0, wall  # ru_maxrss is in KiB on Linux
+
+
+def bench_record(size, steps_list, repeats: int, t_end: float | None = None, out=sys.stdout):
+    import tempfile
+    from pathlib import Path
+
+    from kltaichi import backend, load_scenario
+    from kltaichi.scenario import dumps_toml, scenario_from_dict, scenario_to_dict
+    from kltaichi.simulate import run, simulate
+
+    root = Path(__file__).resolve().parents[1] / "scenarios"
+    n, res = size
+    used = backend.current()
+    print(f"kltaichi bench record: arch={used.arch}, precision={used.precision}; peak RSS of a separate process "
+          f"({n} agents, {res}², scale_500's law), and the streamed record's time on thesis_5_2_1_multi", file=out)
+    print(f"{'steps':>6} {'streamed MB':>12} {'in memory MB':>13} {'streamed s':>11} {'in memory s':>12}", file=out)
+    base = scenario_to_dict(load_scenario(root / "scale_500.toml"))
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        peaks = []
+        for steps in steps_list:
+            d = {**base, "agents": {**base["agents"], "count": n},
+                 "workspace": {**base["workspace"], "resolution": res},
+                 "time": {**base["time"], "t_end": steps * base["time"]["dt"]},
+                 "output": {**base["output"], "video": False, "figures": False}}
+            path = tmp / f"bench_{steps}.toml"
+            path.write_text(dumps_toml(scenario_to_dict(scenario_from_dict(d, name=f"bench_{steps}"))) + "\n")
+            streamed, ts = _peak_rss_mb(path, tmp / f"run_{steps}", "streamed")
+            memory, tm = _peak_rss_mb(path, tmp / f"mem_{steps}", "memory")
+            peaks.append((steps, streamed, memory))
+            print(f"{steps:>6} {streamed:>12.0f} {memory:>13.0f} {ts:>11.1f} {tm:>12.1f}", file=out)
+        if len(peaks) > 1:
+            (s0, a0, b0), (s1, a1, b1) = peaks[0], peaks[-1]
+            print(f"peak RSS growth from {s0} to {s1} steps: streamed {a1 - a0:+.0f} MB, in memory {b1 - b0:+.0f} MB",
+                  file=out)
+        scenario = load_scenario(root / "thesis_5_2_1_multi.toml").with_overrides(t_end=t_end)
+        modes = {"in memory": lambda: simulate(scenario),
+                 "streamed, default checkpoints": lambda: run(scenario, tmp / "multi"),
+                 "streamed, checkpoint every 50 steps": lambda: run(scenario, tmp / "multi", checkpoint_every=50)}
+        for fn in modes.values():  # warm-up: kernel builds
+            fn()
+        times = {name: [] for name in modes}
+        for _ in range(repeats):
+            for name, fn in modes.items():
+                t0 = time.perf_counter()
+                fn()
+                times[name].append(time.perf_counter() - t0)
+        ref = statistics.median(times["in memory"])
+        for name, ts in times.items():
+            med = statistics.median(ts)
+            print(f"thesis_5_2_1_multi {name:<36} {med:7.3f} s  ({med / ref:.3f}× in memory)", file=out)
+
+
+def _size(text: str):
+    try:
+        (n, res), = parse_sizes(text)
+    except (argparse.ArgumentTypeError, ValueError):
+        raise argparse.ArgumentTypeError(f"must look like 1000x300 (agents x pixels), got {text!r}") from None
+    return n, res
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("what", choices=["cells", "accuracy"],
+    parser.add_argument("what", choices=["cells", "accuracy", "record"],
                         help="what to benchmark: 'cells' = the grid engine's speed against the NumPy/SciPy "
-                             "reference; 'accuracy' = the midpoint and sub-pixel rules against exact polygons")
+                             "reference; 'accuracy' = the midpoint and sub-pixel rules against exact polygons; "
+                             "'record' = the streamed record's peak memory and time")
+    parser.add_argument("--steps", type=_int_list, default=(300, 3000), metavar="S,S,...",
+                        help="record: run lengths in steps for the peak-memory comparison (default 300,3000)")
+    parser.add_argument("--record-size", type=_size, default=(1000, 300), metavar="NxRES",
+                        help="record: agents and grid pixels along x of the memory runs (default 1000x300)")
+    parser.add_argument("--t-end", type=float, default=None, metavar="T",
+                        help="record: simulated seconds of thesis_5_2_1_multi in the timing (default its 150 s)")
     parser.add_argument("--agents", type=_int_list, default=DEFAULT_ACCURACY_AGENTS, metavar="N,N,...",
                         help="accuracy: numbers of agents (default 8,500,10000)")
     parser.add_argument("--resolutions", type=_int_list, default=DEFAULT_ACCURACY_RESOLUTIONS, metavar="R,R,...",
@@ -196,7 +290,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sizes", type=parse_sizes, default=DEFAULT_SIZES,
                         help="comma-separated NxRES pairs: N agents on a RES-pixel-wide grid over [0,150]² "
                              "(default: 8x600,100x1024,1000x2048,10000x4096)")
-    parser.add_argument("--repeats", type=int, default=5, help="timed calls per figure, median reported (default 5)")
+    parser.add_argument("--repeats", type=int, default=None,
+                        help="timed calls per figure, median reported (default 5; record: timed runs per mode, "
+                             "default 3)")
     parser.add_argument("--no-reference", dest="reference", action="store_false",
                         help="skip the NumPy/SciPy reference (which needs SciPy)")
     parser.add_argument("--reference-limit", type=int, default=4096,
@@ -210,13 +306,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args) -> int:
     import kltaichi
 
-    if args.reference or args.what == "accuracy":
+    if (args.reference and args.what == "cells") or args.what == "accuracy":
         try:
             import scipy.spatial  # noqa: F401
         except ImportError:
             print("kltaichi bench: error: the reference needs SciPy; install the test extra "
                   "(pip install 'kltaichi[test]') or pass --no-reference", file=sys.stderr)
             return 2
+    if args.repeats is None:
+        args.repeats = 3 if args.what == "record" else 5
     try:
         kltaichi.init(args.arch)
     except kltaichi.BackendError as exc:
@@ -227,6 +325,9 @@ def run(args) -> int:
             print("kltaichi bench: error: --resolutions must increase and be ≥ 2, --repeats ≥ 1", file=sys.stderr)
             return 2
         bench_accuracy(args.agents, args.resolutions, args.repeats)
+        return 0
+    if args.what == "record":
+        bench_record(args.record_size, args.steps, max(1, args.repeats), args.t_end)
         return 0
     bench_cells(args.sizes, args.repeats, args.reference, args.reference_limit, args.workers)
     return 0

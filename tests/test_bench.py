@@ -31,3 +31,14 @@ def test_bench_accuracy_runs():
     for mid, sub in zip(rows[:3], rows[3:]):
         assert float(sub[3]) < 1e-2 * float(mid[3])  # median mass error
     assert "polygon" in lines[8] and "reaches sub-pixel's 600² error" in lines[9]
+
+
+def test_bench_record_runs():
+    """`bench record` in a tiny size: the peak-memory rows for two run lengths and the timing rows."""
+    res = subprocess.run([sys.executable, "-m", "kltaichi.bench", "record", "--steps", "5,20", "--record-size", "20x64",
+                          "--repeats", "1", "--t-end", "10"], capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr
+    lines = res.stdout.splitlines()
+    assert "peak RSS" in lines[0] and lines[2].split()[0] == "5" and lines[3].split()[0] == "20"
+    assert "peak RSS growth from 5 to 20 steps" in lines[4]
+    assert [line.split("×")[0].split()[-1] for line in lines[5:8]][0].startswith("(1.000")
