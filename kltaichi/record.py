@@ -54,6 +54,8 @@ UNITS = {
     "in_target_ellipse": "bool", "wall_distance": "length", "outside_count": "agents",
     "min_wall_distance": "length",
 }
+#: The writer commits on its own once its buffer holds this many bytes (between checkpoints).
+BUFFER_BYTES = 8 << 20
 #: Open retries while a reader holds the record (HDF5 file locks), seconds.
 LOCK_WAIT_S = 30.0
 
@@ -117,6 +119,8 @@ class RecordWriter:
         self.agent_keys = tuple(k for k in self.layout if k in AGENT_SERIES or k in ("agent_step", "t_agents"))
         self.scalar_keys = tuple(k for k in self.layout if k not in self.agent_keys)
         self._buffers = {k: [] for k in self.layout}
+        self._row_bytes = sum(int(np.prod(shape, dtype=np.int64)) * np.dtype(dtype).itemsize
+                              for shape, dtype in self.layout.values())
         if existing is None:
             self._create(descriptions, attrs)
             self.rows, self.agent_rows = 0, 0
@@ -162,7 +166,9 @@ class RecordWriter:
             self._buffers[key].append(row[key])
         if agent_row:
             for key in self.agent_keys:
-                self._buffers[key].append(row[key])
+                self._buffers[key].append(np.array(row[key], copy=True))
+        if self.pending * self._row_bytes >= BUFFER_BYTES:  # bounded memory whatever the checkpoint interval
+            self.commit()
 
     @property
     def pending(self) -> int:
@@ -236,8 +242,11 @@ class LazyArrays(Mapping):
     """The series of a ``trajectory.h5``, each read (and cached) on first access; the file is open only
     during a read, so a running writer is not blocked."""
 
-    def __init__(self, path: Path, keys: tuple, rows: int, agent_rows: int):
-        self.path, self._keys, self.rows, self.agent_rows = path, keys, rows, agent_rows
+    def __init__(self, path: Path, shapes: dict, rows: int, agent_rows: int):
+        self.path, self._keys, self.rows, self.agent_rows = path, tuple(shapes), rows, agent_rows
+        per_agent = AGENT_SERIES + ("agent_step", "t_agents")
+        #: each series' shape as read (the committed rows), without reading it
+        self.shapes = {k: ((agent_rows if k in per_agent else rows), *v[1:]) for k, v in shapes.items()}
         self._cache: dict = {}
 
     def __getitem__(self, key):
@@ -252,6 +261,16 @@ class LazyArrays(Mapping):
                     value = value.astype(bool)
             self._cache[key] = value
         return self._cache[key]
+
+    def row(self, key, index: int):
+        """One row of a series, read without loading the rest (or from the cache)."""
+        if key in self._cache:
+            return self._cache[key][index]
+        length = self.agent_rows if key in AGENT_SERIES or key in ("agent_step", "t_agents") else self.rows
+        with _open(self.path, "r") as f:
+            ds = f[key]
+            value = ds[range(length)[index]]
+            return value.astype(bool) if ds.attrs.get("kltaichi_dtype") == "bool" else value
 
     def __iter__(self):
         return iter(self._keys)
@@ -287,9 +306,9 @@ def _read_h5(path: Path) -> Mapping:
             raise RunFileError(f"{path}: format version {version} is newer than this kltaichi reads "
                                f"({FORMAT_VERSION}); upgrade kltaichi")
         rows, agent_rows = int(f.attrs.get("rows", -1)), int(f.attrs.get("agent_rows", -1))
-        keys = tuple(k for k in f.keys() if isinstance(f[k], h5py.Dataset))
-        _check_shapes(path, {k: f[k].shape for k in keys}, rows, agent_rows)
-    return LazyArrays(path, keys, rows, agent_rows)
+        shapes = {k: f[k].shape for k in f.keys() if isinstance(f[k], h5py.Dataset)}
+        _check_shapes(path, shapes, rows, agent_rows)
+    return LazyArrays(path, shapes, rows, agent_rows)
 
 
 def _read_npz(path: Path) -> dict:

@@ -108,7 +108,7 @@ class Trajectory:
         a = self.arrays
         J = np.asarray(a["J"])
         saturated_count = np.asarray(a["saturated_count"])
-        dist_ct = np.asarray(a["dist_ct"][-1])
+        dist_ct = np.asarray(a.row("dist_ct", -1) if hasattr(a, "row") else a["dist_ct"][-1])
         corridor = {}
         if "min_wall_distance" in a:
             corridor = {"min_wall_clearance": float(np.min(a["min_wall_distance"])),
@@ -119,7 +119,7 @@ class Trajectory:
         return {
             "scenario": self.scenario.name,
             "status": self.info.get("status", "finished"),
-            "agents": int(a["positions"].shape[1]),
+            "agents": int((a.shapes["positions"] if hasattr(a, "shapes") else a["positions"].shape)[1]),
             "steps": int(len(a["t"]) - 1),
             "t_end": float(a["t"][-1]),
             "H": float(a["H"][-1]), "D": float(a["D"][-1]), "J": float(J[-1]),
