@@ -28,6 +28,7 @@ test: $(VENV)/.installed-test
 bench: $(VENV)/.installed-test
 	$(BIN)/kltaichi bench cells
 	$(BIN)/kltaichi bench accuracy
+	$(BIN)/kltaichi bench record
 
 clean:
 	rm -rf $(VENV) out .pytest_cache

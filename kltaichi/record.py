@@ -174,9 +174,14 @@ class RecordWriter:
     def pending(self) -> int:
         return len(self._buffers[self.scalar_keys[0]]) if self.scalar_keys else 0
 
+    def extend(self, arrays: dict) -> None:
+        """Buffer whole series at once (a run kept in memory, being saved)."""
+        for key in self.layout:
+            self._buffers[key].extend(np.asarray(arrays[key]))
+
     def commit(self) -> tuple[int, int]:
         """Append the buffered rows to the file, flush and close it; return (rows, agent_rows) on disk."""
-        if not any(self._buffers[k] for k in self.layout):
+        if not self.scalar_keys or not any(self._buffers[k] for k in self.layout):
             return self.rows, self.agent_rows
         with _open(self.path, "r+") as f:
             for key, buf in self._buffers.items():
@@ -271,6 +276,9 @@ class LazyArrays(Mapping):
             ds = f[key]
             value = ds[range(length)[index]]
             return value.astype(bool) if ds.attrs.get("kltaichi_dtype") == "bool" else value
+
+    def __contains__(self, key):  # by name: Mapping's default would read the series
+        return key in self._keys
 
     def __iter__(self):
         return iter(self._keys)

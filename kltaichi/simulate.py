@@ -156,7 +156,7 @@ class Trajectory:
             arrays = {k: np.asarray(v) for k, v in self.arrays.items()}
             layout = {k: (v.shape[1:], v.dtype.type) for k, v in arrays.items()}
             writer = record.RecordWriter(tmp / record.RECORD, layout, ARRAYS, _record_attrs(self.scenario))
-            writer._buffers = {k: list(v) for k, v in arrays.items()}
+            writer.extend(arrays)
             writer.commit()
             _write_scenario(tmp, self.scenario)
             _write_results(tmp, self)
@@ -541,7 +541,7 @@ def _stream(loop: _Loop, directory: Path, writer, p, k0: int, acc: dict, progres
     wall0 = time.perf_counter()
     last_checkpoint = wall0
     diverged = None
-    hash_ = record.scenario_hash(scenario)
+    hash_ = record.scenario_hash(read_run_scenario(directory))  # of the file resume will read
 
     def checkpoint(step, positions):
         committed = writer.commit()

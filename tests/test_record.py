@@ -440,3 +440,14 @@ def test_damaged_checkpoint_gives_one_line(tmp_path):
     record.write_checkpoint(out, state)
     res = cli("resume", out)
     assert res.returncode == 2 and "trajectory.h5" in res.stderr and "Traceback" not in res.stderr, res.stderr
+
+
+@pytest.mark.parametrize("path", sorted(SCENARIOS.glob("*.toml")), ids=lambda p: p.stem)
+def test_resolved_scenarios_hash_the_same_after_a_round_trip(tmp_path, path):
+    """The hash a checkpoint stores is the resolved file's; reading that file back gives the same hash
+    (so resume accepts every shipped scenario) and the same scenario."""
+    scenario = load_scenario(path)
+    sim._write_scenario(tmp_path, scenario)
+    back = sim.read_run_scenario(tmp_path)
+    assert back == scenario
+    assert record.scenario_hash(back) == record.scenario_hash(sim.read_run_scenario(tmp_path))
