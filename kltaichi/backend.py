@@ -84,28 +84,30 @@ def _memoise_source_positions() -> None:
     ASTTransformerContext.get_pos_info = get_pos_info
 
 
-def _try_init(ti, arch_name: str, precision: str) -> str | None:
+def _try_init(ti, arch_name: str, precision: str, threads: int | None = None) -> str | None:
     """Initialise on one arch without fallback; return the arch name in use or None if unavailable."""
     real = ti.f64 if precision == "f64" else ti.f32
     target = ti.cpu if arch_name == "cpu" else getattr(ti, arch_name)
+    extra = {"cpu_max_num_threads": int(threads)} if threads else {}
     try:
         with contextlib.redirect_stdout(io.StringIO()):  # Taichi prints its own banner; we report the arch
             ti.init(arch=target, default_fp=real, default_ip=ti.i32, enable_fallback=False,
-                    offline_cache=True, log_level=ti.ERROR)
+                    offline_cache=True, log_level=ti.ERROR, **extra)
     except Exception:  # noqa: BLE001 - Taichi raises assorted errors for a missing backend
         return None
     used = _arch_name(ti.lang.impl.current_cfg().arch)
     return used if (arch_name == "cpu" or used == arch_name) else None
 
 
-def init(arch: str = "cpu", precision: str = "f64") -> str:
+def init(arch: str = "cpu", precision: str = "f64", threads: int | None = None) -> str:
     """Initialise Taichi once and return the name of the arch in use (``"cpu"``, ``"cuda"``, ...).
 
     ``arch`` is one of ``"cpu"``, ``"cuda"``, ``"vulkan"``, ``"metal"`` or ``"auto"`` (GPU backends in
     the order :data:`AUTO_ORDER`, then the CPU). ``precision`` is ``"f64"`` (default) or ``"f32"``;
     ``"auto"`` drops to f32 on a GPU backend that has no f64 (Metal). Calling it again with the same
     request returns the arch in use; a different request after engines exist is refused, because a
-    second ``ti.init`` invalidates every field allocated before it.
+    second ``ti.init`` invalidates every field allocated before it. ``threads`` caps the CPU backend's
+    threads (default: one per core), for several runs side by side (a sweep's workers).
     """
     global _current
     if arch not in ARCHS:
@@ -125,7 +127,7 @@ def init(arch: str = "cpu", precision: str = "f64") -> str:
     candidates = (*AUTO_ORDER, "cpu") if arch == "auto" else (arch,)
     for name in candidates:
         prec = "f32" if (arch == "auto" and name == "metal") else precision
-        used = _try_init(ti, name, prec)
+        used = _try_init(ti, name, prec, threads)
         if used is not None:
             _current = Backend(arch=used, precision=prec)
             return used

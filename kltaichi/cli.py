@@ -69,6 +69,9 @@ def build_parser() -> argparse.ArgumentParser:
                           "to the agent nearest its centre, error O(h) per boundary pixel); docs/model.md §2.1")
     run.add_argument("--t-end", type=_positive_time, metavar="T",
                      help="end time in seconds, overriding time.t_end")
+    run.add_argument("--set", action="append", metavar="KEY=VALUE",
+                     help="override one scenario key by its dotted name, validated like the file (repeatable), e.g. "
+                          "--set law.gain=2 --set agents.count=300 --set law.kind=autonomous")
     run.add_argument("--checkpoint-every", type=_int_at_least(1, "steps"), metavar="N",
                      help="steps between checkpoints, overriding output.checkpoint_every (default: about every 10 s "
                           "of wall time)")
@@ -156,7 +159,7 @@ def _summary_table(summary: dict) -> str:
 
 def cmd_run(args) -> int:
     from . import backend
-    from .scenario import ScenarioError, load_scenario, scenario_warnings
+    from .scenario import ScenarioError, load_scenario, parse_assignment, scenario_warnings
 
     from .simulate import check_run_directory
 
@@ -166,7 +169,9 @@ def cmd_run(args) -> int:
     except ValueError as exc:
         raise InputError(f"--out: {exc}") from None
     try:
-        scenario = load_scenario(args.scenario).with_overrides(args.resolution, args.t_end, args.quadrature)
+        scenario = load_scenario(args.scenario).with_overrides(
+            dict(parse_assignment(a) for a in args.set or ()), resolution=args.resolution, t_end=args.t_end,
+            quadrature=args.quadrature)
     except ScenarioError as exc:
         raise InputError(str(exc)) from None
     for warning in scenario_warnings(scenario):

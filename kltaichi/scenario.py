@@ -151,29 +151,66 @@ class Scenario:
         """The target's schedule: ``.at(t)`` gives μ_d, Σ_d, μ̇_d, Σ̇_d."""
         return self.target.schedule(self.geometry)
 
-    def with_overrides(self, resolution: int | None = None, t_end: float | None = None,
-                       quadrature: str | None = None) -> "Scenario":
-        """The scenario with a new grid resolution, end time and/or quadrature rule, validated again as a
-        whole (a coarser grid can make the target narrower than a pixel, a shorter end time less than a
-        step)."""
+    def with_overrides(self, overrides: dict | None = None, *, resolution: int | None = None,
+                       t_end: float | None = None, quadrature: str | None = None) -> "Scenario":
+        """The scenario with values changed by dotted key (``{"law.gain": 2.0, "agents.count": 300}``) and/or
+        a new grid resolution, end time or quadrature rule, validated again exactly like a file (a coarser
+        grid can make the target narrower than a pixel, a shorter end time less than a step). This is the
+        way to change a scenario: ``dataclasses.replace`` skips the validation."""
         d = scenario_to_dict(self)
+        changes = dict(overrides or {})
+        used = [f"--set {k}={_toml_value(v) if not isinstance(v, str) else v}" for k, v in changes.items()]
         if resolution is not None:
-            d["workspace"]["resolution"] = resolution
-        if quadrature is not None:
-            d["workspace"]["quadrature"] = quadrature
+            changes["workspace.resolution"] = resolution
+            used.append(f"--resolution {resolution}")
         if t_end is not None:
-            d["time"]["t_end"] = t_end
+            changes["time.t_end"] = t_end
+            used.append(f"--t-end {t_end:g}")
+        if quadrature is not None:
+            changes["workspace.quadrature"] = quadrature
+            used.append(f"--quadrature {quadrature}")
         try:
-            return scenario_from_dict(d, name=self.name)
+            return scenario_from_dict(apply_overrides(d, changes), name=self.name)
         except ScenarioError as exc:
-            used = []
-            if resolution is not None:
-                used.append(f"--resolution {resolution}")
-            if t_end is not None:
-                used.append(f"--t-end {t_end:g}")
-            if quadrature is not None:
-                used.append(f"--quadrature {quadrature}")
             raise ScenarioError(f"with {' '.join(used)}: {exc}") from None
+
+
+def apply_overrides(data: dict, overrides: dict) -> dict:
+    """A copy of the scenario tree ``data`` with each dotted key of ``overrides`` set (sections created as
+    needed); the result still has to pass :func:`scenario_from_dict`, which names any unknown key."""
+    import copy
+
+    out = copy.deepcopy(data)
+    for key, value in overrides.items():
+        parts = str(key).split(".")
+        if not all(p.strip() for p in parts):
+            raise ScenarioError(f"{key!r}: not a dotted scenario key such as law.gain")
+        node = out
+        for i, part in enumerate(parts[:-1]):
+            child = node.get(part)
+            if child is None:
+                child = node[part] = {}
+            elif not isinstance(child, dict):
+                raise ScenarioError(f"{'.'.join(parts[:i + 1])}: is a value, not a section, so {key} cannot be set")
+            node = child
+        if isinstance(node.get(parts[-1]), dict) and not isinstance(value, dict):
+            raise ScenarioError(f"{key}: is a section ([{key}]); set one of its keys, such as {key}.<name>")
+        node[parts[-1]] = value
+    return out
+
+
+def parse_assignment(text: str) -> tuple[str, object]:
+    """``"law.gain=2"`` → ("law.gain", 2): the value read as a TOML value (number, boolean, list, quoted
+    string), or as a bare string when it is not one (``law.kind=autonomous``)."""
+    key, sep, raw = str(text).partition("=")
+    key, raw = key.strip(), raw.strip()
+    if not sep or not key:
+        raise ScenarioError(f"--set {text!r}: must look like KEY=VALUE, e.g. --set law.gain=2")
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw
+    return key, value
 
 
 # ---------------------------------------------------------------------------------------------- reading

@@ -50,6 +50,7 @@ ARRAYS = {
     "sigma_p_regularised": "(T,) bool", "stalled": "(T_a, n) bool", "mean_error": "(T,) ‖μ_d − μ_P‖",
     "cov_error": "(T,) ‖Σ_d − Σ_P‖_F",
     "in_target_ellipse": "(T,) bool, every agent inside the target's 95% ellipse",
+    "mean_dist_ct": "(T,) mean over the agents of ‖p_i − c̃_i‖",
     "agent_step": "(T_a,) step index of each row of the per-agent series",
     "t_agents": "(T_a,) time of each row of the per-agent series",
     "wall_distance": "(T_a, n) signed distance to the nearer corridor wall, > 0 between the walls (with a geometry)",
@@ -133,6 +134,9 @@ class Trajectory:
             "drift_floored_steps": int(np.sum(a["drift_floored"])),
             "min_pair_distance": float(np.min(a["min_pair_distance"])),
             **corridor,
+            **convergence_metrics(a["t"], a["D"], J, a["H"], a["mean_dist_ct"] if "mean_dist_ct" in a else None,
+                                  int((a.shapes["positions"] if hasattr(a, "shapes") else a["positions"].shape)[1]),
+                                  self.scenario.workspace.extent),
             **{k: v for k, v in self.info.items() if k != "status"},
         }
 
@@ -195,6 +199,32 @@ class Trajectory:
                                             "resolution", "quadrature", "quadrature_overflow", "wall_s",
                                             "ms_per_step", "split_ms_per_step", "versions") if k in summary}
         return cls(arrays=arrays, scenario=scenario, info=info)
+
+
+#: Thresholds of the convergence metrics: D, the mean distance to c̃_i as a share of the mean cell radius, and
+#: the band around J's final value.
+CONVERGED_D, CONVERGED_CENTROID, SETTLED_J = 1e-3, 0.01, 0.01
+
+
+def convergence_metrics(t, D, J, H, mean_dist_ct, n: int, extent) -> dict:
+    """The run's convergence metrics (every summary has them): ``t_D``, the first time D ≤ 1e-3;
+    ``t_centroid``, the first time the mean ‖p_i − c̃_i‖ ≤ 1% of the mean cell radius √(|Ω|/(πn));
+    ``t_J_settled``, the time from which J stays within 1% of its final value; ``H_times_n``, the final H·n
+    (constant across n for a centroidal tessellation of a fixed density). A time never reached is None."""
+    t, D, J = np.asarray(t), np.asarray(D), np.asarray(J)
+
+    def first(mask):
+        idx = np.flatnonzero(mask)
+        return float(t[idx[0]]) if len(idx) else None
+
+    x0, x1, y0, y1 = extent
+    radius = math.sqrt((x1 - x0) * (y1 - y0) / (math.pi * max(n, 1)))
+    outside = np.flatnonzero(np.abs(J - J[-1]) > SETTLED_J * abs(J[-1]))
+    return {"t_D": first(D <= CONVERGED_D),
+            "t_centroid": first(np.asarray(mean_dist_ct) <= CONVERGED_CENTROID * radius)
+            if mean_dist_ct is not None else None,
+            "t_J_settled": float(t[outside[-1] + 1]) if len(outside) else float(t[0]),
+            "H_times_n": float(np.asarray(H)[-1] * n)}
 
 
 def read_run_scenario(directory) -> Scenario:
@@ -323,7 +353,7 @@ class _Loop:
                "mu_P": ((2,), f), "Sigma_P": ((2, 2), f), "mu_d": ((2,), f), "Sigma_d": ((2, 2), f),
                "min_pair_distance": ((), f), "saturated_count": ((), i), "drift_floored": ((), b),
                "sigma_p_regularised": ((), b), "mean_error": ((), f), "cov_error": ((), f),
-               "in_target_ellipse": ((), b),
+               "in_target_ellipse": ((), b), "mean_dist_ct": ((), f),
                "positions": ((n, 2), f), "velocities": ((n, 2), f), "dist_cH": ((n,), f), "dist_cD": ((n,), f),
                "dist_ct": ((n,), f), "saturated": ((n,), b), "mass": ((n,), f), "stalled": ((n,), b),
                "agent_step": ((), i), "t_agents": ((), f)}
@@ -368,7 +398,8 @@ class _Loop:
             "positions": p, "velocities": cmd.u,
             "dist_cH": np.linalg.norm(p - obj.coverage_point, axis=1),
             "dist_cD": np.linalg.norm(p - obj.kl_point, axis=1),
-            "dist_ct": np.linalg.norm(p - obj.combined_point, axis=1),
+            "dist_ct": (dist_ct := np.linalg.norm(p - obj.combined_point, axis=1)),
+            "mean_dist_ct": float(np.mean(dist_ct)) if len(dist_ct) else 0.0,
             "saturated": cmd.saturated, "mass": cells.mass, "stalled": obj.stalled, "agent_step": k, "t_agents": t,
         }
         self.overflow += cells.quadrature_overflow
