@@ -95,10 +95,32 @@ def build_parser() -> argparse.ArgumentParser:
     render.add_argument("--video", metavar="FILE", help="write the MP4 here instead of DIR/animation.mp4")
     render.add_argument("--quiet", action="store_true", help="no progress bar")
 
+    sweep = sub.add_parser(
+        "sweep", help="run a sweep file's members on a Dask cluster and tabulate them",
+        description="Run every member of SWEEP (a TOML file, see scenarios/sweeps/) as an ordinary run in "
+                    "DIR/runs/<member>/, on a Dask cluster: by default a LocalCluster of worker processes on this "
+                    "machine, each initialising Taichi once with cores/workers threads. Every member is validated "
+                    "first; an invalid one refuses the whole sweep and nothing is written. DIR/results.csv has a "
+                    "row per member (axis values, repeat, status, error, the summary's scalars and convergence "
+                    "metrics), DIR/sweep.toml the resolved sweep, DIR/sweep_*.png the figures. Rerunning skips "
+                    "members already complete; Ctrl-C leaves the finished ones in place.")
+    sweep.add_argument("sweep", metavar="SWEEP", help="path of the sweep TOML file")
+    sweep.add_argument("--out", metavar="DIR", help="sweep directory (created if missing; a rerun skips its complete "
+                       "members); required unless --dry-run")
+    sweep.add_argument("--workers", type=_int_at_least(1, "workers"), metavar="N",
+                       help="worker processes of the local cluster (default: one per core, here "
+                            f"{__import__('os').cpu_count()}); each gets cores/N Taichi threads")
+    sweep.add_argument("--scheduler", metavar="ADDRESS", help="run on the Dask cluster at this scheduler address "
+                       "(tcp://host:8786) instead of a local one; its workers must see DIR")
+    sweep.add_argument("--dry-run", action="store_true", help="print the member table and the estimated work "
+                       "(pixels × steps), then exit")
+    sweep.add_argument("--quiet", action="store_true", help="no progress display")
+
     figures = sub.add_parser(
         "figures", help="write the thesis's figure set for a saved run",
         description="Write the figure set (snapshots, αH/βD/J, moments, moment errors, distances to the stationary "
-                    "points) of a run saved by `kltaichi run` into DIR.")
+                    "points) of a run saved by `kltaichi run` into DIR; for a sweep directory (`kltaichi sweep`), "
+                    "the sweep's figures.")
     figures.add_argument("directory", metavar="DIR", help="output directory of a previous `kltaichi run`")
     figures.add_argument("--format", choices=["png", "pdf"], default="png", help="file format (default png)")
 
@@ -293,9 +315,54 @@ def cmd_render(args) -> int:
     return 0
 
 
+def cmd_sweep(args) -> int:
+    from .sweep import SweepError, dry_run_table, load_sweep, run_sweep
+
+    try:
+        sweep = load_sweep(args.sweep)
+    except SweepError as exc:
+        raise InputError(str(exc)) from None
+    if args.dry_run:
+        print(dry_run_table(sweep))
+        return 0
+    if not args.out:
+        raise InputError("--out: missing; give the sweep directory (or use --dry-run)")
+    from .sweep import check_sweep_directory
+
+    out = Path(args.out)
+    try:
+        check_sweep_directory(out)
+    except SweepError as exc:
+        raise InputError(str(exc)) from None
+    try:
+        rows = run_sweep(sweep, out, workers=args.workers, scheduler=args.scheduler, progress=not args.quiet)
+    except KeyboardInterrupt:
+        print(f"kltaichi: sweep interrupted; finished members are in {out}/runs, rerun the same command to go on",
+              file=sys.stderr)
+        return 130
+    failed = [r for r in rows if r["status"] != "ok"]
+    if not args.quiet:
+        print(f"kltaichi sweep: {len(rows) - len(failed)} of {len(rows)} members ok → {out}/results.csv")
+    for r in failed:
+        print(f"kltaichi: member {r['name']} failed: {r['error']}", file=sys.stderr)
+    return 0
+
+
 def cmd_figures(args) -> int:
     from . import backend
     from .figures import write_figures
+
+    if (Path(args.directory) / "sweep.toml").is_file():
+        from .sweep import SweepError, read_sweep_directory
+        from .sweep_figures import write_sweep_figures
+
+        try:
+            axes, mode, rows = read_sweep_directory(args.directory)
+        except SweepError as exc:
+            raise InputError(str(exc)) from None
+        for path in write_sweep_figures(args.directory, axes, mode, rows, args.format):
+            print(f"kltaichi figures: {path}")
+        return 0
 
     trajectory = _load_run(args.directory)
     backend.init("cpu")
@@ -312,6 +379,8 @@ def main(argv=None) -> int:
             return cmd_run(args)
         if args.command == "resume":
             return cmd_resume(args)
+        if args.command == "sweep":
+            return cmd_sweep(args)
         if args.command == "render":
             return cmd_render(args)
         if args.command == "figures":

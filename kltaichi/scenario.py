@@ -571,6 +571,12 @@ def scenario_to_dict(s: Scenario) -> dict:
     return d
 
 
+def _toml_key(k) -> str:
+    """A TOML key: bare when it can be, else a quoted string (dotted scenario keys, member names)."""
+    k = str(k)
+    return k if k and all(c.isascii() and (c.isalnum() or c in "_-") for c in k) else _toml_value(k)
+
+
 def _toml_value(v) -> str:
     if isinstance(v, bool):
         return "true" if v else "false"
@@ -583,16 +589,16 @@ def _toml_value(v) -> str:
     if isinstance(v, (list, tuple)):
         return "[" + ", ".join(_toml_value(x) for x in v) + "]"
     if isinstance(v, dict):
-        return "{" + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items()) + "}"
+        return "{" + ", ".join(f"{_toml_key(k)} = {_toml_value(x)}" for k, x in v.items()) + "}"
     raise TypeError(f"cannot write {type(v).__name__} to TOML")
 
 
 def dumps_toml(d: dict, prefix: str = "") -> str:
     """Minimal TOML writer for nested tables of numbers, strings, booleans and lists."""
-    scalars = [f"{k} = {_toml_value(v)}" for k, v in d.items() if not isinstance(v, dict)]
+    scalars = [f"{_toml_key(k)} = {_toml_value(v)}" for k, v in d.items() if not isinstance(v, dict)]
     lines = ([f"[{prefix}]"] if prefix and scalars else []) + scalars
     for k, v in d.items():
         if isinstance(v, dict):
-            sub = dumps_toml(v, f"{prefix}.{k}" if prefix else k)
+            sub = dumps_toml(v, f"{prefix}.{_toml_key(k)}" if prefix else _toml_key(k))
             lines += ["", sub] if lines else [sub]
     return "\n".join(lines)

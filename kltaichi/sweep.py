@@ -258,6 +258,17 @@ def read_results(directory: Path) -> list[dict]:
         return list(csv.DictReader(fh))
 
 
+def read_sweep_directory(directory) -> tuple[dict, str, list[dict]]:
+    """(axes, mode, rows) of a sweep directory, from its sweep.toml and results.csv."""
+    directory = Path(directory)
+    try:
+        resolved = tomllib.loads((directory / "sweep.toml").read_text(encoding="utf-8"))["sweep"]
+        rows = read_results(directory)
+        return resolved["axes"], resolved["mode"], rows
+    except (OSError, KeyError, ValueError, UnicodeDecodeError) as exc:
+        raise SweepError(f"{directory}: not a readable sweep directory ({type(exc).__name__}: {exc})") from None
+
+
 def check_sweep_directory(directory: Path) -> None:
     if directory.exists() and not directory.is_dir():
         raise SweepError(f"--out: {directory} exists and is not a directory; choose another path")
@@ -291,6 +302,8 @@ def run_sweep(sweep: Sweep, directory, workers: int | None = None, scheduler: st
         else:
             todo.append(m)
     skipped = len(rows)
+    if skipped and not todo and progress:
+        print(f"sweep: all {skipped} members already complete, skipped")
     write_results(directory, sweep, rows)
     if todo:
         _run_on_dask(sweep, directory, todo, rows, workers, scheduler, progress, skipped)
@@ -298,7 +311,7 @@ def run_sweep(sweep: Sweep, directory, workers: int | None = None, scheduler: st
     try:
         from .sweep_figures import write_sweep_figures
 
-        write_sweep_figures(directory, sweep, rows)
+        write_sweep_figures(directory, sweep.axes, sweep.mode, rows)
     except Exception as exc:  # noqa: BLE001 - a figure never loses the results
         import sys
 

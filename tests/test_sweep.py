@@ -1,0 +1,210 @@
+"""Sweeps (kltaichi.sweep, `kltaichi sweep`) on a LocalCluster of 2 workers at small resolution, the
+`--set` overrides, and the convergence metrics every summary carries."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from kltaichi.scenario import ScenarioError, load_scenario, parse_assignment
+from kltaichi.simulate import convergence_metrics, run
+from kltaichi.sweep import SweepError, load_sweep, run_sweep
+from kltaichi.sweep_figures import power_law
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENARIOS = ROOT / "scenarios"
+
+
+def sweep_file(path: Path, axes: str, extra_set: str = "", mode: str = "product", repeats: int = 1) -> Path:
+    path.write_text(f'''[sweep]
+base = "{SCENARIOS / 'thesis_5_2_1_multi.toml'}"
+mode = "{mode}"
+repeats = {repeats}
+[sweep.axes]
+{axes}
+[sweep.set]
+"time.t_end" = 4.0
+"workspace.resolution" = 100
+"output.video" = false
+"output.figures" = false
+{extra_set}
+''')
+    return path
+
+
+def cli(*args, timeout=600):
+    env = dict(os.environ, KLTAICHI_ARCH="cpu")
+    return subprocess.run([sys.executable, "-m", "kltaichi.cli", *map(str, args)], capture_output=True, text=True,
+                          timeout=timeout, env=env, cwd=ROOT)
+
+
+def read_csv(path: Path) -> list[dict]:
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+@pytest.fixture(scope="module")
+def four(tmp_path_factory):
+    """A 2 × 2 sweep run once on 2 workers: (sweep, directory, rows)."""
+    base = tmp_path_factory.mktemp("sweep")
+    sweep = load_sweep(sweep_file(base / "four.toml", '"law.gain" = [0.5, 1.0]\n"law.alpha" = [5.0, 10.0]'))
+    rows = run_sweep(sweep, base / "out", workers=2, progress=False)
+    return sweep, base / "out", rows
+
+
+def test_four_member_sweep_rows(four):
+    sweep, out, _ = four
+    rows = read_csv(out / "results.csv")
+    assert [r["name"] for r in rows] == [m.name for m in sweep.members]
+    assert [(float(r["law.gain"]), float(r["law.alpha"])) for r in rows] == [(0.5, 5.0), (0.5, 10.0), (1.0, 5.0),
+                                                                             (1.0, 10.0)]
+    for r in rows:
+        assert r["status"] == "ok" and r["error"] == "" and r["repeat"] == "0" and int(r["steps"]) == 20
+        assert float(r["ms_per_step"]) > 0 and float(r["H_times_n"]) == pytest.approx(8 * float(r["H"]))
+    assert rows[0]["J"] != rows[3]["J"]
+    assert (out / "sweep.toml").is_file() and (out / "sweep_law_gain.png").is_file()
+    assert (out / "sweep_heatmap.png").is_file()
+    assert sorted(p.name for p in (out / "runs").iterdir()) == [m.name for m in sweep.members]
+
+
+def test_each_member_equals_its_own_run(four, tmp_path):
+    """A member's record is bit for bit the record of `run` on its resolved scenario (its directory's
+    scenario.toml), though the worker ran it with 1 Taichi thread and a reused grid."""
+    sweep, out, _ = four
+    for m in sweep.members:
+        scenario = load_scenario(out / "runs" / m.name / "scenario.toml")
+        run(scenario, tmp_path / m.name)
+        with h5py.File(out / "runs" / m.name / "trajectory.h5") as a, h5py.File(tmp_path / m.name / "trajectory.h5") as b:
+            assert sorted(a) == sorted(b)
+            for key in a:
+                np.testing.assert_array_equal(a[key][:], b[key][:], err_msg=f"{m.name}: {key}")
+
+
+def test_rerun_skips_complete_members_and_reruns_changed_ones(four, tmp_path):
+    sweep, out, _ = four
+    stamps = {m.name: (out / "runs" / m.name / "trajectory.h5").stat().st_mtime_ns for m in sweep.members}
+    rows = run_sweep(sweep, out, workers=2, progress=False)
+    assert [r["status"] for r in rows] == ["ok"] * 4
+    assert stamps == {m.name: (out / "runs" / m.name / "trajectory.h5").stat().st_mtime_ns for m in sweep.members}
+    # a changed base value: the same member names, other scenarios, so nothing may be skipped
+    from kltaichi.sweep import completed
+
+    changed = load_sweep(sweep_file(tmp_path / "changed.toml", '"law.gain" = [0.5, 1.0]\n"law.alpha" = [5.0, 10.0]',
+                                    '"law.beta" = 1.0e4'))
+    assert [m.name for m in changed.members] == [m.name for m in sweep.members]
+    assert not any(completed(m, out / "runs" / m.name) for m in changed.members)
+    assert all(completed(m, out / "runs" / m.name) for m in sweep.members)
+
+
+def test_sweep_figures_from_the_directory(four):
+    _, out, _ = four
+    (out / "sweep_law_alpha.png").unlink()
+    res = cli("figures", out)
+    assert res.returncode == 0, res.stderr
+    assert (out / "sweep_law_alpha.png").is_file() and "sweep_law_alpha.png" in res.stdout
+
+
+def test_an_invalid_member_refuses_the_sweep(tmp_path):
+    path = sweep_file(tmp_path / "bad.toml", '"law.gain" = [1.0, -1.0]')
+    res = cli("sweep", path, "--out", tmp_path / "out")
+    assert res.returncode == 2
+    line = res.stderr.strip()
+    assert "\n" not in line and "member 1 (law.gain=-1.0): law.gain: must be > 0" in line, line
+    assert not (tmp_path / "out").exists()
+    for axes, message in (('"law.gian" = [1.0]', "law.gian: unknown key"),
+                          ('"law.gain" = []', "must be a non-empty list"),
+                          ('"law.gain" = [1.0, 2.0]\n"law.alpha" = [1.0]', None)):
+        path = sweep_file(tmp_path / "bad.toml", axes, mode="zip")
+        res = cli("sweep", path, "--out", tmp_path / "out")
+        assert res.returncode == 2 and not (tmp_path / "out").exists(), res.stderr
+        assert message is None or message in res.stderr, res.stderr
+    assert "needs axes of equal length" in res.stderr
+    with pytest.raises(SweepError, match="sweep.mode"):
+        load_sweep(sweep_file(tmp_path / "m.toml", '"law.gain" = [1.0]', mode="grid"))
+
+
+def test_a_member_that_fails_at_run_time_is_recorded(tmp_path):
+    """gain = 1e12 commands an impossible speed: that member is `failed` with the reason, the others finish."""
+    path = sweep_file(tmp_path / "wild.toml", '"law.gain" = [1.0, 1.0e12, 2.0]')
+    res = cli("sweep", path, "--out", tmp_path / "out", "--workers", 2, "--quiet")
+    assert res.returncode == 0, res.stderr
+    rows = read_csv(tmp_path / "out" / "results.csv")
+    assert [r["status"] for r in rows] == ["ok", "failed", "ok"]
+    assert "diverged at step 0" in rows[1]["error"] and "beyond any reachable speed" in rows[1]["error"]
+    assert "member 001_gain=1e12 failed" in res.stderr or "failed" in res.stderr
+
+
+def test_repeats_change_the_seed_and_dry_run(tmp_path):
+    path = tmp_path / "rep.toml"
+    path.write_text(f'''[sweep]
+base = "{SCENARIOS / 'scale_500.toml'}"
+repeats = 2
+[sweep.axes]
+"agents.count" = [20, 40]
+''')
+    sweep = load_sweep(path)
+    assert [(m.values["agents.count"], m.repeat, m.scenario.agents.seed) for m in sweep.members] == \
+        [(20, 0, 7), (20, 1, 8), (40, 0, 7), (40, 1, 8)]
+    res = cli("sweep", path, "--dry-run")
+    assert res.returncode == 0 and "4 members" in res.stdout and "pixel-steps" in res.stdout
+    assert "001_count=20_r1" in res.stdout
+
+
+# ---------------------------------------------------------------------------------------------- --set
+def test_set_overrides_are_validated_like_the_file(tmp_path):
+    assert parse_assignment("law.gain=2") == ("law.gain", 2)
+    assert parse_assignment("law.kind=autonomous") == ("law.kind", "autonomous")
+    assert parse_assignment("agents.region=[1, 2, 3, 4]") == ("agents.region", [1, 2, 3, 4])
+    assert parse_assignment('output.video = false') == ("output.video", False)
+    s = load_scenario(SCENARIOS / "scale_500.toml")
+    t = s.with_overrides({"law.gain": 2.0, "agents.count": 30, "time.t_end": 10.0})
+    assert (t.law.gain, t.agents.count, t.time.t_end) == (2.0, 30, 10.0)
+    for overrides, message in (({"law.gain": "fast"}, "law.gain: must be a number"),
+                               ({"law.gain": -1.0}, "law.gain: must be > 0"),
+                               ({"law.gian": 1.0}, "law.gian: unknown key"),
+                               ({"law": 1.0}, "law: is a section"),
+                               ({"law.gain.x": 1.0}, "law.gain: is a value, not a section"),
+                               ({"": 1.0}, "not a dotted scenario key")):
+        with pytest.raises(ScenarioError, match=message):
+            s.with_overrides(overrides)
+    out = tmp_path / "o"
+    for args, message in ((("--set", "law.gain=fast"), "with --set law.gain=fast: law.gain: must be a number"),
+                          (("--set", "gain"), "must look like KEY=VALUE"),
+                          (("--set", "law.gian=1"), "law.gian: unknown key")):
+        res = cli("run", SCENARIOS / "thesis_5_1.toml", "--out", out, *args)
+        assert res.returncode == 2 and message in res.stderr and len(res.stderr.strip().splitlines()) == 1, res.stderr
+        assert not out.exists()
+
+
+# ---------------------------------------------------------------------------------------------- metrics
+def test_convergence_metrics_against_hand_computed_series():
+    t = np.arange(11) * 0.5
+    D = np.array([1.0, 0.5, 0.1, 0.01, 2e-3, 9e-4, 5e-4, 2e-3, 1e-4, 1e-4, 1e-4])
+    J = np.array([100.0, 50.0, 20.0, 12.0, 10.5, 10.2, 9.95, 10.05, 10.0, 10.0, 10.0])
+    H = np.full(11, 3.0)
+    dist = np.array([5.0, 4.0, 3.0, 1.0, 0.5, 0.2, 0.1, 0.05, 0.02, 0.01, 0.01])
+    m = convergence_metrics(t, D, J, H, dist, 8, (0.0, 150.0, 0.0, 150.0))
+    radius = np.sqrt(150.0 * 150.0 / (np.pi * 8))  # 29.9: 1% is 0.299
+    assert m["t_D"] == 2.5  # first D ≤ 1e-3 (it rises again after, still the first time)
+    assert m["t_centroid"] == 2.5 and dist[5] <= 0.01 * radius < dist[4]
+    assert m["t_J_settled"] == 3.0  # |J − 10| ≤ 0.1 from t = 3.0 on (10.2 at t = 2.5 is outside the band)
+    assert m["H_times_n"] == 24.0
+    never = convergence_metrics(t, np.ones(11), J, H, dist * 100, 8, (0, 150, 0, 150))
+    assert never["t_D"] is None and never["t_centroid"] is None
+
+
+def test_power_law_fit():
+    x = np.array([25, 50, 100, 200, 500, 1000, 2000], float)
+    rng = np.random.default_rng(0)
+    y = 3.0 * x ** 1.5 * np.exp(rng.normal(0, 0.01, x.size))
+    a, ci, c = power_law(np.repeat(x, 3), np.repeat(y, 3))
+    assert a == pytest.approx(1.5, abs=0.02) and 0 < ci < 0.02 and c == pytest.approx(3.0, rel=0.1)
+    assert power_law([1, 1, 1], [1, 2, 3]) is None
