@@ -29,6 +29,7 @@ bench: $(VENV)/.installed-test
 	$(BIN)/kltaichi bench cells
 	$(BIN)/kltaichi bench accuracy
 	$(BIN)/kltaichi bench record
+	$(BIN)/kltaichi bench sweep
 
 clean:
 	rm -rf $(VENV) out .pytest_cache

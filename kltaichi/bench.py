@@ -15,6 +15,9 @@ to rounding), with the ms per call of each (median of ``--repeats`` after a warm
 reference; then, from the midpoint rule's observed order, the resolution (and the time per call, scaled
 by the pixel count) at which it would reach the sub-pixel rule's error at 600².
 
+``sweep``: ``--members`` thesis-size runs as a sweep on one and on two workers of a LocalCluster (the
+speed-up of running members side by side, each worker with cores / workers Taichi threads).
+
 ``record``: what the streamed record costs. Memory: the peak resident size of a separate process that runs
 ``--record-size`` (default 1000 agents at 300², the scale scenario's weights) for each of ``--steps``
 (default 300 and 3000), streamed into trajectory.h5 as ``kltaichi run`` does, and kept in memory as
@@ -263,6 +266,35 @@ def bench_record(size, steps_list, repeats: int, t_end: float | None = None, out
             print(f"thesis_5_2_1_multi {name:<36} {med:7.3f} s  ({med / ref:.3f}× in memory)", file=out)
 
 
+def bench_sweep(members: int, resolution: int, steps: int, out=sys.stdout):
+    """A sweep of ``members`` thesis-size runs (thesis_5_2_1_multi over the gain) on 1 and on 2 workers of a
+    LocalCluster, in that order, each from an empty directory: wall time (cluster start included)."""
+    import tempfile
+    from pathlib import Path
+
+    from kltaichi.sweep import load_sweep, run_sweep
+
+    root = Path(__file__).resolve().parents[1] / "scenarios"
+    gains = [round(0.5 * 1.5 ** i, 4) for i in range(members)]
+    print(f"kltaichi bench sweep: {members} members of thesis_5_2_1_multi ({resolution}², {steps} steps, gain "
+          f"{gains}), LocalCluster, wall time from an empty directory", file=out)
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        path = tmp / "bench.toml"
+        path.write_text(f'[sweep]\nbase = "{root / "thesis_5_2_1_multi.toml"}"\n[sweep.axes]\n"law.gain" = {gains}\n'
+                        f'[sweep.set]\n"time.t_end" = {steps * 0.2}\n"workspace.resolution" = {resolution}\n'
+                        f'"output.video" = false\n"output.figures" = false\n')
+        sweep = load_sweep(path)
+        times = {}
+        for workers in (1, 2):
+            t0 = time.perf_counter()
+            rows = run_sweep(sweep, tmp / f"w{workers}", workers=workers, progress=False)
+            times[workers] = time.perf_counter() - t0
+            ok = sum(r["status"] == "ok" for r in rows)
+            print(f"  --workers {workers}: {times[workers]:7.1f} s  ({ok}/{len(rows)} members ok)", file=out)
+        print(f"speed-up of 2 workers over 1: {times[1] / times[2]:.2f}×", file=out)
+
+
 def _size(text: str):
     try:
         (n, res), = parse_sizes(text)
@@ -272,10 +304,15 @@ def _size(text: str):
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("what", choices=["cells", "accuracy", "record"],
+    parser.add_argument("what", choices=["cells", "accuracy", "record", "sweep"],
                         help="what to benchmark: 'cells' = the grid engine's speed against the NumPy/SciPy "
                              "reference; 'accuracy' = the midpoint and sub-pixel rules against exact polygons; "
-                             "'record' = the streamed record's peak memory and time")
+                             "'record' = the streamed record's peak memory and time; 'sweep' = a 4-member sweep "
+                             "on 2 workers against 1")
+    parser.add_argument("--members", type=int, default=4, metavar="M",
+                        help="sweep: members of the benchmark sweep (default 4)")
+    parser.add_argument("--member-size", type=_int_list, default=(600, 500), metavar="RES,STEPS",
+                        help="sweep: grid pixels along x and steps of each member (default 600,500)")
     parser.add_argument("--steps", type=_int_list, default=(300, 3000), metavar="S,S,...",
                         help="record: run lengths in steps for the peak-memory comparison (default 300,3000)")
     parser.add_argument("--record-size", type=_size, default=(1000, 300), metavar="NxRES",
@@ -325,6 +362,12 @@ def run(args) -> int:
             print("kltaichi bench: error: --resolutions must increase and be ≥ 2, --repeats ≥ 1", file=sys.stderr)
             return 2
         bench_accuracy(args.agents, args.resolutions, args.repeats)
+        return 0
+    if args.what == "sweep":
+        if len(args.member_size) != 2:
+            print("kltaichi bench: error: --member-size must be RES,STEPS", file=sys.stderr)
+            return 2
+        bench_sweep(args.members, *args.member_size)
         return 0
     if args.what == "record":
         bench_record(args.record_size, args.steps, max(1, args.repeats), args.t_end)

@@ -335,6 +335,11 @@ def cmd_sweep(args) -> int:
     except SweepError as exc:
         raise InputError(str(exc)) from None
     try:
+        import distributed  # noqa: F401
+    except ImportError:
+        raise InputError("kltaichi sweep runs on Dask, which is not installed; install it with "
+                         "pip install 'kltaichi[sweep]'") from None
+    try:
         rows = run_sweep(sweep, out, workers=args.workers, scheduler=args.scheduler, progress=not args.quiet)
     except KeyboardInterrupt:
         print(f"kltaichi: sweep interrupted; finished members are in {out}/runs, rerun the same command to go on",

@@ -42,3 +42,11 @@ def test_bench_record_runs():
     assert "peak RSS" in lines[0] and lines[2].split()[0] == "5" and lines[3].split()[0] == "20"
     assert "peak RSS growth from 5 to 20 steps" in lines[4]
     assert [line.split("×")[0].split()[-1] for line in lines[5:8]][0].startswith("(1.000")
+
+
+def test_bench_sweep_runs():
+    res = subprocess.run([sys.executable, "-m", "kltaichi.bench", "sweep", "--members", "2", "--member-size", "64,5"],
+                         capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr
+    lines = res.stdout.splitlines()
+    assert "--workers 1" in lines[1] and "(2/2 members ok)" in lines[2] and "speed-up of 2 workers over 1" in lines[3]
