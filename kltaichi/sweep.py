@@ -188,9 +188,17 @@ def run_member(tree: dict, name: str, directory: str, threads: int | None) -> di
     try:
         scenario = scenario_from_dict(tree, name=name)
         grid = _worker_grid(scenario, threads)
-        from .simulate import run
+        from .simulate import resume, run
 
-        trajectory = run(scenario, directory, grid=grid)
+        trajectory = None
+        if (Path(directory) / record.CHECKPOINT).exists():  # interrupted earlier: continue it if it is this member
+            try:
+                if record.read_checkpoint(directory)["scenario_hash"] == record.scenario_hash(scenario):
+                    trajectory = resume(directory, grid=grid)
+            except record.RunFileError:
+                trajectory = None
+        if trajectory is None:
+            trajectory = run(scenario, directory, grid=grid)
         if trajectory.info.get("status") == "diverged":
             return {"status": "failed", "error": f"diverged at step {trajectory.info['diverged_step']}: "
                                                  f"{trajectory.info['diverged_reason']}"}
