@@ -159,7 +159,11 @@ class Scenario:
         way to change a scenario: ``dataclasses.replace`` skips the validation."""
         d = scenario_to_dict(self)
         changes = dict(overrides or {})
-        used = [f"--set {k}={_toml_value(v) if not isinstance(v, str) else v}" for k, v in changes.items()]
+        def shown(v):  # as the user typed it, with control characters escaped so the message stays one line
+            text = v if isinstance(v, str) else _toml_value(v)
+            return text if text.isprintable() else text.encode("unicode_escape").decode("ascii")
+
+        used = [f"--set {shown(str(k))}={shown(v)}" for k, v in changes.items()]
         if resolution is not None:
             changes["workspace.resolution"] = resolution
             used.append(f"--resolution {resolution}")

@@ -109,3 +109,53 @@ def test_random_bytes_and_corrupted_files(tmp_path_factory, data):
     path = tmp_path_factory.mktemp("fuzz") / "scenario.toml"
     path.write_bytes(data)
     outcome(lambda: load_scenario(path))
+
+
+# ---------------------------------------------------------------------------------------------- sweeps, --set
+from kltaichi.scenario import parse_assignment  # noqa: E402
+from kltaichi.sweep import Sweep, SweepError, load_sweep  # noqa: E402
+
+SWEEP_KEYS = ["base", "mode", "repeats", "axes", "set", "extra"]
+DOTTED = sorted({".".join(p) for p in PATHS} | {"law.gian", "laws.gain", "agents", "x.y.z", ""})
+sweep_values = st.one_of(st.lists(values, max_size=3), values)
+sweep_tables = st.fixed_dictionaries(
+    {}, optional={"base": st.one_of(st.sampled_from([str(p) for p in SHIPPED] + ["../missing.toml", ""]), values),
+                  "mode": st.one_of(st.sampled_from(["product", "zip", "grid"]), values),
+                  "repeats": st.one_of(st.integers(-2, 3), values),
+                  "axes": st.one_of(st.dictionaries(st.sampled_from(DOTTED), sweep_values, max_size=3), values),
+                  "set": st.one_of(st.dictionaries(st.sampled_from(DOTTED), values, max_size=3), values),
+                  "extra": values})
+
+
+@FUZZ
+@given(st.one_of(st.fixed_dictionaries({"sweep": sweep_tables}), trees))
+def test_random_sweep_files(tmp_path_factory, tree):
+    from kltaichi.scenario import dumps_toml
+
+    try:
+        text = dumps_toml(tree)
+    except TypeError:
+        return  # not writable as TOML (e.g. a None): not a file a user can have
+    path = tmp_path_factory.mktemp("sweep") / "sweep.toml"
+    path.write_text(text)
+    try:
+        sweep = load_sweep(path)
+    except SweepError as exc:
+        assert str(exc) and "\n" not in str(exc), str(exc)
+        return
+    assert isinstance(sweep, Sweep) and sweep.members
+    assert all(isinstance(m.scenario, Scenario) for m in sweep.members)
+
+
+@FUZZ
+@given(st.integers(0, len(SHIPPED) - 1), st.lists(st.tuples(st.sampled_from(DOTTED), st.one_of(
+    st.text(max_size=12), st.sampled_from(["2", "-1", "nan", "inf", "[1, 2]", "true", "fast", '"x"', "{a = 1}",
+                                           "1e400", "[[1, 2], [3]]"]))), min_size=1, max_size=4))
+def test_random_set_overrides(index, assignments):
+    scenario = load_scenario(SHIPPED[index])
+
+    def read():
+        overrides = dict(parse_assignment(f"{key}={raw}") for key, raw in assignments)
+        return scenario.with_overrides(overrides)
+
+    outcome(read)
