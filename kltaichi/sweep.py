@@ -247,11 +247,16 @@ def member_row(sweep: Sweep, member: Member, outcome: dict, directory: Path) -> 
             "ms_host_law": split.get("host_law")}
     for key in RESULT_SCALARS:
         row[key] = flat.get(key)
+    for key, value in flat.items():  # every other scalar of the summary
+        if key not in row and (value is None or isinstance(value, (int, float))):
+            row[key] = value
     return row
 
 
 def write_results(directory: Path, sweep: Sweep, rows: list) -> None:
     keys = ["member", "name", *sweep.axes, "repeat", "status", "error", *RESULT_SCALARS]
+    for row in rows:
+        keys += [k for k in row if k not in keys]
     text = io.StringIO()
     writer = csv.DictWriter(text, fieldnames=keys, lineterminator="\n", extrasaction="ignore")
     writer.writeheader()

@@ -88,7 +88,7 @@ def axis_figure(rows: list[dict], axis: str):
             ax.legend(fontsize=6, frameon=False)
         ax.set_title(label, fontsize=8)
         ax.set_xlabel(axis, fontsize=7)
-        ax.tick_params(labelsize=6)
+        ax.tick_params(which="both", labelsize=6)
         ax.grid(True, which="both", alpha=0.25)
     for ax in axes[len(METRICS):]:
         ax.set_visible(False)
