@@ -111,7 +111,13 @@ def heatmap_figure(rows: list[dict], axes_keys: list[str], axes_values: dict):
                 vals = [v for v in vals if v is not None]
                 if vals:
                     grid[j, i] = float(np.median(vals))
-        image = ax.imshow(grid, origin="lower", aspect="auto", cmap="viridis")
+        finite = grid[np.isfinite(grid)]
+        norm = None
+        if finite.size and finite.min() > 0 and finite.max() >= 10 * finite.min():  # a wide range: log colours
+            from matplotlib.colors import LogNorm
+
+            norm = LogNorm(finite.min(), finite.max())
+        image = ax.imshow(grid, origin="lower", aspect="auto", cmap="viridis", norm=norm)
         ax.set_xticks(range(len(vx)), [f"{v:g}" for v in vx], fontsize=6)
         ax.set_yticks(range(len(vy)), [f"{v:g}" for v in vy], fontsize=6)
         ax.set_xlabel(kx, fontsize=7)
