@@ -210,19 +210,14 @@ class VoronoiGrid(LabellingMixin, MethodChoiceMixin):
                   self.extent[2], self.h)
         overflow = 0
         if quadrature == "midpoint":
-            k["reduce_blocks"](*shared)
+            k["midpoint_integrals"](*shared, self._out, self._nblocks)
         else:
-            self._overflow[0] = 0
             buckets = self._buckets(pos)
             if self._cuts is None:
                 self._cuts = ti.ndarray(ti.i32, self.nx * self.ny)
-            k["reduce_subpixel_blocks"](*shared, self._cuts, self._cut_count, *buckets)
-            k["cut_blocks"](self._labels[self._cur], kpos, g, self._sums, self._stamps, self._rows, self._stamp,
-                            self._rows_per_block, n, self.nx, self.extent[0], self.extent[2], self.h,
-                            *buckets, self._overflow, self._cuts, self._cut_count, self._nblocks)
+            k["subpixel_integrals"](*shared, self._cuts, self._cut_count, *buckets, self._overflow, self._out,
+                                    self._nblocks)
             overflow = int(self._overflow[0])
-        k["combine_blocks"](self._sums, self._stamps, self._count, self._rows, self._radius2, self._neighbour2,
-                            self._out, n, self._stamp, self._nblocks)
         ti.sync()
         self.timings["labelling"] += t1 - t0
         self.timings["reduction"] += time.perf_counter() - t1

@@ -83,9 +83,9 @@ def reduction_kernels(real) -> dict:
         if d2 < neighbour2[c]:
             ti.atomic_min(neighbour2[c], d2)
 
-    @ti.kernel
-    def reduce_blocks(labels: ivec, pos: rvec, g: rvec, sums: rvec, stamps: ivec, count: ivec, rows: ivec,
-                      radius2: rvec, neighbour2: rvec, stamp: ti.i32, rows_per_block: ti.i32, n: ti.i32,
+    @ti.func
+    def reduce_blocks_body(labels: ti.template(), pos: ti.template(), g: ti.template(), sums: ti.template(), stamps: ti.template(), count: ti.template(), rows: ti.template(),
+                      radius2: ti.template(), neighbour2: ti.template(), stamp: ti.i32, rows_per_block: ti.i32, n: ti.i32,
                       nx: ti.i32, ny: ti.i32, x0: real, y0: real, h: real):
         """Fused per-cell sums of φ_d, qφ_d, ‖q−p_i‖²φ_d, ‖q−p_i‖²∂φ_d/∂t (docs/model.md §2; eqs. 4.7, 4.8, 4.33,
         4.34–4.35) by the midpoint rule.
@@ -629,11 +629,11 @@ def reduction_kernels(real) -> dict:
                 lab = here
         return lab
 
-    @ti.kernel
-    def reduce_subpixel_blocks(labels: ivec, pos: rvec, g: rvec, sums: rvec, stamps: ivec, count: ivec, rows: ivec,
-                               radius2: rvec, neighbour2: rvec, stamp: ti.i32, rows_per_block: ti.i32, n: ti.i32,
-                               nx: ti.i32, ny: ti.i32, x0: real, y0: real, h: real, cuts: ivec, cut_count: ivec,
-                               bstart: ivec, bids: ivec, nbx: ti.i32, nby: ti.i32, bx0: real, by0: real,
+    @ti.func
+    def reduce_subpixel_blocks_body(labels: ti.template(), pos: ti.template(), g: ti.template(), sums: ti.template(), stamps: ti.template(), count: ti.template(), rows: ti.template(),
+                               radius2: ti.template(), neighbour2: ti.template(), stamp: ti.i32, rows_per_block: ti.i32, n: ti.i32,
+                               nx: ti.i32, ny: ti.i32, x0: real, y0: real, h: real, cuts: ti.template(), cut_count: ti.template(),
+                               bstart: ti.template(), bids: ti.template(), nbx: ti.i32, nby: ti.i32, bx0: real, by0: real,
                                bside: real):
         """Per-cell sums of φ_d, qφ_d, ‖q−p_i‖²φ_d, ‖q−p_i‖²∂φ_d/∂t (eqs. 4.7, 4.8, 4.33, 4.34–4.35) by the
         sub-pixel rule (docs/model.md §2.1).
@@ -721,11 +721,11 @@ def reduction_kernels(real) -> dict:
                     i += 1
             cut_count[b] = ncut
 
-    @ti.kernel
-    def cut_blocks(labels: ivec, pos: rvec, g: rvec, sums: rvec, stamps: ivec, rows: ivec, stamp: ti.i32,
-                   rows_per_block: ti.i32, n: ti.i32, nx: ti.i32, x0: real, y0: real, h: real, bstart: ivec,
-                   bids: ivec, nbx: ti.i32, nby: ti.i32, bx0: real, by0: real, bside: real, overflow: ivec,
-                   cuts: ivec, cut_count: ivec, nblocks: ti.i32):
+    @ti.func
+    def cut_blocks_body(labels: ti.template(), pos: ti.template(), g: ti.template(), sums: ti.template(), stamps: ti.template(), rows: ti.template(), stamp: ti.i32,
+                   rows_per_block: ti.i32, n: ti.i32, nx: ti.i32, x0: real, y0: real, h: real, bstart: ti.template(),
+                   bids: ti.template(), nbx: ti.i32, nby: ti.i32, bx0: real, by0: real, bside: real, overflow: ti.template(),
+                   cuts: ti.template(), cut_count: ti.template(), nblocks: ti.i32):
         """The second pass of the sub-pixel rule: every pixel that :func:`reduce_subpixel_blocks` listed
         as possibly cut, block by block in the order listed (so the sums stay deterministic), through
         :func:`cut_pixel`; one that no boundary crosses gets h²g + (h⁴/24)Δg at its centre. A separate
@@ -746,9 +746,9 @@ def reduction_kernels(real) -> dict:
                                             pos[2 * c], pos[2 * c + 1])
                     add_slot(sums, stamps, b * n + c, stamp, vals)
 
-    @ti.kernel
-    def combine_blocks(sums: rvec, stamps: ivec, count: ivec, rows: ivec, radius2: rvec, neighbour2: rvec,
-                       out: rvec, n: ti.i32, stamp: ti.i32, nblocks: ti.i32):
+    @ti.func
+    def combine_blocks_body(sums: ti.template(), stamps: ti.template(), count: ti.template(), rows: ti.template(), radius2: ti.template(), neighbour2: ti.template(),
+                       out: ti.template(), n: ti.i32, stamp: ti.i32, nblocks: ti.i32):
         """Add each cell's block partials in increasing block order; reset the per-cell counters.
 
         out[9a + k]: k = 0..4 the five sums, 5 pixel count, 6 run count, 7 max r², 8 min neighbour d².
@@ -780,7 +780,34 @@ def reduction_kernels(real) -> dict:
             radius2[a] = 0.0
             neighbour2[a] = big
 
-    kernels = dict(reduce_blocks=reduce_blocks, reduce_subpixel_blocks=reduce_subpixel_blocks, cut_blocks=cut_blocks,
-                   combine_blocks=combine_blocks)
+    @ti.kernel
+    def midpoint_integrals(labels: ivec, pos: rvec, g: rvec, sums: rvec, stamps: ivec, count: ivec, rows: ivec,
+                           radius2: rvec, neighbour2: rvec, stamp: ti.i32, rows_per_block: ti.i32, n: ti.i32,
+                           nx: ti.i32, ny: ti.i32, x0: real, y0: real, h: real, out: rvec, nblocks: ti.i32):
+        """The midpoint rule's cell integrals in one launch: :func:`reduce_blocks_body`, then
+        :func:`combine_blocks_body` (each a parallel loop; the second starts when the first is done)."""
+        reduce_blocks_body(labels, pos, g, sums, stamps, count, rows, radius2, neighbour2, stamp, rows_per_block, n,
+                           nx, ny, x0, y0, h)
+        combine_blocks_body(sums, stamps, count, rows, radius2, neighbour2, out, n, stamp, nblocks)
+
+    @ti.kernel
+    def subpixel_integrals(labels: ivec, pos: rvec, g: rvec, sums: rvec, stamps: ivec, count: ivec, rows: ivec,
+                           radius2: rvec, neighbour2: rvec, stamp: ti.i32, rows_per_block: ti.i32, n: ti.i32,
+                           nx: ti.i32, ny: ti.i32, x0: real, y0: real, h: real, cuts: ivec, cut_count: ivec,
+                           bstart: ivec, bids: ivec, nbx: ti.i32, nby: ti.i32, bx0: real, by0: real, bside: real,
+                           overflow: ivec, out: rvec, nblocks: ti.i32):
+        """The sub-pixel rule's cell integrals in one launch (one argument list to pass, docs/model.md §2.1):
+        pass 1 (:func:`reduce_subpixel_blocks_body`), pass 2 (:func:`cut_blocks_body`), then
+        :func:`combine_blocks_body`, each a parallel loop over blocks or cells that starts when the one before
+        it is done."""
+        overflow[0] = 0
+        reduce_subpixel_blocks_body(labels, pos, g, sums, stamps, count, rows, radius2, neighbour2, stamp,
+                                    rows_per_block, n, nx, ny, x0, y0, h, cuts, cut_count, bstart, bids, nbx, nby,
+                                    bx0, by0, bside)
+        cut_blocks_body(labels, pos, g, sums, stamps, rows, stamp, rows_per_block, n, nx, x0, y0, h, bstart, bids, nbx,
+                        nby, bx0, by0, bside, overflow, cuts, cut_count, nblocks)
+        combine_blocks_body(sums, stamps, count, rows, radius2, neighbour2, out, n, stamp, nblocks)
+
+    kernels = dict(midpoint_integrals=midpoint_integrals, subpixel_integrals=subpixel_integrals)
     _KERNELS[real] = kernels
     return kernels
