@@ -353,6 +353,15 @@ def _run_on_dask(sweep, directory, todo, rows, workers, scheduler, progress, ski
             client = Client(cluster)
     bar = SweepProgress(len(sweep.members), skipped, enabled=progress)
     futures = {}
+    import signal
+    import threading
+
+    def stop(signum, frame):  # noqa: ARG001 - signal handler signature
+        raise KeyboardInterrupt
+
+    old_handlers, interrupted = {}, False
+    if threading.current_thread() is threading.main_thread():  # Ctrl-C or SIGTERM: stop, keep what finished
+        old_handlers = {sig: signal.signal(sig, stop) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         for m in sorted(todo, key=lambda m: -m.work):  # largest first: the last ones to finish are short
             tree = scenario_to_dict(m.scenario)
@@ -367,6 +376,7 @@ def _run_on_dask(sweep, directory, todo, rows, workers, scheduler, progress, ski
             write_results(directory, sweep, rows)
             bar.done(outcome["status"] == "ok", m.name, outcome.get("error", ""))
     except KeyboardInterrupt:
+        interrupted = True
         for fut in futures:
             fut.cancel()
         raise
@@ -375,6 +385,15 @@ def _run_on_dask(sweep, directory, todo, rows, workers, scheduler, progress, ski
         client.close()
         if cluster is not None:
             cluster.close()
+        for sig, handler in old_handlers.items():
+            signal.signal(sig, handler)
+        if interrupted:  # the table gets every member that finished, also while the cluster shut down
+            recorded = {r["member"] for r in rows}
+            for m in todo:
+                d = directory / "runs" / m.name
+                if m.index not in recorded and completed(m, d):
+                    rows.append(member_row(sweep, m, {"status": "ok"}, d))
+            write_results(directory, sweep, rows)
 
 
 def dry_run_table(sweep: Sweep) -> str:

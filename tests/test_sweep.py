@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import csv
+import signal
 import json
 import os
 import subprocess
@@ -208,3 +209,30 @@ def test_power_law_fit():
     a, ci, c = power_law(np.repeat(x, 3), np.repeat(y, 3))
     assert a == pytest.approx(1.5, abs=0.02) and 0 < ci < 0.02 and c == pytest.approx(3.0, rel=0.1)
     assert power_law([1, 1, 1], [1, 2, 3]) is None
+
+
+def test_ctrl_c_stops_the_sweep_and_a_rerun_finishes_it(tmp_path):
+    import time
+
+    path = sweep_file(tmp_path / "six.toml", '"law.gain" = [0.5, 1.0, 1.5, 2.0, 2.5, 3.0]')
+    text = path.read_text().replace('"time.t_end" = 4.0', '"time.t_end" = 20.0')
+    path.write_text(text)
+    out = tmp_path / "out"
+    env = dict(os.environ, KLTAICHI_ARCH="cpu")
+    proc = subprocess.Popen([sys.executable, "-m", "kltaichi.cli", "sweep", str(path), "--out", str(out), "--workers",
+                             "2", "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=ROOT)
+    deadline = time.monotonic() + 300
+    while time.monotonic() < deadline and len(list((out / "runs").glob("*/summary.json"))) < 1:
+        assert proc.poll() is None, proc.communicate()
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    _, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 130, stderr
+    assert "sweep interrupted" in stderr and "Traceback" not in stderr
+    done = [p.parent.name for p in (out / "runs").glob("*/summary.json")]
+    assert 1 <= len(done) < 6
+    rows = read_csv(out / "results.csv")
+    assert {r["name"] for r in rows} == set(done)  # the table holds what finished
+    res = cli("sweep", path, "--out", out, "--workers", 2, "--quiet")
+    assert res.returncode == 0, res.stderr
+    assert [r["status"] for r in read_csv(out / "results.csv")] == ["ok"] * 6
