@@ -36,6 +36,22 @@ import time
 
 import numpy as np
 
+#: The `kltaichi bench --help` text: what each benchmark measures, in plain words.
+HELP = """Benchmarks. Every figure is a median over repeated calls or runs after a warm-up, on the arch in use.
+
+  cells     ms per VoronoiGrid.integrate() call for each --sizes pair (agents x pixels), cold and warm (agents
+            moved a little since the previous call), against the NumPy/SciPy reference (k-d tree labels,
+            bincount sums) in the same process; ratios are reference / engine.
+  accuracy  the midpoint and sub-pixel rules against exact polygon cell integrals, for each of --agents at
+            each of --resolutions: relative mass error and centroid error (length units), ms per call; and
+            the resolution at which the midpoint rule would reach the sub-pixel rule's error at 600x600.
+  record    peak resident memory (MB) of a separate process running --record-size for each of --steps,
+            streamed to trajectory.h5 and kept in memory; and thesis_5_2_1_multi's time streamed against in
+            memory (ratios).
+  sweep     --members runs of thesis_5_2_1_multi (--member-size pixels,steps) as a sweep on 1 and on 2
+            workers of a local Dask cluster: wall times and the speed-up.
+"""
+
 DEFAULT_SIZES = ((8, 600), (100, 1024), (1000, 2048), (10000, 4096))
 DEFAULT_ACCURACY_AGENTS = (8, 500, 10000)
 DEFAULT_ACCURACY_RESOLUTIONS = (150, 300, 600, 1200, 2400)
@@ -377,7 +393,7 @@ def run(args) -> int:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m kltaichi.bench", description=__doc__,
+    parser = argparse.ArgumentParser(prog="python -m kltaichi.bench", description=HELP,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     add_arguments(parser)
     return run(parser.parse_args(argv))

@@ -46,6 +46,9 @@ def build_parser() -> argparse.ArgumentParser:
         prog="kltaichi",
         description="Density-driven multi-agent formation control: Voronoi coverage (H) plus KL divergence "
                     "(D) to a Gaussian target, on Taichi kernels.")
+    from . import __version__
+
+    parser.add_argument("--version", action="version", version=f"kltaichi {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     run = sub.add_parser(
@@ -126,8 +129,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     from . import bench
 
-    bench.add_arguments(sub.add_parser("bench", help="time the grid engine against the NumPy/SciPy reference",
-                                       description=bench.__doc__,
+    bench.add_arguments(sub.add_parser("bench", help="benchmarks: engine speed, quadrature accuracy, the record's "
+                                                     "cost, sweep speed-up",
+                                       description=bench.HELP,
                                        formatter_class=argparse.RawDescriptionHelpFormatter))
     return parser
 
@@ -200,8 +204,9 @@ def cmd_run(args) -> int:
         print(f"kltaichi: warning: {warning}", file=sys.stderr)
     try:
         backend.init(args.arch)
-    except backend.BackendError as exc:
-        raise InputError(f"--arch: {exc}") from None
+    except backend.BackendError:
+        raise InputError(f"--arch {args.arch}: the Taichi backend {args.arch!r} is not available on this machine; "
+                         f"use --arch cpu, or --arch auto for the first GPU backend found") from None
     from .simulate import run
 
     return _streamed(lambda: run(scenario, out, progress=not args.quiet, checkpoint_every=args.checkpoint_every),

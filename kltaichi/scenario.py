@@ -137,6 +137,9 @@ class Output:
 
 @dataclass(frozen=True)
 class Scenario:
+    """A validated scenario. Change one with :meth:`with_overrides` (validated like a file), not with
+    ``dataclasses.replace``, which skips every check (``simulate`` validates again and refuses the result)."""
+
     name: str
     workspace: Workspace
     agents: Agents
@@ -224,7 +227,7 @@ class _Table:
     def __init__(self, data: dict, path: str):
         if not isinstance(data, dict):
             raise ScenarioError(f"{path}: must be a table ([{path}] section), got {type(data).__name__}")
-        self.data, self.path, self.used = data, path, set()
+        self.data, self.path, self.used, self.asked = data, path, set(), set()
 
     def _name(self, key):
         return f"{self.path}.{key}" if self.path else key
@@ -232,9 +235,22 @@ class _Table:
     def has(self, key):
         return key in self.data
 
+    def _misspelt(self, key):
+        """An unread key of this table that looks like ``key`` (a misspelling), or None."""
+        import difflib
+
+        spare = [k for k in self.data if isinstance(k, str) and k not in self.used and k != key]
+        close = difflib.get_close_matches(key, spare, n=1, cutoff=0.6)
+        return close[0] if close else None
+
     def raw(self, key, default=None, required=False):
+        self.asked.add(key)
         if key not in self.data:
             if required:
+                typo = self._misspelt(key)
+                if typo is not None:  # name the misspelt key rather than the missing one
+                    kind = "key" if self.path else ("section" if isinstance(self.data[typo], dict) else "key")
+                    raise ScenarioError(f"{self._name(typo)}: unknown {kind}; did you mean {self._name(key)}?")
                 where = f"to the [{self.path}] section" if self.path else f"as a [{key}] section"
                 raise ScenarioError(f"{self._name(key)}: missing; add it {where}")
             return default
@@ -287,11 +303,15 @@ class _Table:
         return _Table(v, self._name(key))
 
     def finish(self):
-        extra = sorted(set(self.data) - self.used)
+        import difflib
+
+        extra = sorted(set(self.data) - self.used, key=str)
         if extra:
             where = f"[{self.path}]" if self.path else "the top level"
-            raise ScenarioError(f"{self._name(extra[0])}: unknown key in {where}; check its spelling "
-                                f"(see the shipped scenarios/ files for the keys)")
+            close = difflib.get_close_matches(str(extra[0]), sorted(self.asked - self.used), n=1, cutoff=0.6)
+            hint = (f"did you mean {self._name(close[0])}?" if close
+                    else "check its spelling (docs/scenarios.md and the shipped scenarios/ files list the keys)")
+            raise ScenarioError(f"{self._name(extra[0])}: unknown key in {where}; {hint}")
 
 
 def _numbers(v, shape_ok) -> np.ndarray | None:
@@ -354,6 +374,56 @@ def _pose(t: _Table) -> GaussianPose:
     return pose
 
 
+#: Below this share of the target's mass inside Ω (at some scheduled time) a scenario is refused; below the
+#: second one it is warned about.
+TARGET_MASS_REFUSE, TARGET_MASS_WARN = 0.5, 0.9
+
+
+def _gaussian_mass_in_box(mean, cov, extent, nodes: int = 96) -> float:
+    """∫_Ω φ_d: the x-marginal times the conditional y-probability, by Gauss–Legendre in x (to ~1e-10)."""
+    x0, x1, y0, y1 = extent
+    mx, my = mean
+    sxx, sxy, syy = cov[0][0], cov[0][1], cov[1][1]
+    sx = math.sqrt(sxx)
+    lo, hi = max(x0, mx - 12 * sx), min(x1, mx + 12 * sx)
+    if hi <= lo:
+        return 0.0
+    u, w = np.polynomial.legendre.leggauss(nodes)
+    x = 0.5 * (hi - lo) * u + 0.5 * (hi + lo)
+    px = np.exp(-0.5 * (x - mx) ** 2 / sxx) / math.sqrt(2 * math.pi * sxx)
+    m = my + sxy / sxx * (x - mx)
+    s = math.sqrt(max(syy - sxy * sxy / sxx, 1e-300))
+    erf = np.vectorize(math.erf)
+    py = 0.5 * (erf((y1 - m) / (s * math.sqrt(2))) - erf((y0 - m) / (s * math.sqrt(2))))
+    return float(0.5 * (hi - lo) * np.sum(w * px * py))
+
+
+def _check_target_in_workspace(target, geometry, workspace) -> None:
+    class _S:  # the two fields target_mass_in_workspace reads
+        pass
+
+    probe = _S()
+    probe.target, probe.geometry, probe.workspace = target, geometry, workspace
+    mass, t = target_mass_in_workspace(probe)
+    if mass < TARGET_MASS_REFUSE:
+        where = "target.start" if target.kind == "static" else "target"
+        raise ScenarioError(f"{where}: only {100 * mass:.1f}% of the target's mass lies inside the workspace "
+                            f"{list(workspace.extent)} at t = {t:g} s; move its mean inside or enlarge "
+                            f"workspace.extent")
+
+
+def target_mass_in_workspace(s) -> tuple[float, float]:
+    """(least share of the target's mass inside Ω over its schedule, the time it occurs)."""
+    target = s.target
+    schedule = target.schedule(s.geometry)
+    times = [0.0] if target.kind == "static" else np.linspace(target.t0, target.t0 + target.duration, 33)
+    worst = (2.0, 0.0)
+    for t in times:
+        state = schedule.at(float(t))
+        worst = min(worst, (_gaussian_mass_in_box(state.mean, state.cov, s.workspace.extent), float(t)))
+    return worst
+
+
 def _check_target_resolution(target, geometry, workspace) -> None:
     """Σ_d must stay finite and SPD along the schedule, with its smallest standard deviation at least one
     pixel: a target narrower than a pixel has meaningless midpoint integrals."""
@@ -383,6 +453,18 @@ def _check_target_resolution(target, geometry, workspace) -> None:
 def scenario_warnings(s: "Scenario") -> list[str]:
     """Choices that run but go against docs/model.md §5; the CLI prints them as warnings."""
     out = []
+    p = s.agents.initial_positions()
+    if len(p) > 1:
+        order = np.lexsort((p[:, 1], p[:, 0]))
+        same = np.flatnonzero(np.all(p[order[1:]] == p[order[:-1]], axis=1))
+        if len(same):
+            a, b = sorted((int(order[same[0]]), int(order[same[0] + 1])))
+            out.append(f"agents: agents {a} and {b} start at the same point {p[a].tolist()} ({len(same)} such "
+                       f"pair{'s' if len(same) > 1 else ''}); coincident agents share one cell until they part")
+    mass = target_mass_in_workspace(s)
+    if mass[0] < TARGET_MASS_WARN:
+        out.append(f"target: only {100 * mass[0]:.0f}% of the target's mass lies in the workspace at t = {mass[1]:g} s; "
+                   f"the agents will crowd its edge")
     if s.law.kind == "autonomous" and s.target.kind != "static":
         out.append("law.kind: the autonomous law (4.28) is derived for static targets; with a moving target "
                    "J may increase (use \"non-autonomous\")")
@@ -419,6 +501,9 @@ def scenario_from_dict(data: dict, name: str = "scenario") -> Scenario:
     ws.finish()
 
     ag = top.table("agents", required=True)
+    if ag.has("positions") and ag.has("count"):
+        raise ScenarioError("agents.count: give either agents.positions (explicit start points) or agents.count "
+                            "(random placement), not both")
     if ag.has("positions"):
         raw = ag.raw("positions")
         pos = _numbers(raw, lambda shape: len(shape) == 2 and shape[1] == 2 and shape[0] >= 1)
@@ -511,11 +596,12 @@ def scenario_from_dict(data: dict, name: str = "scenario") -> Scenario:
     lw.finish()
     if law.alpha == 0 and law.beta == 0:
         raise ScenarioError("law.alpha: alpha and beta are both 0, so J = 0 and nothing moves; make one positive")
+    if n < 2:
+        raise ScenarioError(f"agents: at least 2 agents are needed (the agents' covariance uses n − 1), got {n}; "
+                            f"add agents")
     if law.beta > 0 and n < 3:
         raise ScenarioError(f"agents: the KL term (law.beta > 0) needs at least 3 agents for an SPD covariance, "
                             f"got {n}; add agents or set law.beta = 0")
-    if n < 2:
-        raise ScenarioError("agents: at least 2 agents are needed (the agents' covariance uses n − 1)")
 
     tm = top.table("time", required=True)
     time = Time(dt=tm.number("dt", required=True, positive=True), t_end=tm.number("t_end", required=True, positive=True))
@@ -527,6 +613,7 @@ def scenario_from_dict(data: dict, name: str = "scenario") -> Scenario:
         raise ScenarioError(f"time.dt: {time.dt} gives {time.t_end / time.dt:.3g} steps to t_end = {time.t_end}; "
                             f"at most {MAX_STEPS:g}: raise dt or lower t_end")
     _check_target_resolution(target, geometry, workspace)
+    _check_target_in_workspace(target, geometry, workspace)
 
     out = top.table("output")
     output = Output(video=out.boolean("video", True), fps=out.number("fps", 30, integer=True, positive=True),

@@ -324,11 +324,25 @@ def agent_steps(steps: int, every: int) -> np.ndarray:
     return rows if rows[-1] == steps else np.append(rows, steps)
 
 
+def validated(scenario: Scenario) -> Scenario:
+    """The scenario validated again as a whole, exactly like a file: a scenario changed with
+    ``dataclasses.replace`` (which skips the checks; use :meth:`Scenario.with_overrides`) is refused here
+    with a :class:`kltaichi.ScenarioError` naming the field, not deep inside the loop."""
+    try:
+        return scenario_from_dict(scenario_to_dict(scenario), name=scenario.name)
+    except (TypeError, ValueError) as exc:
+        if isinstance(exc, ScenarioError):
+            raise
+        raise ScenarioError(f"the scenario does not validate ({exc}); build it from a file or with "
+                            f"Scenario.with_overrides, not dataclasses.replace") from None
+
+
 class _Loop:
     """One run's fixed parts (grid, schedule, corridor) and its step: the state p at step k → that step's
     recorded row and the next state (docs/model.md §5)."""
 
     def __init__(self, scenario: Scenario, grid: VoronoiGrid | None):
+        validated(scenario)  # a scenario changed with dataclasses.replace is checked here, with a clear message
         ws = scenario.workspace
         self.scenario = scenario
         self.grid = grid or VoronoiGrid(ws.extent, ws.resolution, quadrature=ws.quadrature)

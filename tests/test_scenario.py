@@ -202,3 +202,110 @@ def test_cli_help_explains_options():
     for option in ("--out", "--arch", "--resolution", "--t-end", "--no-video"):
         assert option in res.stdout
     assert "seconds" in res.stdout and "pixels" in res.stdout
+
+
+# ---------------------------------------------------------------------------------------------- messages
+def _write(tmp_path, data) -> Path:
+    path = tmp_path / "s.toml"
+    path.write_text(dumps_toml(data) + "\n")
+    return path
+
+
+def _one_line_refusal(tmp_path, data, message, *extra):
+    out = tmp_path / "out"
+    res = run_cli("run", _write(tmp_path, data), "--out", out, *extra)
+    assert res.returncode == 2, res.stderr
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in res.stderr, res.stderr
+    assert lines[0] == f"kltaichi: error: {message}", lines[0]
+    assert not out.exists()
+
+
+def test_misspelt_keys_and_sections_are_named_with_a_suggestion(tmp_path):
+    d = base()
+    d["law"]["gian"] = d["law"].pop("gain")
+    _one_line_refusal(tmp_path, d, "law.gian: unknown key; did you mean law.gain?")
+    d = base()
+    d["laws"] = d.pop("law")
+    _one_line_refusal(tmp_path, d, "laws: unknown section; did you mean law?")
+    d = base()
+    d["law"]["u_mx"] = 5.0
+    _one_line_refusal(tmp_path, d, "law.u_mx: unknown key in [law]; did you mean law.u_max?")
+
+
+def test_positions_and_count_exclude_each_other(tmp_path):
+    d = base()
+    d["agents"]["count"] = 8
+    _one_line_refusal(tmp_path, d, "agents.count: give either agents.positions (explicit start points) or "
+                                   "agents.count (random placement), not both")
+
+
+def test_one_agent_gets_one_consistent_message(tmp_path):
+    for beta in (2.0e4, 0.0):
+        d = base()
+        d["agents"]["positions"] = [[30.0, 40.0]]
+        d["law"]["beta"] = beta
+        _one_line_refusal(tmp_path, d, "agents: at least 2 agents are needed (the agents' covariance uses n − 1), "
+                                       "got 1; add agents")
+
+
+def test_target_outside_the_workspace_is_refused_or_warned(tmp_path):
+    d = base()
+    d["target"]["end"]["mean"] = [200.0, 75.0]  # at t = 150 s the target sits outside Ω
+    with pytest.raises(ScenarioError, match=r"^target: only 1\.2% of the target's mass lies inside the workspace "
+                                            r"\[0\.0, 150\.0, 0\.0, 150\.0\] at t = 150 s; move its mean inside"):
+        scenario_from_dict(d)
+    d["target"]["end"]["mean"] = [150.0, 75.0]  # half of it outside at the end: refused (< 50%)
+    with pytest.raises(ScenarioError, match="only 50.0% of the target's mass"):
+        scenario_from_dict(d)
+    d["target"]["end"]["mean"] = [100.0, 75.0]  # 98.8% of the x-marginal inside: runs, no warning
+    from kltaichi.scenario import scenario_warnings, target_mass_in_workspace
+
+    s = scenario_from_dict(d)
+    assert target_mass_in_workspace(s)[0] > 0.9 and not any("target:" in w for w in scenario_warnings(s))
+    d["target"]["end"]["mean"] = [140.0, 75.0]  # 67% inside at the end: runs, with a warning
+    s = scenario_from_dict(d)
+    mass, t = target_mass_in_workspace(s)
+    assert 0.5 < mass < 0.9 and t == 150.0
+    assert any(w.startswith(f"target: only {100 * mass:.0f}% of the target's mass") for w in scenario_warnings(s))
+
+
+def test_coincident_start_positions_are_named(tmp_path):
+    from kltaichi.scenario import scenario_warnings
+
+    d = base()
+    d["agents"]["positions"][5] = d["agents"]["positions"][2]
+    warnings = scenario_warnings(scenario_from_dict(d))
+    assert any(w.startswith("agents: agents 2 and 5 start at the same point [54.0, 10.0]") for w in warnings), warnings
+
+
+def test_out_under_a_regular_file_and_an_unavailable_arch(tmp_path):
+    (tmp_path / "file").write_text("x")
+    res = run_cli("run", SCENARIOS / "thesis_5_1.toml", "--out", tmp_path / "file" / "run")
+    assert res.returncode == 2 and res.stderr.strip() == (f"kltaichi: error: --out: {tmp_path / 'file'} is a file, "
+                                                          f"so {tmp_path / 'file' / 'run'} cannot be created; "
+                                                          f"choose another path")
+    res = run_cli("run", SCENARIOS / "thesis_5_1.toml", "--out", tmp_path / "o", "--arch", "metal", "--t-end", "0.4")
+    if res.returncode == 2:  # no Metal on this machine (always so on Linux)
+        assert res.stderr.strip() == ("kltaichi: error: --arch metal: the Taichi backend 'metal' is not available on "
+                                      "this machine; use --arch cpu, or --arch auto for the first GPU backend found")
+        assert not (tmp_path / "o").exists()
+
+
+def test_version_and_bench_help():
+    import kltaichi
+
+    res = run_cli("--version")
+    assert res.returncode == 0 and res.stdout.strip() == f"kltaichi {kltaichi.__version__}"
+    res = run_cli("bench", "--help")
+    assert res.returncode == 0 and "``" not in res.stdout and ":func:" not in res.stdout
+    assert "peak resident memory" in res.stdout and "speed-up" in res.stdout
+
+
+def test_replaced_scenarios_are_validated_again_by_simulate():
+    import kltaichi
+
+    s = load_scenario(SCENARIOS / "thesis_5_1.toml")
+    for gain, message in (("fast", "law.gain: must be a number, got 'fast'"), (-1.0, "law.gain: must be > 0")):
+        with pytest.raises(ScenarioError, match=message):
+            kltaichi.simulate(dataclasses.replace(s, law=dataclasses.replace(s.law, gain=gain)))
