@@ -119,6 +119,7 @@ class Law:
 class Time:
     dt: float = 0.2
     t_end: float = 150.0
+    substeps: int = 1
 
     @property
     def steps(self) -> int:
@@ -604,7 +605,11 @@ def scenario_from_dict(data: dict, name: str = "scenario") -> Scenario:
                             f"got {n}; add agents or set law.beta = 0")
 
     tm = top.table("time", required=True)
-    time = Time(dt=tm.number("dt", required=True, positive=True), t_end=tm.number("t_end", required=True, positive=True))
+    time = Time(dt=tm.number("dt", required=True, positive=True), t_end=tm.number("t_end", required=True, positive=True),
+                substeps=tm.number("substeps", 1, integer=True, positive=True))
+    if time.substeps > 1000:
+        raise ScenarioError(f"time.substeps: at most 1000 Euler sub-steps per step, got {time.substeps}; lower time.dt "
+                            f"instead")
     tm.finish()
     if time.t_end < time.dt * (1 - 1e-9):
         raise ScenarioError(f"time.t_end: {time.t_end} is shorter than one step time.dt = {time.dt}; "

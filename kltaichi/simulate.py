@@ -129,6 +129,7 @@ class Trajectory:
             "mean_error": float(a["mean_error"][-1]), "cov_error": float(a["cov_error"][-1]),
             "mean_dist_ct": float(np.mean(dist_ct)), "max_dist_ct": float(np.max(dist_ct)),
             "J_increases": int(np.sum(np.diff(J) > 1e-9 * np.abs(J[:-1]))),
+            **_j_rises(J, np.asarray(a["dJdt"]) if "dJdt" in a else None, self.scenario.time.dt),
             "saturation_count": int(np.sum(saturated_count)),
             "steps_saturated": int(np.sum(saturated_count > 0)),
             "drift_floored_steps": int(np.sum(a["drift_floored"])),
@@ -199,6 +200,21 @@ class Trajectory:
                                             "resolution", "quadrature", "quadrature_overflow", "wall_s",
                                             "ms_per_step", "split_ms_per_step", "versions") if k in summary}
         return cls(arrays=arrays, scenario=scenario, info=info)
+
+
+def _j_rises(J, dJdt, dt) -> dict:
+    """Steps where J rose although the law predicted it would fall (dJ/dt < 0): explicit Euler's error at
+    this Δt (docs/model.md §5; more ``time.substeps`` shrink it). The largest discrepancy is the actual
+    change minus the predicted one, ΔJ − Δt·dJ/dt, at its step."""
+    if dJdt is None or len(J) < 2:
+        return {}
+    change = np.diff(J)
+    against = (change > 1e-9 * np.abs(J[:-1])) & (dJdt[:-1] < 0)
+    gap = change - dt * dJdt[:-1]
+    worst = int(np.argmax(np.where(against, gap, -np.inf))) if against.any() else None
+    return {"J_rises_against_prediction": int(against.sum()),
+            "largest_J_discrepancy": float(gap[worst]) if worst is not None else 0.0,
+            "largest_J_discrepancy_step": worst}
 
 
 #: Thresholds of the convergence metrics: D, the mean distance to c̃_i as a share of the mean cell radius, and
@@ -359,6 +375,7 @@ class _Loop:
         self.rng = np.random.default_rng([scenario.agents.seed, 1])
         self.overflow = 0  # candidate agents the sub-pixel rule dropped (cells smaller than a pixel)
         self.host = 0.0
+        self._pending = None  # (step, reason) when a sub-step diverged: that step reports it
 
     def layout(self, n: int) -> dict:
         """Each recorded series → (row shape, dtype)."""
@@ -375,10 +392,9 @@ class _Loop:
             out.update({"wall_distance": ((n,), f), "min_wall_distance": ((), f), "outside_count": ((), i)})
         return out
 
-    def step(self, k: int, p: np.ndarray):
-        """(row, next positions, divergence reason or None) at step k from positions p."""
-        law, dt = self.scenario.law, self.scenario.time.dt
-        t = k * dt
+    def _evaluate(self, t: float, p: np.ndarray):
+        """(target, cells, objective, command, divergence reason or None) at time t and positions p."""
+        law = self.scenario.law
         target = self.schedule.at(t)
         cells = self.grid.integrate(p, target.mean, target.cov, target.mean_rate, target.cov_rate, with_labels=False)
         h0 = time.perf_counter()
@@ -396,9 +412,31 @@ class _Loop:
             a = int(np.argmax(speed))
             reason = (f"agent {a} commanded {speed[a]:.4g} length/s, beyond "
                       f"{'law.u_max' if law.u_max is not None else 'any reachable speed'} ({self.speed_bound:.4g})")
+        self.host += time.perf_counter() - h0
+        return target, cells, obj, cmd, reason
+
+    def _advance(self, k: int, p: np.ndarray, u: np.ndarray):
+        """The state at step k + 1: ``time.substeps`` explicit-Euler sub-steps of Δt/S from p, the first with
+        the command u already evaluated at step k, each later one with the command at its own state."""
+        tm, extent = self.scenario.time, self.scenario.workspace.extent
+        h = tm.dt / tm.substeps
+        p = project(p + u * h, extent)
+        for s in range(1, tm.substeps):
+            *_, cmd, reason = self._evaluate(k * tm.dt + s * h, p)
+            if reason is not None:
+                return None, f"{reason} (sub-step {s} of {tm.substeps})"
+            p = project(p + cmd.u * h, extent)
+        return p, None
+
+    def step(self, k: int, p: np.ndarray):
+        """(row, next positions, divergence reason or None) at step k from positions p."""
+        if self._pending is not None and self._pending[0] == k:  # a sub-step towards this step diverged
+            return None, None, self._pending[1]
+        t = k * self.scenario.time.dt
+        target, cells, obj, cmd, reason = self._evaluate(t, p)
         if reason is not None:
-            self.host += time.perf_counter() - h0
             return None, None, reason
+        h0 = time.perf_counter()
         e = p - target.mean
         row = {
             "t": t, "H": obj.H, "D": obj.D, "J": obj.J, "dJdt": cmd.dJ_dt_predicted, "dJdt_partial": obj.dJ_dt,
@@ -421,8 +459,13 @@ class _Loop:
             clearance, inside = self.corridor.clearance(p)
             row.update(wall_distance=clearance, min_wall_distance=float(np.min(clearance)),
                        outside_count=int(np.sum(~inside)))
-        p_next = project(p + cmd.u * dt, self.scenario.workspace.extent) if k < self.steps else p
         self.host += time.perf_counter() - h0
+        if k == self.steps:
+            return row, p, None
+        p_next, reason = self._advance(k, p, cmd.u)
+        if reason is not None:  # this step is finite and recorded; the next one is where it diverged
+            self._pending = (k + 1, reason)
+            p_next = p
         return row, p_next, None
 
 
@@ -439,52 +482,111 @@ def _info(loop: _Loop, wall: float, rows: int, grid_time: dict, status: str, div
     return info
 
 
+class Diverged(RuntimeError):
+    """A step of a :class:`Simulation` met a diverging state; ``step`` and ``reason`` say where and why."""
+
+    def __init__(self, step: int, reason: str):
+        super().__init__(f"the state diverged at step {step}: {reason}")
+        self.step, self.reason = step, reason
+
+
+class Simulation:
+    """A run one step at a time, for notebooks and hardware in the loop (docs/model.md §5).
+
+    ``sim = Simulation(scenario)``; ``row = sim.step()`` evaluates the current state (cell integrals,
+    objectives, the command) and advances it by one step of explicit Euler, returning that step's recorded
+    row (``row["positions"]``, ``row["velocities"]``, ``row["J"]``, … as in :data:`ARRAYS`); ``sim.run(until=t)``
+    steps up to time t (default: the scenario's end) and returns the steps taken as a :class:`Trajectory`.
+    Between steps ``sim.positions`` can be set (measured robot positions; kept inside Ω). :func:`simulate` is
+    ``Simulation(scenario).run()``, bit for bit.
+    """
+
+    def __init__(self, scenario: Scenario, grid: VoronoiGrid | None = None):
+        self._loop = _Loop(scenario, grid)
+        self.scenario = scenario
+        self._p = project(scenario.agents.initial_positions(), scenario.workspace.extent)
+        self.k = 0
+        self._rows: list[dict] = []
+        self._wall = 0.0
+        self._grid_before = dict(self._loop.grid.timings)
+
+    @property
+    def t(self) -> float:
+        """The time of the state the next :meth:`step` evaluates, seconds."""
+        return self.k * self.scenario.time.dt
+
+    @property
+    def done(self) -> bool:
+        return self.k > self._loop.steps
+
+    @property
+    def positions(self) -> np.ndarray:
+        """The agents' positions at the current step (a copy)."""
+        return self._p.copy()
+
+    @positions.setter
+    def positions(self, value) -> None:
+        p = np.array(value, dtype=np.float64)
+        if p.shape != self._p.shape:
+            raise ValueError(f"positions: expected shape {self._p.shape}, got {p.shape}")
+        if not np.all(np.isfinite(p)):
+            raise ValueError("positions: contain NaN or infinity; give finite coordinates")
+        self._p = project(p, self.scenario.workspace.extent)
+
+    def step(self) -> dict:
+        """Evaluate and record the current step, then advance the state; a :class:`Diverged` if it diverges."""
+        if self.done:
+            raise RuntimeError(f"the run ended at step {self._loop.steps} (t_end = {self.scenario.time.t_end} s)")
+        t0 = time.perf_counter()
+        row, p_next, reason = self._loop.step(self.k, self._p)
+        self._wall += time.perf_counter() - t0
+        if reason is not None:
+            raise Diverged(self.k, reason)
+        self._rows.append(row)
+        self.k += 1
+        self._p = p_next
+        return row
+
+    def run(self, until: float | None = None, progress: bool = False) -> Trajectory:
+        """Step up to time ``until`` (default the scenario's end), then return every step taken so far as a
+        Trajectory. A diverging state ends it there (``info["status"] == "diverged"``)."""
+        last = self._loop.steps if until is None else min(self._loop.steps,
+                                                          int(math.floor(until / self.scenario.time.dt + 1e-9)))
+        bar = Progress(last + 1 - self.k, f"{self.scenario.name}: {len(self._p)} agents, {self._loop.steps} steps",
+                       enabled=progress)
+        diverged = None
+        start = self.k
+        while self.k <= last:
+            try:
+                row = self.step()
+            except Diverged as exc:
+                diverged = (exc.step, exc.reason)
+                break
+            bar.update(self.k - start, f"J={row['J']:.4g}")
+        bar.close()
+        return self.trajectory(diverged)
+
+    def trajectory(self, diverged=None) -> Trajectory:
+        """The steps taken so far as a Trajectory (per-agent series every ``output.record_every`` steps)."""
+        loop = self._loop
+        layout = loop.layout(len(self._p))
+        kept = [k for k in range(len(self._rows)) if k in loop.recorded]
+        rec = {}
+        for key, (shape, dtype) in layout.items():
+            picked = kept if key in record.AGENT_SERIES or key in ("agent_step", "t_agents") else range(len(self._rows))
+            rec[key] = np.array([self._rows[k][key] for k in picked], dtype=dtype).reshape(len(picked), *shape)
+        grid_time = {key: loop.grid.timings[key] - self._grid_before[key] for key in ("labelling", "reduction")}
+        info = _info(loop, self._wall, max(len(self._rows), 1), grid_time, "diverged" if diverged else "finished",
+                     diverged)
+        return Trajectory(arrays=rec, scenario=self.scenario, info=info)
+
+
 def simulate(scenario: Scenario, progress: bool = False, grid: VoronoiGrid | None = None) -> Trajectory:
     """Run ``scenario`` with explicit Euler p ← Π_Ω(p + u Δt) (docs/model.md §5) and record every step in
-    memory (per-agent series every ``output.record_every`` steps). A diverging state ends the record at the
-    last finite step, with ``info["status"] = "diverged"``. For long or large runs use :func:`run`."""
-    loop = _Loop(scenario, grid)
-    p = project(scenario.agents.initial_positions(), scenario.workspace.extent)
-    n, steps = len(p), loop.steps
-    rows, kept = steps + 1, agent_steps(steps, scenario.output.record_every)
-    layout = loop.layout(n)
-    rec = {key: np.zeros(((len(kept) if key in record.AGENT_SERIES or key in ("agent_step", "t_agents") else rows),
-                          *shape), dtype=dtype) for key, (shape, dtype) in layout.items()}
-    grid_before = dict(loop.grid.timings)
-    bar = Progress(rows, f"{scenario.name}: {n} agents, {steps} steps", enabled=progress)
-    wall0 = time.perf_counter()
-    done, agent_done, diverged = 0, 0, None
-    for k in range(rows):
-        row, p_next, reason = loop.step(k, p)
-        if reason is not None:
-            diverged = (k, reason)
-            break
-        for key, value in row.items():
-            if key in record.AGENT_SERIES or key in ("agent_step", "t_agents"):
-                if k in loop.recorded:
-                    rec[key][agent_done] = value
-            else:
-                rec[key][k] = value
-        agent_done += k in loop.recorded
-        done = k + 1
-        p = p_next
-        bar.update(k + 1, f"J={row['J']:.4g}")
-    wall = time.perf_counter() - wall0
-    bar.close()
-    if diverged is not None:
-        rec = _truncate_record(rec, done, agent_done)
-    grid_time = {key: loop.grid.timings[key] - grid_before[key] for key in ("labelling", "reduction")}
-    info = _info(loop, wall, max(done, 1), grid_time, "diverged" if diverged else "finished", diverged)
-    return Trajectory(arrays=rec, scenario=scenario, info=info)
-
-
-def _truncate_record(rec: dict, done: int, agent_done: int) -> dict:
-    """The record cut at the last finite step (empty if the first step diverged)."""
-    out = {}
-    for key, value in rec.items():
-        per_agent = key in record.AGENT_SERIES or key in ("agent_step", "t_agents")
-        out[key] = value[:agent_done] if per_agent else value[:done]
-    return out
+    memory (per-agent series every ``output.record_every`` steps): ``Simulation(scenario, grid).run()``. A
+    diverging state ends the record at the last finite step, with ``info["status"] = "diverged"``. For long or
+    large runs use :func:`run`, which streams the record to disk."""
+    return Simulation(scenario, grid).run(progress=progress)
 
 
 # ---------------------------------------------------------------------------------------------- streamed runs
@@ -611,6 +713,8 @@ def _stream(loop: _Loop, directory: Path, writer, p, k0: int, acc: dict, progres
                 break
             p = p_next
             now = time.perf_counter()
+            if loop._pending is not None:  # the next step reports a divergence: nothing worth a checkpoint
+                continue
             if signals.received is not None:
                 checkpoint(k + 1, p)
                 bar.close()

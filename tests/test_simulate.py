@@ -190,3 +190,58 @@ def test_closest_pair_distance_is_exact():
     assert closest_pair_distance(np.array([[10.0, 10.0], [10.0, 10.0], [50.0, 50.0]])) == 0.0
     assert closest_pair_distance(np.array([[10.0, 10.0], [10.1, 10.0], [10.05, 10.0], [80.0, 80.0]])) == \
         pytest.approx(0.05)
+
+
+# ---------------------------------------------------------------------------------------------- step API, sub-steps
+def test_step_api_equals_simulate_bit_for_bit():
+    from kltaichi.simulate import Simulation
+
+    s = load_scenario(SCENARIOS / "thesis_5_2_1_multi.toml").with_overrides(resolution=150, t_end=6.0)
+    whole = simulate(s)
+    sim = Simulation(s)
+    first = sim.step()
+    np.testing.assert_array_equal(first["positions"], whole.positions[0])
+    assert sim.k == 1 and sim.t == pytest.approx(0.2)
+    part = sim.run(until=3.0)
+    assert len(part.t) == 16 and sim.t == pytest.approx(3.2)
+    rest = sim.run()
+    assert sim.done and len(rest.t) == len(whole.t)
+    for key, value in whole.arrays.items():
+        np.testing.assert_array_equal(rest.arrays[key], value, err_msg=key)
+    with pytest.raises(RuntimeError, match="the run ended at step 30"):
+        sim.step()
+
+
+def test_step_api_takes_measured_positions():
+    from kltaichi.simulate import Simulation
+
+    s = load_scenario(SCENARIOS / "thesis_5_2_1_multi.toml").with_overrides(resolution=150, t_end=2.0)
+    sim = Simulation(s)
+    sim.step()
+    measured = sim.positions + 0.5
+    measured[0] = [-3.0, 40.0]  # outside Ω: kept inside, as the integrator does
+    sim.positions = measured
+    row = sim.step()
+    assert row["positions"][0].tolist() == [0.0, 40.0]
+    np.testing.assert_array_equal(row["positions"][1:], measured[1:])
+    with pytest.raises(ValueError, match="expected shape"):
+        sim.positions = np.zeros((3, 2))
+    with pytest.raises(ValueError, match="NaN"):
+        sim.positions = np.full((8, 2), np.nan)
+
+
+def test_substeps_shrink_the_rises_of_j_against_its_prediction():
+    """scale_500's law with 100 agents: explicit Euler at Δt = 0.2 lets J rise where the law predicts dJ/dt < 0;
+    sub-steps shrink the largest rise against the prediction (ΔJ − Δt·dJ/dt), and the summary reports it."""
+    s = load_scenario(SCENARIOS / "scale_500.toml")
+    gaps = []
+    for sub in (1, 2, 4):
+        t = s.with_overrides({"agents.count": 100, "law.alpha": 35.355, "time.substeps": sub}, resolution=200,
+                             t_end=40.0)
+        summary = simulate(t).summary()
+        assert summary["J_rises_against_prediction"] > 0
+        gaps.append(summary["largest_J_discrepancy"])
+    assert gaps[0] > gaps[1] > gaps[2] > 0, gaps
+    assert gaps[2] < 0.6 * gaps[0]
+    one = simulate(load_scenario(SCENARIOS / "thesis_5_1.toml").with_overrides(resolution=150, t_end=4.0))
+    assert one.summary()["J_rises_against_prediction"] == 0  # the autonomous law: J falls every step
