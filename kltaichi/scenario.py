@@ -690,11 +690,24 @@ def _toml_value(v) -> str:
 
 
 def dumps_toml(d: dict, prefix: str = "") -> str:
-    """Minimal TOML writer for nested tables of numbers, strings, booleans and lists."""
-    scalars = [f"{_toml_key(k)} = {_toml_value(v)}" for k, v in d.items() if not isinstance(v, dict)]
-    lines = ([f"[{prefix}]"] if prefix and scalars else []) + scalars
-    for k, v in d.items():
+    """TOML text of nested tables of numbers, strings, booleans and lists, written by ``tomli-w`` (tuples and
+    NumPy scalars become TOML arrays and numbers). ``prefix`` nests the whole tree under a dotted table."""
+    import tomli_w
+
+    def plain(v):
         if isinstance(v, dict):
-            sub = dumps_toml(v, f"{prefix}.{_toml_key(k)}" if prefix else _toml_key(k))
-            lines += ["", sub] if lines else [sub]
-    return "\n".join(lines)
+            return {str(k): plain(x) for k, x in v.items() if x is not None}
+        if isinstance(v, (list, tuple, np.ndarray)):
+            return [plain(x) for x in v]
+        if isinstance(v, np.bool_):
+            return bool(v)
+        if isinstance(v, np.integer):
+            return int(v)
+        if isinstance(v, np.floating):
+            return float(v)
+        return v
+
+    tree = plain(d)
+    for part in reversed([p for p in prefix.split(".") if p]):
+        tree = {part: tree}
+    return tomli_w.dumps(tree).rstrip("\n")

@@ -309,3 +309,15 @@ def test_replaced_scenarios_are_validated_again_by_simulate():
     for gain, message in (("fast", "law.gain: must be a number, got 'fast'"), (-1.0, "law.gain: must be > 0")):
         with pytest.raises(ScenarioError, match=message):
             kltaichi.simulate(dataclasses.replace(s, law=dataclasses.replace(s.law, gain=gain)))
+
+
+def test_python_floor_and_resolved_files_written_by_tomli_w(tmp_path):
+    """The package needs Python ≥ 3.11 (tomllib) and says so; the resolved scenario is written by tomli-w and
+    every shipped scenario round-trips through it unchanged."""
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    assert project["requires-python"] == ">=3.11" and sys.version_info >= (3, 11)
+    assert any(dep.startswith("tomli-w") for dep in project["dependencies"])
+    for path in sorted(SCENARIOS.glob("*.toml")):
+        s = load_scenario(path)
+        text = dumps_toml(scenario_to_dict(s))
+        assert scenario_from_dict(tomllib.loads(text), name=s.name) == s, path.name
