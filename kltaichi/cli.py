@@ -92,10 +92,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     render = sub.add_parser(
         "render", help="render DIR/animation.mp4 from a saved run (no new simulation)",
-        description="Render the animation of a run saved by `kltaichi run` into DIR/animation.mp4 (or --video).")
+        description="Render the animation of a run saved by `kltaichi run`. It replaces the run's DIR/animation.mp4 "
+                    "unless --video names another file (the replacement is atomic: the old video stays until the "
+                    "new one is complete).")
     render.add_argument("directory", metavar="DIR", help="output directory of a previous `kltaichi run`")
     _video_options(render)
-    render.add_argument("--video", metavar="FILE", help="write the MP4 here instead of DIR/animation.mp4")
+    render.add_argument("--video", metavar="FILE", help="write the MP4 here instead of replacing DIR/animation.mp4")
     render.add_argument("--quiet", action="store_true", help="no progress bar")
 
     sweep = sub.add_parser(
@@ -143,11 +145,17 @@ def _finish_options(parser) -> None:
 
 
 def _video_size(text: str):
-    from .render import SIZES
+    from .render import SIZE_LIMITS
 
-    if text not in SIZES:
-        raise argparse.ArgumentTypeError(f"must be one of {', '.join(SIZES)}, got {text!r}")
-    return SIZES[text]
+    (wlo, whi), (hlo, hi) = SIZE_LIMITS
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must look like 1280x720 (width x height in pixels), got {text!r}") from None
+    if not (wlo <= w <= whi and hlo <= h <= hi) or w % 2 or h % 2:
+        raise argparse.ArgumentTypeError(f"must be even numbers from {wlo}x{hlo} to {whi}x{hi} pixels (H.264 needs "
+                                         f"even sizes), got {text!r}")
+    return w, h
 
 
 def _video_options(parser) -> None:
@@ -156,7 +164,8 @@ def _video_options(parser) -> None:
     parser.add_argument("--every", type=_int_at_least(1, "steps"), metavar="N", help="simulation steps per frame (default: "
                         "the scenario's output.every, 1)")
     parser.add_argument("--size", type=_video_size, default=(1280, 720), metavar="WxH",
-                        help="frame size in pixels: 1280x720 (default) or 1920x1080")
+                        help="frame size in pixels, WIDTHxHEIGHT, even, from 320x240 to 3840x2160 (default 1280x720; "
+                             "1920x1080 for talks)")
     parser.add_argument("--trails", action="store_true", help="draw each agent's recent path")
     parser.add_argument("--tint-cells", action="store_true", help="tint each Voronoi cell by its target mass")
 

@@ -33,6 +33,8 @@ TRAIL = OKABE_ITO["orange"]
 START = (0, 0, 0)
 WALL = (40, 40, 40)
 SIZES = {"1280x720": (1280, 720), "1920x1080": (1920, 1080)}
+#: Frame sizes ``render --size`` accepts: even (H.264 yuv420p), from 320x240 to 3840x2160.
+SIZE_LIMITS = ((320, 3840), (240, 2160))
 #: Confidence levels of the thin target contours; the 95% ellipse is drawn thick.
 CONTOUR_LEVELS = (0.25, 0.5, 0.75)
 
@@ -292,7 +294,8 @@ class FrameRenderer:
         """The full RGB frame (H, W, 3) uint8 for record row k."""
         L = self.layout
         out = self.background.copy()
-        out[L.row0:L.row0 + self.ny, L.col0:L.col0 + self.nx] = self.plot_image(k)[:L.height, :L.width]
+        h, w = min(self.ny, L.height), min(self.nx, L.width)  # the grid's rows may round one off the slot's
+        out[L.row0:L.row0 + h, L.col0:L.col0 + w] = self.plot_image(k)[:h, :w]
         self._previous_row = k
         tr = self.tr
         col = L.col0 + L.width + int(0.035 * L.size[0])

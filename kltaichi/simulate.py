@@ -357,12 +357,17 @@ class _Loop:
     """One run's fixed parts (grid, schedule, corridor) and its step: the state p at step k → that step's
     recorded row and the next state (docs/model.md §5)."""
 
-    def __init__(self, scenario: Scenario, grid: VoronoiGrid | None):
+    def __init__(self, scenario: Scenario, grid: VoronoiGrid | None, target=None):
         validated(scenario)  # a scenario changed with dataclasses.replace is checked here, with a clear message
         ws = scenario.workspace
         self.scenario = scenario
         self.grid = grid or VoronoiGrid(ws.extent, ws.resolution, quadrature=ws.quadrature)
-        self.schedule = scenario.schedule()
+        if target is None:
+            self.schedule = scenario.schedule()
+        else:
+            from .targets import CallableTarget
+
+            self.schedule = CallableTarget(target)
         self.corridor = scenario.geometry.corridor() if scenario.geometry is not None else None
         self.chi2_95 = confidence_radius2(0.95)  # Mahalanobis² of the 95% ellipse (docs/model.md §6)
         self.steps = scenario.time.steps
@@ -498,11 +503,12 @@ class Simulation:
     row (``row["positions"]``, ``row["velocities"]``, ``row["J"]``, … as in :data:`ARRAYS`); ``sim.run(until=t)``
     steps up to time t (default: the scenario's end) and returns the steps taken as a :class:`Trajectory`.
     Between steps ``sim.positions`` can be set (measured robot positions; kept inside Ω). :func:`simulate` is
-    ``Simulation(scenario).run()``, bit for bit.
+    ``Simulation(scenario).run()``, bit for bit. ``target``, a callable ``t -> (mean, cov, mean_rate,
+    cov_rate)``, replaces the scenario's target (:class:`kltaichi.targets.CallableTarget`).
     """
 
-    def __init__(self, scenario: Scenario, grid: VoronoiGrid | None = None):
-        self._loop = _Loop(scenario, grid)
+    def __init__(self, scenario: Scenario, grid: VoronoiGrid | None = None, target=None):
+        self._loop = _Loop(scenario, grid, target)
         self.scenario = scenario
         self._p = project(scenario.agents.initial_positions(), scenario.workspace.extent)
         self.k = 0
@@ -581,12 +587,13 @@ class Simulation:
         return Trajectory(arrays=rec, scenario=self.scenario, info=info)
 
 
-def simulate(scenario: Scenario, progress: bool = False, grid: VoronoiGrid | None = None) -> Trajectory:
+def simulate(scenario: Scenario, progress: bool = False, grid: VoronoiGrid | None = None, target=None) -> Trajectory:
     """Run ``scenario`` with explicit Euler p ← Π_Ω(p + u Δt) (docs/model.md §5) and record every step in
     memory (per-agent series every ``output.record_every`` steps): ``Simulation(scenario, grid).run()``. A
     diverging state ends the record at the last finite step, with ``info["status"] = "diverged"``. For long or
-    large runs use :func:`run`, which streams the record to disk."""
-    return Simulation(scenario, grid).run(progress=progress)
+    large runs use :func:`run`, which streams the record to disk. ``target``: a callable ``t -> (mean, cov,
+    mean_rate, cov_rate)`` in place of the scenario's target (see :class:`Simulation`)."""
+    return Simulation(scenario, grid, target).run(progress=progress)
 
 
 # ---------------------------------------------------------------------------------------------- streamed runs

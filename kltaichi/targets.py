@@ -83,3 +83,30 @@ class LinearSchedule:
         rate = (b - a) / self.duration if active else np.zeros(5)
         return TargetState(mean=np.array([mx, my]), cov=covariance(sx, sy, rho), mean_rate=rate[:2].copy(),
                            cov_rate=covariance_rate(sx, sy, rho, rate[2], rate[3], rate[4]))
+
+
+class CallableTarget:
+    """A target given from Python as any callable ``t -> (mean, cov, mean_rate, cov_rate)`` (seconds to μ_d [2],
+    Σ_d [2, 2], μ̇_d [2], Σ̇_d [2, 2]; the rates may be omitted, for a target that does not move). Each value is
+    checked when it is asked for: a wrong shape, a non-finite value or a covariance that is not SPD is a
+    ``ValueError`` naming the time and the part."""
+
+    def __init__(self, fn):
+        if not callable(fn):
+            raise TypeError(f"target: expected a callable t -> (mean, cov[, mean_rate, cov_rate]), got {fn!r}")
+        self.fn = fn
+
+    def at(self, t: float) -> TargetState:
+        value = self.fn(float(t))
+        if not isinstance(value, (tuple, list)) or len(value) not in (2, 4):
+            raise ValueError(f"target({t:g}): must return (mean, cov) or (mean, cov, mean_rate, cov_rate)")
+        parts = [np.asarray(v, dtype=float) for v in value]
+        if len(parts) == 2:
+            parts += [np.zeros(2), np.zeros((2, 2))]
+        for name, v, shape in zip(("mean", "cov", "mean_rate", "cov_rate"), parts, ((2,), (2, 2), (2,), (2, 2))):
+            if v.shape != shape or not np.all(np.isfinite(v)):
+                raise ValueError(f"target({t:g}): {name} must be finite with shape {shape}, got {v.tolist()}")
+        cov = parts[1]
+        if not (np.allclose(cov, cov.T) and cov[0, 0] > 0 and np.linalg.det(cov) > 0):
+            raise ValueError(f"target({t:g}): cov must be symmetric positive definite, got {cov.tolist()}")
+        return TargetState(*parts)

@@ -70,7 +70,7 @@ def _has_pyav():
         return False
 
 
-@pytest.mark.parametrize("size", [(1280, 720), (1920, 1080)])
+@pytest.mark.parametrize("size", [(1280, 720), (1920, 1080), (1000, 562), (640, 480)])
 def test_frame_shows_agents_and_cell_boundaries(run8, size):
     """Pixels at the agents carry the marker colour; the drawn cell boundaries are where the engine's label
     field changes."""
@@ -131,3 +131,17 @@ def test_cli_render_and_figures(run8, tmp_path):
                          capture_output=True, text=True, env=env, timeout=300)
     assert res.returncode == 0, res.stderr
     assert all((tmp_path / "run" / f"{name}.png").exists() for name in FIGURES)
+
+
+def test_render_size_option_takes_any_even_size_within_limits(run8, tmp_path):
+    import subprocess
+    import sys
+
+    run8.save(tmp_path / "run")
+    for bad, message in (("1001x562", "must be even numbers"), ("100x100", "from 320x240 to 3840x2160"),
+                         ("big", "must look like 1280x720")):
+        res = subprocess.run([sys.executable, "-m", "kltaichi.cli", "render", str(tmp_path / "run"), "--size", bad],
+                             capture_output=True, text=True, timeout=120)
+        assert res.returncode == 2 and message in res.stderr, res.stderr
+    res = subprocess.run([sys.executable, "-m", "kltaichi.cli", "render", "--help"], capture_output=True, text=True)
+    assert "replaces the run's DIR/animation.mp4" in res.stdout.replace("\n", " ").replace("  ", " ")

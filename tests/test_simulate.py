@@ -245,3 +245,34 @@ def test_substeps_shrink_the_rises_of_j_against_its_prediction():
     assert gaps[2] < 0.6 * gaps[0]
     one = simulate(load_scenario(SCENARIOS / "thesis_5_1.toml").with_overrides(resolution=150, t_end=4.0))
     assert one.summary()["J_rises_against_prediction"] == 0  # the autonomous law: J falls every step
+
+
+def test_a_python_callable_can_be_the_target():
+    """The scenario's own schedule passed as a callable gives the same run bit for bit; a rotating target
+    written by hand runs, and its rates are checked against finite differences of the callable."""
+    s = load_scenario(SCENARIOS / "thesis_5_2_1_multi.toml").with_overrides(resolution=150, t_end=4.0)
+    schedule = s.schedule()
+
+    def same(t):
+        st = schedule.at(t)
+        return st.mean, st.cov, st.mean_rate, st.cov_rate
+
+    a, b = simulate(s), simulate(s, target=same)
+    for key in a.arrays:
+        np.testing.assert_array_equal(a.arrays[key], b.arrays[key], err_msg=key)
+
+    def rotating(t, w=0.05):
+        c, si = np.cos(w * t), np.sin(w * t)
+        R, dR = np.array([[c, -si], [si, c]]), w * np.array([[-si, -c], [c, -si]])
+        L = np.diag([20.0 ** 2, 8.0 ** 2])
+        cov = R @ L @ R.T
+        return [60 + t, 75.0], cov, [1.0, 0.0], dR @ L @ R.T + R @ L @ dR.T
+
+    for t in (0.0, 1.0, 3.3):
+        e = 1e-6
+        fd = (np.asarray(rotating(t + e)[1]) - np.asarray(rotating(t - e)[1])) / (2 * e)
+        np.testing.assert_allclose(rotating(t)[3], fd, rtol=1e-6, atol=1e-6)
+    tr = simulate(s, target=rotating)
+    np.testing.assert_allclose(tr.Sigma_d[-1], rotating(4.0)[1])
+    with pytest.raises(ValueError, match=r"target\(0\): cov must be symmetric positive definite"):
+        simulate(s, target=lambda t: ([75.0, 75.0], [[1.0, 2.0], [2.0, 1.0]]))
