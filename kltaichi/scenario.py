@@ -16,7 +16,7 @@ import numpy as np
 
 from .laws import LAWS
 from .geometry import Corridor, PathSchedule
-from .targets import GaussianPose, LinearSchedule, StaticTarget, covariance
+from .targets import GaussianPose, Keyframe, KeyframeSchedule, LinearSchedule, StaticTarget, covariance
 
 
 class ScenarioError(ValueError):
@@ -82,8 +82,9 @@ class Geometry:
 
 @dataclass(frozen=True)
 class Target:
-    """``kind = "static"`` (``start`` only), ``"linear"`` (``start`` → ``end`` over ``duration``) or
-    ``"path"`` (the ellipse slides along the geometry's centre-line, :class:`kltaichi.geometry.PathSchedule`)."""
+    """``kind = "static"`` (``start`` only), ``"linear"`` (``start`` → ``end`` over ``duration``), ``"path"`` (the
+    ellipse slides along the geometry's centre-line, :class:`kltaichi.geometry.PathSchedule`) or ``"keyframes"``
+    (any number of ``[[target.keyframes]]``, :class:`kltaichi.targets.KeyframeSchedule`)."""
 
     kind: str
     start: GaussianPose | None = None
@@ -94,8 +95,12 @@ class Target:
     confidence: float | None = None
     s_start: float | None = None
     s_end: float | None = None
+    interpolation: str | None = None
+    keyframes: tuple | None = None
 
     def schedule(self, geometry: Geometry | None = None):
+        if self.kind == "keyframes":
+            return KeyframeSchedule(self.keyframes, self.interpolation, self.confidence)
         if self.kind == "static":
             return StaticTarget(np.array(self.start.mean, float),
                                 covariance(self.start.sigma_x, self.start.sigma_y, self.start.rho))
@@ -417,7 +422,7 @@ def target_mass_in_workspace(s) -> tuple[float, float]:
     """(least share of the target's mass inside Ω over its schedule, the time it occurs)."""
     target = s.target
     schedule = target.schedule(s.geometry)
-    times = [0.0] if target.kind == "static" else np.linspace(target.t0, target.t0 + target.duration, 33)
+    times = _schedule_times(target)
     worst = (2.0, 0.0)
     for t in times:
         state = schedule.at(float(t))
@@ -425,16 +430,63 @@ def target_mass_in_workspace(s) -> tuple[float, float]:
     return worst
 
 
+def _keyframes_target(tg: "_Table") -> Target:
+    """``kind = "keyframes"``: ``interpolation``, ``confidence`` and the ``[[target.keyframes]]`` list."""
+    interpolation = tg.choice("interpolation", ("linear", "smoothstep"), "linear")
+    confidence = tg.number("confidence", 0.95)
+    if not 0 < confidence < 1:
+        raise ScenarioError(f"target.confidence: must lie strictly between 0 and 1, got {confidence}")
+    raw = tg.raw("keyframes", required=True)
+    if not isinstance(raw, list) or len(raw) < 2 or not all(isinstance(k, dict) for k in raw):
+        raise ScenarioError("target.keyframes: give at least two [[target.keyframes]] tables (t, mean, and sigmas "
+                            "and rho, or semi_axes and angle)")
+    frames = []
+    for i, data in enumerate(raw):
+        k = _Table(data, f"target.keyframes[{i}]")
+        t = k.number("t", required=True, nonnegative=True)
+        mean = k.vector("mean", 2, required=True)
+        if k.has("semi_axes"):
+            if k.has("sigma_x") or k.has("sigma_y") or k.has("rho"):
+                raise ScenarioError(f"target.keyframes[{i}]: give either semi_axes and angle or sigma_x, sigma_y and "
+                                    f"rho, not both")
+            semi = k.vector("semi_axes", 2, required=True)
+            if not (semi[0] > 0 and semi[1] > 0):
+                raise ScenarioError(f"target.keyframes[{i}].semi_axes: must be two positive lengths, got {list(semi)}")
+            frame = Keyframe(t, mean, semi_axes=semi, angle=k.number("angle", 0.0))
+        else:
+            sx = k.number("sigma_x", required=True, positive=True)
+            sy = k.number("sigma_y", required=True, positive=True)
+            rho = k.number("rho", 0.0)
+            if not -1 < rho < 1:
+                raise ScenarioError(f"target.keyframes[{i}].rho: the correlation must lie strictly between -1 and 1, "
+                                    f"got {rho}")
+            frame = Keyframe(t, mean, sigma_x=sx, sigma_y=sy, rho=rho)
+        k.finish()
+        if frames and not t > frames[-1].t:
+            raise ScenarioError(f"target.keyframes[{i}].t: {t} s does not come after the previous key frame's "
+                                f"{frames[-1].t} s; list key frames in increasing time")
+        frames.append(frame)
+    return Target("keyframes", t0=None, interpolation=interpolation, confidence=confidence, keyframes=tuple(frames))
+
+
+def _schedule_times(target) -> np.ndarray:
+    """Times at which the checks sample a schedule: its span, finely, and every key frame."""
+    if target.kind == "static":
+        return np.array([0.0])
+    if target.kind == "keyframes":
+        times = [k.t for k in target.keyframes]
+        return np.union1d(np.linspace(times[0], times[-1], 65), times)
+    return np.linspace(target.t0, target.t0 + target.duration, 65)
+
+
 def _check_target_resolution(target, geometry, workspace) -> None:
     """Σ_d must stay finite and SPD along the schedule, with its smallest standard deviation at least one
     pixel: a target narrower than a pixel has meaningless midpoint integrals."""
     h = (workspace.extent[1] - workspace.extent[0]) / workspace.resolution
     schedule = target.schedule(geometry)
-    if target.kind == "static":
-        times = [0.0]
-    else:
-        times = np.linspace(target.t0, target.t0 + target.duration, 65)
-    where = {"static": "target.start", "linear": "target", "path": "target.semi_axes"}[target.kind]
+    times = _schedule_times(target)
+    where = {"static": "target.start", "linear": "target", "path": "target.semi_axes",
+             "keyframes": "target.keyframes"}[target.kind]
     for t in times:
         with np.errstate(over="ignore", invalid="ignore"):
             cov = schedule.at(float(t)).cov
@@ -563,8 +615,10 @@ def scenario_from_dict(data: dict, name: str = "scenario") -> Scenario:
             raise ScenarioError(f"geometry.pieces: {exc}") from None
 
     tg = top.table("target", required=True)
-    kind = tg.choice("kind", ("static", "linear", "path"), required=True)
-    if kind == "static":
+    kind = tg.choice("kind", ("static", "linear", "path", "keyframes"), required=True)
+    if kind == "keyframes":
+        target = _keyframes_target(tg)
+    elif kind == "static":
         target = Target("static", _pose(tg.table("start", required=True)))
     elif kind == "linear":
         target = Target("linear", _pose(tg.table("start", required=True)), _pose(tg.table("end", required=True)),
@@ -662,7 +716,7 @@ def scenario_to_dict(s: Scenario) -> dict:
     if s.agents.positions is not None:  # placement options do not apply to an explicit list
         d["agents"] = {"positions": d["agents"]["positions"]}
     target = d["target"]
-    if target["kind"] == "static":
+    if target["kind"] in ("static", "keyframes"):
         target.pop("t0", None)
     return d
 
