@@ -227,6 +227,11 @@ def parse_assignment(text: str) -> tuple[str, object]:
 
 
 # ---------------------------------------------------------------------------------------------- reading
+#: What the validator reads: every key it has been asked for, with its kind, default and constraints, filled in
+#: as scenarios are validated (docs/scenarios.md is generated from it, see kltaichi.scenario_docs).
+SCHEMA: dict = {}
+
+
 class _Table:
     """A TOML table with its dotted path, for one-line error messages; tracks which keys were read."""
 
@@ -237,6 +242,15 @@ class _Table:
 
     def _name(self, key):
         return f"{self.path}.{key}" if self.path else key
+
+    def _note(self, key, kind: str, default=None, **constraints):
+        """Record this key in :data:`SCHEMA` (array indices written as [])."""
+        import re
+
+        path = re.sub(r"\[\d+\]", "[]", self._name(key))
+        entry = SCHEMA.setdefault(path, {"kind": kind, "default": default, "required": False, **constraints})
+        if constraints.get("required"):
+            entry["required"] = True
 
     def has(self, key):
         return key in self.data
@@ -251,6 +265,7 @@ class _Table:
 
     def raw(self, key, default=None, required=False):
         self.asked.add(key)
+        self._note(key, "value", default, required=required)
         if key not in self.data:
             if required:
                 typo = self._misspelt(key)
@@ -264,6 +279,8 @@ class _Table:
         return self.data[key]
 
     def number(self, key, default=None, required=False, positive=False, nonnegative=False, integer=False):
+        self._note(key, "integer" if integer else "number", default, required=required,
+                   constraint="> 0" if positive else ("≥ 0" if nonnegative else ""))
         v = self.raw(key, default, required)
         if v is None:
             return None
@@ -281,6 +298,8 @@ class _Table:
         return int(v) if integer else float(v)
 
     def vector(self, key, length, default=None, required=False):
+        self._note(key, f"list of {length} numbers", list(default) if default is not None else None,
+                   required=required)
         v = self.raw(key, default, required)
         if v is None:
             return None
@@ -293,18 +312,21 @@ class _Table:
         return tuple(float(x) for x in arr)
 
     def choice(self, key, options, default=None, required=False):
+        self._note(key, "one of " + ", ".join(f'"{o}"' for o in options), default, required=required)
         v = self.raw(key, default, required)
         if v not in options:
             raise ScenarioError(f"{self._name(key)}: must be one of {', '.join(map(repr, options))}, got {v!r}")
         return v
 
     def boolean(self, key, default):
+        self._note(key, "true or false", default)
         v = self.raw(key, default)
         if not isinstance(v, bool):
             raise ScenarioError(f"{self._name(key)}: must be true or false, got {v!r}")
         return v
 
     def table(self, key, required=False):
+        self._note(key, "section", None, required=required)
         v = self.raw(key, {} if not required else None, required)
         return _Table(v, self._name(key))
 
@@ -351,6 +373,7 @@ def _spd(name, cov):
 
 
 def _matrix(t: _Table, key, required=False):
+    t._note(key, "2×2 symmetric positive definite matrix", None, required=required)
     v = t.raw(key, None, required)
     if v is None:
         return None

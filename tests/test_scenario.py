@@ -321,3 +321,17 @@ def test_python_floor_and_resolved_files_written_by_tomli_w(tmp_path):
         s = load_scenario(path)
         text = dumps_toml(scenario_to_dict(s))
         assert scenario_from_dict(tomllib.loads(text), name=s.name) == s, path.name
+
+
+def test_docs_scenarios_md_is_generated_from_the_validator():
+    """docs/scenarios.md is what `python -m kltaichi.scenario_docs` writes now, and every key the validator
+    has read in this test session (any branch) is documented."""
+    from kltaichi import scenario as S
+    from kltaichi.scenario_docs import KEY_DOCS, render
+
+    assert (ROOT / "docs" / "scenarios.md").read_text() == render(), \
+        "docs/scenarios.md is stale: run python -m kltaichi.scenario_docs > docs/scenarios.md"
+    assert set(S.SCHEMA) <= set(KEY_DOCS), sorted(set(S.SCHEMA) - set(KEY_DOCS))
+    text = (ROOT / "docs" / "scenarios.md").read_text()
+    for key in ("law.gain", "time.substeps", "target.keyframes[].angle", "output.checkpoint_every", "agents.cov"):
+        assert f"| `{key}` |" in text
