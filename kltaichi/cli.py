@@ -166,7 +166,10 @@ def _video_options(parser) -> None:
     parser.add_argument("--size", type=_video_size, default=(1280, 720), metavar="WxH",
                         help="frame size in pixels, WIDTHxHEIGHT, even, from 320x240 to 3840x2160 (default 1280x720; "
                              "1920x1080 for talks)")
-    parser.add_argument("--trails", action="store_true", help="draw each agent's recent path")
+    parser.add_argument("--trails", action="store_true", help="draw each agent's recent path as an anti-aliased "
+                        "line that fades with age")
+    parser.add_argument("--trail-seconds", type=_positive_time, default=8.0, metavar="S",
+                        help="length of the trails in simulated seconds (default 8)")
     parser.add_argument("--tint-cells", action="store_true", help="tint each Voronoi cell by its target mass")
 
 
@@ -323,7 +326,8 @@ def cmd_render(args) -> int:
     output = trajectory.scenario.output
     path = Path(args.video) if args.video else Path(args.directory) / "animation.mp4"
     stats = render_video(trajectory, path, fps=args.fps or output.fps, every=args.every or output.every,
-                         size=args.size, trails=args.trails, tint_cells=args.tint_cells, progress=not args.quiet)
+                         size=args.size, trails=args.trails, tint_cells=args.tint_cells, progress=not args.quiet,
+                         trail_seconds=args.trail_seconds)
     print(f"kltaichi render: {path}, {stats['frames']} frames {stats['size']} in {stats['seconds']:.1f} s "
           f"({stats['fps']:.0f} frames/s)")
     return 0

@@ -149,14 +149,14 @@ class FrameRenderer:
     """Draws the frames of a :class:`kltaichi.simulate.Trajectory` (call :meth:`frame` with a row index)."""
 
     def __init__(self, trajectory, size=(1280, 720), trails: bool = False, tint_cells: bool = False,
-                 trail_length: int = 40, every: int = 1):
+                 trail_seconds: float = 8.0, every: int = 1):
         from .cells import VoronoiGrid
 
         self.tr = trajectory
         self.steps = trajectory.agent_steps  # step of each per-agent row (frames are per-agent rows)
         self.every = every
         self._previous_row = None
-        self.trails, self.tint_cells, self.trail_length = trails, tint_cells, trail_length
+        self.trails, self.tint_cells, self.trail_seconds = trails, tint_cells, float(trail_seconds)
         scenario = trajectory.scenario
         self.extent = scenario.workspace.extent
         law = scenario.law
@@ -194,8 +194,12 @@ class FrameRenderer:
         # blended from white to sky blue, and the index of the confidence band (for contour lines)
         self._bins, self._m2_max = 4096, 40.0
         m2 = (np.arange(self._bins) + 0.5) * self._m2_max / self._bins
-        weight = 0.45 * np.exp(-0.5 * m2)[:, None]
-        shade = 255.0 * (1 - weight) + np.array(OKABE_ITO["sky"]) * weight
+        # the density φ/φ(μ) = exp(−m²/2) through a perceptually ordered sequential map (matplotlib's
+        # "Blues"), from near white in the tails to a mid blue at the mean: visible, and the cells stay legible
+        import matplotlib
+
+        blues = matplotlib.colormaps["Blues"]
+        shade = 255.0 * blues(0.04 + 0.56 * np.exp(-0.5 * m2))[:, :3]
         contour_colour = np.array(TARGET) * 0.5 + 255 * 0.5
         self._lut = np.vstack([shade, contour_colour, BOUNDARY]).astype(np.uint8)  # codes: bins, +0, +1
         self._band_lut = np.searchsorted([confidence_radius2(c) for c in CONTOUR_LEVELS], m2).astype(np.int8)
@@ -234,6 +238,45 @@ class FrameRenderer:
         offs = np.arange(thickness) - (thickness - 1) // 2
         dr, dc = np.meshgrid(offs, offs)
         self._stamp(img, rows, cols, dr.ravel(), dc.ravel(), colour)
+
+    def _trails(self, img, k: int) -> None:
+        """Each agent's path over the last ``trail_seconds`` as an anti-aliased polyline that fades with age:
+        every segment between consecutive recorded positions is sampled at ≤ ½ pixel spacing (so the line is
+        connected however fast the agent moves) and each sample is spread over its four nearest pixels by its
+        fractional position (bilinear weights), with opacity falling linearly from the present to the tail."""
+        tr = self.tr
+        times = np.asarray(tr.t_agents)
+        lo = int(np.searchsorted(times, times[k] - self.trail_seconds, side="left"))
+        if k - lo < 1:
+            return
+        rows, cols = self.to_pixels(np.asarray(tr.positions[lo:k + 1]).reshape(-1, 2))
+        n = tr.positions.shape[1]
+        rows, cols = rows.reshape(k + 1 - lo, n), cols.reshape(k + 1 - lo, n)
+        age = (times[k] - times[lo:k + 1]) / max(self.trail_seconds, 1e-12)  # 0 now, 1 at the tail
+        r0, r1, c0, c1 = rows[:-1], rows[1:], cols[:-1], cols[1:]
+        steps = np.maximum(1, np.ceil(2 * np.maximum(np.abs(r1 - r0), np.abs(c1 - c0))).astype(int))
+        total = int(steps.sum())
+        if total > 4_000_000:  # a pathological jump: skip rather than allocate without bound
+            return
+        seg = np.repeat(np.arange(steps.size), steps.ravel())
+        frac = (np.arange(total) - np.repeat(np.cumsum(steps.ravel()) - steps.ravel(), steps.ravel())) / \
+            np.repeat(steps.ravel(), steps.ravel())
+        R = r0.ravel()[seg] + frac * (r1 - r0).ravel()[seg] - 0.5
+        C = c0.ravel()[seg] + frac * (c1 - c0).ravel()[seg] - 0.5
+        a_seg = np.repeat(age[:-1], n)[seg] + frac * (np.repeat(age[1:], n) - np.repeat(age[:-1], n))[seg]
+        alpha = 0.9 * np.clip(1.0 - a_seg, 0.0, 1.0)
+        cover = np.zeros(img.shape[:2], np.float32)
+        half = 0.5 * max(1.0, round(self.layout.size[1] / 720))  # the line is about 2 px wide at 720p
+        for off_r, off_c in ((-half, -half), (-half, half), (half, -half), (half, half)):
+            fr, fc = np.floor(R + off_r).astype(np.int64), np.floor(C + off_c).astype(np.int64)
+            wr, wc = R + off_r - fr, C + off_c - fc
+            for dr, dc, w in ((0, 0, (1 - wr) * (1 - wc)), (1, 0, wr * (1 - wc)), (0, 1, (1 - wr) * wc),
+                              (1, 1, wr * wc)):
+                rr, cc = fr + dr, fc + dc
+                ok = (rr >= 0) & (rr < img.shape[0]) & (cc >= 0) & (cc < img.shape[1])
+                np.maximum.at(cover, (rr[ok], cc[ok]), (w * alpha)[ok].astype(np.float32))
+        cover = np.minimum(cover * 1.8, 1.0)[..., None]  # opaque along the line's middle at the trail's front
+        img[...] = (img * (1 - cover) + np.asarray(TRAIL, np.float32) * cover).astype(np.uint8)
 
     # ---------------------------------------------------------------- one frame
     def labels(self, k: int) -> np.ndarray:
@@ -278,9 +321,7 @@ class FrameRenderer:
             self._curve(img, ellipse_points(tr.mu_P[s], tr.Sigma_P[s], 0.95, 1440), AGENTS_ELLIPSE,
                         thickness=thick, dash=24)
         if self.trails and k > 0:
-            lo = max(0, k - self.trail_length)
-            path = tr.positions[lo:k + 1].reshape(-1, 2)
-            self._curve(img, path, TRAIL, thickness=1)
+            self._trails(img, k)
         for wall in self.walls:
             self._curve(img, wall, WALL, thickness=thick + 1)
         rows, cols = self.start_px
@@ -308,7 +349,7 @@ class FrameRenderer:
 
 
 def render_video(trajectory, path, fps: int = 30, every: int = 1, size=(1280, 720), trails: bool = False,
-                 tint_cells: bool = False, progress: bool = True) -> dict:
+                 tint_cells: bool = False, progress: bool = True, trail_seconds: float = 8.0) -> dict:
     """Render ``trajectory`` to an MP4 at ``path`` (written to a temporary file, then renamed).
 
     Returns timing figures: frames, seconds, frames per second (rendering and encoding together).
@@ -319,7 +360,8 @@ def render_video(trajectory, path, fps: int = 30, every: int = 1, size=(1280, 72
 
     if size[0] % 2 or size[1] % 2:
         raise ValueError(f"frame size must be even for yuv420p, got {size}")
-    renderer = FrameRenderer(trajectory, size=size, trails=trails, tint_cells=tint_cells, every=every)
+    renderer = FrameRenderer(trajectory, size=size, trails=trails, tint_cells=tint_cells, every=every,
+                             trail_seconds=trail_seconds)
     rows = range(0, len(trajectory.agent_steps), max(1, every))
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -145,3 +145,51 @@ def test_render_size_option_takes_any_even_size_within_limits(run8, tmp_path):
         assert res.returncode == 2 and message in res.stderr, res.stderr
     res = subprocess.run([sys.executable, "-m", "kltaichi.cli", "render", "--help"], capture_output=True, text=True)
     assert "replaces the run's DIR/animation.mp4" in res.stdout.replace("\n", " ").replace("  ", " ")
+
+
+def test_trails_are_connected_lines_that_fade(run8):
+    """With --trails each agent's recent path is drawn as one connected line (however far it moved per
+    step), strongest at the agent and fading towards its tail."""
+    from scipy import ndimage
+
+    k = len(run8.t) - 1
+    plain = FrameRenderer(run8, trails=False).plot_image(k).astype(int)
+    r = FrameRenderer(run8, trails=True, trail_seconds=run8.t[k])
+    drawn = r.plot_image(k).astype(int)
+    from kltaichi.render import AGENT, AGENT_EDGE, START
+
+    changed = np.abs(drawn - plain).sum(axis=-1) > 30
+    rows, cols = r.to_pixels(np.asarray(run8.positions).reshape(-1, 2))
+    rows, cols = rows.reshape(len(run8.t), -1), cols.reshape(len(run8.t), -1)
+    # markers and start rings are drawn over the trails: count them as part of the line they interrupt
+    over = np.zeros(changed.shape, bool)
+    for colour in (AGENT, AGENT_EDGE, START):
+        over |= np.all(plain == np.asarray(colour), axis=-1)
+    faint = np.abs(drawn - plain).sum(axis=-1) > 3
+    labels, count = ndimage.label(faint | over, structure=np.ones((3, 3)))
+    touched = set(np.unique(labels[changed])) - {0}
+    assert 1 <= len(touched) <= run8.positions.shape[1], len(touched)  # at most one connected line per agent
+    for i in range(run8.positions.shape[1]):
+        path_len = np.hypot(np.diff(rows[:, i]), np.diff(cols[:, i])).sum()
+        if path_len < 10:
+            continue
+        # every recorded position but the oldest (fully faded) lies on or next to a drawn pixel
+        for j in range(1, k):
+            rr, cc = int(round(rows[j, i])), int(round(cols[j, i]))
+            window = (faint | over)[max(rr - 2, 0):rr + 3, max(cc - 2, 0):cc + 3]
+            if j > 0.2 * k:
+                assert window.any(), (i, j)
+    # fading: segment midpoints in the newer half of the trail are drawn stronger than in the older half
+    diff = np.abs(drawn - plain).sum(axis=-1).astype(float)
+    diff[over] = np.nan
+
+    def strength(js):
+        vals = []
+        for j in js:
+            mr, mc = 0.5 * (rows[j] + rows[j + 1]), 0.5 * (cols[j] + cols[j + 1])
+            for rr, cc in zip(np.round(mr).astype(int), np.round(mc).astype(int)):
+                if 0 <= rr < diff.shape[0] and 0 <= cc < diff.shape[1] and not np.isnan(diff[rr, cc]):
+                    vals.append(diff[rr, cc])
+        return np.mean(vals)
+
+    assert strength(range(k // 2, k)) > 1.2 * strength(range(0, k // 2))
