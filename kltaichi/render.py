@@ -30,6 +30,7 @@ AGENT_EDGE = (60, 25, 0)
 TARGET = OKABE_ITO["blue"]
 AGENTS_ELLIPSE = OKABE_ITO["vermillion"]
 TRAIL = OKABE_ITO["orange"]
+CURSOR = (90, 90, 90)
 START = (0, 0, 0)
 WALL = (40, 40, 40)
 SIZES = {"1280x720": (1280, 720), "1920x1080": (1920, 1080)}
@@ -85,8 +86,36 @@ class _Glyphs:
             region[...] = (region * (1 - m) + colour * m).astype(np.uint8)
 
 
-def _static_background(size, extent, title: str, legend: list[tuple[str, tuple, str]]):
-    """The frame's static parts drawn by matplotlib once; returns (RGB image, Layout)."""
+def _live_panels(fig, W, H, left_px, series, scale):
+    """The plots beside the workspace (drawn once; only the time cursor moves): αH, βD and J, and the moment
+    errors, against t on log scales. Returns the axes."""
+    t = series["t"]
+    x0 = left_px / W + 0.06
+    width = 0.955 - x0
+    axes = []
+    for k, (bottom, curves, ylabel) in enumerate(((0.355, series["objective"], "αH, βD, J"),
+                                                  (0.09, series["errors"], "moment errors"))):
+        ax = fig.add_axes([x0, bottom, width, 0.17])
+        for label, y, colour in curves:
+            y = np.asarray(y, float)
+            keep = np.isfinite(y) & (y > 0)
+            if keep.any():
+                ax.semilogy(t[keep], y[keep], color=np.array(colour) / 255, lw=1.3 * scale, label=label)
+        ax.set_xlim(t[0], t[-1] if t[-1] > t[0] else t[0] + 1)
+        ax.set_ylabel(ylabel, fontsize=8 * scale)
+        ax.tick_params(labelsize=7 * scale, which="both")
+        ax.grid(True, which="major", alpha=0.3)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=7 * scale, frameon=False, loc="upper right", ncol=3)
+        if k == 1:
+            ax.set_xlabel("t (s)", fontsize=8 * scale)
+        axes.append(ax)
+    return axes
+
+
+def _static_background(size, extent, title: str, legend: list[tuple[str, tuple, str]], series=None):
+    """The frame's static parts drawn by matplotlib once; returns (RGB image, Layout), and with ``series``
+    (see :func:`_live_panels`) also the panels' pixel boxes [(col0, col1, row0, row1)] for the cursor."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -118,14 +147,22 @@ def _static_background(size, extent, title: str, legend: list[tuple[str, tuple, 
                       markeredgecolor=np.array(c) / 255, linewidth=lw, markersize=8 * scale, label=label)
                for label, c, (ls, m, mf, lw) in legend]
     fig.legend(handles=handles, loc="upper left", bbox_to_anchor=((left + plot_w) / W + 0.03, (bottom + plot_h) / H),
-               fontsize=10 * scale, frameon=False)
+               fontsize=10 * scale, frameon=False, ncol=2 if series is not None else 1)
+    panels = _live_panels(fig, W, H, left + plot_w, series, scale) if series is not None else []
     canvas.draw()
     rgb = np.asarray(canvas.buffer_rgba())[..., :3].copy()
     # the axes' pixel rectangle (rows counted from the top)
     bbox = ax.get_window_extent()
     col0, col1 = int(round(bbox.x0)) + 1, int(round(bbox.x1)) - 1
     row0, row1 = H - int(round(bbox.y1)) + 1, H - int(round(bbox.y0)) - 1
-    return rgb, Layout(size=(W, H), col0=col0, row0=row0, width=col1 - col0, height=row1 - row0)
+    layout = Layout(size=(W, H), col0=col0, row0=row0, width=col1 - col0, height=row1 - row0)
+    if series is None:
+        return rgb, layout
+    boxes = []
+    for p in panels:
+        b = p.get_window_extent()
+        boxes.append((int(round(b.x0)), int(round(b.x1)), H - int(round(b.y1)), H - int(round(b.y0))))
+    return rgb, layout, boxes
 
 
 def _triangle_offsets(radius: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -175,7 +212,15 @@ class FrameRenderer:
             self.walls = scenario.geometry.corridor().walls(samples_per_unit=8.0)
         title = (f"{scenario.name}: {n} agents, {law.kind} law, α = {law.alpha:g}, β = {law.beta:g}, "
                  f"k = {law.gain:g}")
-        self.background, self.layout = _static_background(size, self.extent, title, legend)
+        t = np.asarray(trajectory.t, float)
+        series = {"t": t,
+                  "objective": [("αH", law.alpha * np.asarray(trajectory.H), OKABE_ITO["green"]),
+                                ("βD", law.beta * np.asarray(trajectory.D), OKABE_ITO["vermillion"]),
+                                ("J", np.asarray(trajectory.J), (0, 0, 0))],
+                  "errors": [("‖μ_d − μ_P‖", np.asarray(trajectory.mean_error), OKABE_ITO["blue"]),
+                             ("‖Σ_d − Σ_P‖", np.asarray(trajectory.cov_error), OKABE_ITO["vermillion"])]}
+        self.background, self.layout, self.panels = _static_background(size, self.extent, title, legend, series)
+        self._t_span = (float(t[0]), float(t[-1]) if t[-1] > t[0] else float(t[0]) + 1.0)
         L = self.layout
         xmin, xmax, ymin, ymax = self.extent
         # The engine labels a grid whose pixels are the plot's pixels: resolution = plot width.
@@ -340,11 +385,16 @@ class FrameRenderer:
         self._previous_row = k
         tr = self.tr
         col = L.col0 + L.width + int(0.035 * L.size[0])
-        row = int(0.42 * L.size[1])
+        row = int(0.255 * L.size[1])
         s = self.steps[k]
         for line in (f"t = {tr.t[s]:.2f} s", f"H = {tr.H[s]:.5g}", f"D = {tr.D[s]:.4e}", f"J = {tr.J[s]:.5g}"):
             self.glyphs.draw(out, line, row, col)
             row += self.glyphs.height
+        t0, t1 = self._t_span
+        for c0, c1, r0, r1 in self.panels:  # the time cursor in each live plot
+            c = int(round(c0 + (float(tr.t[s]) - t0) / (t1 - t0) * (c1 - c0)))
+            c = min(max(c, c0), c1 - 1)
+            out[r0:r1, c:c + max(1, round(L.size[1] / 480))] = CURSOR
         return out
 
 

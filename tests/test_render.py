@@ -193,3 +193,22 @@ def test_trails_are_connected_lines_that_fade(run8):
         return np.mean(vals)
 
     assert strength(range(k // 2, k)) > 1.2 * strength(range(0, k // 2))
+
+
+def test_live_plot_panel_with_a_moving_cursor(run8):
+    """The frame's right side holds the live plots (αH, βD, J and the moment errors on log scales, drawn
+    once) and a time cursor that moves with the frame."""
+    from kltaichi.render import CURSOR, OKABE_ITO
+
+    r = FrameRenderer(run8)
+    assert len(r.panels) == 2
+    first, last = r.frame(0), r.frame(len(run8.t) - 1)
+    for c0, c1, r0, r1 in r.panels:
+        assert c0 > r.layout.col0 + r.layout.width  # beside the workspace, not over it
+        region = last[r0:r1, c0:c1].astype(int)
+        green = np.abs(region - np.array(OKABE_ITO["green"])).sum(axis=-1) < 60
+        blue = np.abs(region - np.array(OKABE_ITO["blue"])).sum(axis=-1) < 60
+        assert green.sum() + blue.sum() > 50  # the αH or ‖μ_d − μ_P‖ curve is drawn
+        cols0 = np.flatnonzero(np.all(first[r0:r1, c0:c1] == CURSOR, axis=-1).sum(axis=0) > 0.8 * (r1 - r0))
+        cols1 = np.flatnonzero(np.all(last[r0:r1, c0:c1] == CURSOR, axis=-1).sum(axis=0) > 0.8 * (r1 - r0))
+        assert len(cols0) and len(cols1) and cols0.min() < 3 and cols1.max() > (c1 - c0) - 5
