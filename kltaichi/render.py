@@ -165,6 +165,32 @@ def _static_background(size, extent, title: str, legend: list[tuple[str, tuple, 
     return rgb, layout, boxes
 
 
+#: The smallest marker half-size, pixels (a 5-pixel triangle stays legible).
+MIN_MARKER = 2
+
+
+def nearest_neighbour_distances(points: np.ndarray) -> np.ndarray:
+    """Each point's distance to its nearest other point (inf for a single point), exactly: the points sorted
+    by x are compared at offsets 1, 2, … until no remaining x-gap is below any point's best distance."""
+    n = len(points)
+    best = np.full(n, np.inf)
+    if n < 2:
+        return best
+    order = np.argsort(points[:, 0], kind="stable")
+    p = points[order]
+    out = np.full(n, np.inf)
+    for k in range(1, n):
+        gap = p[k:, 0] - p[:-k, 0]
+        live = gap < np.maximum(out[:-k], out[k:])
+        if not live.any():
+            break
+        d = np.hypot(gap, p[k:, 1] - p[:-k, 1])
+        np.minimum(out[:-k], np.where(live, d, np.inf), out=out[:-k])
+        np.minimum(out[k:], np.where(live, d, np.inf), out=out[k:])
+    best[order] = out
+    return best
+
+
 def _triangle_offsets(radius: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Pixel offsets (rows, cols) of a filled upward triangle and of its outline, for stamping markers."""
     r = max(2, radius)
@@ -232,6 +258,7 @@ class FrameRenderer:
         self.glyphs = _Glyphs(int(20 * size[1] / 720))
         self.px_per_unit = L.width / (xmax - xmin)
         marker = self._marker_radius(trajectory.positions[-1], 9 * size[1] / 720)
+        self.max_marker = max(MIN_MARKER, int(round(9 * size[1] / 720)))
         self.tri_fill_r, self.tri_fill_c, self.tri_edge_r, self.tri_edge_c = _triangle_offsets(marker)
         self.ring_r, self.ring_c = _disc_ring(max(2, marker - 2))
         self.start_px = self.to_pixels(trajectory.positions[0])
@@ -372,9 +399,27 @@ class FrameRenderer:
         rows, cols = self.start_px
         self._stamp(img, rows, cols, self.ring_r, self.ring_c, START)
         rows, cols = self.to_pixels(tr.positions[k])
-        self._stamp(img, rows, cols, self.tri_fill_r, self.tri_fill_c, AGENT)
-        self._stamp(img, rows, cols, self.tri_edge_r, self.tri_edge_c, AGENT_EDGE)
+        radii = self.marker_radii(rows, cols)
+        for radius in np.unique(radii):  # one stamp per size
+            pick = radii == radius
+            fill_r, fill_c, edge_r, edge_c = self._triangles(int(radius))
+            self._stamp(img, rows[pick], cols[pick], fill_r, fill_c, AGENT)
+            self._stamp(img, rows[pick], cols[pick], edge_r, edge_c, AGENT_EDGE)
         return img
+
+    def _triangles(self, radius: int):
+        cache = self.__dict__.setdefault("_triangle_cache", {})
+        if radius not in cache:
+            cache[radius] = _triangle_offsets(radius)
+        return cache[radius]
+
+    def marker_radii(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+        """Each agent's marker half-size in pixels for this frame: a third of the distance to its nearest
+        neighbour (in pixels), so that two markers never share a pixel, at most the frame's largest size and
+        at least MIN_MARKER (legible; only agents closer than ~3·MIN_MARKER pixels then touch)."""
+        nearest = nearest_neighbour_distances(np.column_stack([rows, cols]))
+        radius = np.floor(nearest / 3.0 - 0.5)
+        return np.clip(radius, MIN_MARKER, self.max_marker).astype(int)
 
     def frame(self, k: int) -> np.ndarray:
         """The full RGB frame (H, W, 3) uint8 for record row k."""

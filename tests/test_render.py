@@ -212,3 +212,45 @@ def test_live_plot_panel_with_a_moving_cursor(run8):
         cols0 = np.flatnonzero(np.all(first[r0:r1, c0:c1] == CURSOR, axis=-1).sum(axis=0) > 0.8 * (r1 - r0))
         cols1 = np.flatnonzero(np.all(last[r0:r1, c0:c1] == CURSOR, axis=-1).sum(axis=0) > 0.8 * (r1 - r0))
         assert len(cols0) and len(cols1) and cols0.min() < 3 and cols1.max() > (c1 - c0) - 5
+
+
+def _footprints(r, k):
+    """Each agent's marker pixels in frame row k, as sets of flat indices."""
+    rows, cols = r.to_pixels(np.asarray(r.tr.positions[k]))
+    radii = r.marker_radii(rows, cols)
+    sets = []
+    for i, (rr, cc, rad) in enumerate(zip(rows, cols, radii)):
+        fill_r, fill_c, edge_r, edge_c = r._triangles(int(rad))
+        pr = np.round(rr).astype(int) + np.concatenate([fill_r, edge_r])
+        pc = np.round(cc).astype(int) + np.concatenate([fill_c, edge_c])
+        sets.append(set((pr * 100000 + pc).tolist()))
+    return sets, radii
+
+
+@pytest.mark.parametrize("n", [8, 50, 500])
+def test_markers_are_sized_from_the_local_spacing_and_do_not_overlap(n, run8):
+    """Markers take a third of each agent's nearest-neighbour distance (at least the legible minimum, at most
+    the frame's largest size): on converged formations of 8, 50 and 500 agents no two share a pixel."""
+    from kltaichi.render import MIN_MARKER
+
+    if n == 8:
+        tr = run8
+    else:
+        if n == 500:
+            positions = np.load(Path(__file__).parent / "data" / "scale_500_states.npz")["positions"][-1]
+        else:
+            base = tiny_run("scale_500", t_end=60.0, count=50, placement="uniform", region=[5.0, 70.0, 5.0, 70.0],
+                            seed=3)
+            positions = base.positions[-1]
+        tr = tiny_run("scale_500", t_end=0.2, positions=positions.tolist())
+    r = FrameRenderer(tr)
+    k = len(tr.t) - 1
+    sets, radii = _footprints(r, k)
+    assert radii.min() >= MIN_MARKER and radii.max() <= r.max_marker
+    seen = {}
+    for i, pixels in enumerate(sets):
+        for q in pixels:
+            assert q not in seen, f"agents {seen[q]} and {i} overlap"
+            seen[q] = i
+    if n == 8:
+        assert radii.max() == r.max_marker  # sparse agents keep the full size
