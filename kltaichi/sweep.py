@@ -95,15 +95,20 @@ def _slug(value) -> str:
     return re.sub(r"[^A-Za-z0-9.+-]+", "-", text).strip("-")[:24] or "x"
 
 
+def _read_toml(path: Path, label: str) -> dict:
+    """A TOML file's tables, or a :class:`SweepError` starting with ``label``."""
+    try:
+        return tomllib.loads(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise SweepError(f"{label} cannot be read ({exc.strerror}); check the path") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise SweepError(f"{label} is not valid TOML ({exc})") from None
+
+
 def load_sweep(path) -> Sweep:
     """Read a sweep file and validate every member (a :class:`SweepError` with one line otherwise)."""
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise SweepError(f"{path}: cannot be read ({exc.strerror}); check the path") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise SweepError(f"{path}: is not valid TOML ({exc})") from None
+    data = _read_toml(path, f"{path}:")
     extra = sorted(set(data) - {"sweep"})
     if "sweep" not in data or not isinstance(data["sweep"], dict):
         raise SweepError(f"{path}: needs a [sweep] section (base, mode, repeats, [sweep.axes], [sweep.set])")
@@ -135,12 +140,7 @@ def load_sweep(path) -> Sweep:
     overrides = s.get("set", {})
     if not isinstance(overrides, dict):
         raise SweepError("sweep.set: must be a table of dotted keys and values ([sweep.set])")
-    try:
-        base_data = tomllib.loads(base.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise SweepError(f"sweep.base: {base} cannot be read ({exc.strerror}); check the path") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise SweepError(f"sweep.base: {base} is not valid TOML ({exc})") from None
+    base_data = _read_toml(base, f"sweep.base: {base}")
     keys = list(axes)
     combos = (list(itertools.product(*axes.values())) if mode == "product" else list(zip(*axes.values())))
     members = []
