@@ -42,7 +42,7 @@ METRICS = "metrics.csv"
 FORMAT, FORMAT_VERSION = "kltaichi-record", 1
 #: Series with one row per agent, recorded every ``output.record_every`` steps.
 AGENT_SERIES = ("positions", "velocities", "dist_cH", "dist_cD", "dist_ct", "saturated", "mass", "stalled",
-                "wall_distance")
+                "wall_distance", "law_positions", "headings", "unicycle_v", "unicycle_omega")
 #: Units of each series (length and time in the workspace's units; J in the objective's).
 UNITS = {
     "t": "s", "t_agents": "s", "agent_step": "step index", "positions": "length", "velocities": "length/s",
@@ -52,7 +52,10 @@ UNITS = {
     "min_pair_distance": "length", "saturated_count": "agents", "drift_floored": "bool",
     "sigma_p_regularised": "bool", "stalled": "bool", "mean_error": "length", "cov_error": "length^2",
     "in_target_ellipse": "bool", "wall_distance": "length", "outside_count": "agents",
-    "min_wall_distance": "length",
+    "min_wall_distance": "length", "law_positions": "length", "headings": "rad", "unicycle_v": "length/s",
+    "unicycle_omega": "rad/s", "collision_count": "pairs", "boundary_violations": "robots",
+    "actuator_saturations": "robots", "filter_intervention_mean": "length/s", "filter_intervention_max": "length/s",
+    "filter_slack": "length/s (decentralised) or length^2/s (centralised)",
 }
 #: The writer commits on its own once its buffer holds this many bytes (between checkpoints).
 BUFFER_BYTES = 8 << 20
@@ -204,7 +207,8 @@ class RecordWriter:
 
 
 def write_checkpoint(directory, state: dict) -> None:
-    """Write ``checkpoint.npz`` atomically: ``positions`` (an array) and everything else as JSON."""
+    """Write ``checkpoint.npz`` atomically: ``positions`` (the state: [n, 2] positions, or [n, 3] with the
+    headings of unicycle robots) and everything else as JSON."""
     meta = {k: v for k, v in state.items() if k != "positions"}
     buf = io.BytesIO()
     np.savez(buf, positions=np.asarray(state["positions"], dtype=np.float64),
@@ -232,7 +236,7 @@ def read_checkpoint(directory) -> dict:
     missing = [k for k in needed if k not in meta]
     if missing:
         raise RunFileError(f"{path}: no {missing[0]!r} entry; the checkpoint is damaged, start the run again")
-    if positions.ndim != 2 or positions.shape[1] != 2 or not np.all(np.isfinite(positions)):
+    if positions.ndim != 2 or positions.shape[1] not in (2, 3) or not np.all(np.isfinite(positions)):
         raise RunFileError(f"{path}: positions have shape {positions.shape} or are not finite; the checkpoint is "
                            f"damaged, start the run again")
     return {"positions": positions, **meta}

@@ -201,6 +201,16 @@ def _triangle_offsets(radius: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, 
     return rows[inside & ~edge], cols[inside & ~edge], rows[edge], cols[edge]
 
 
+def _disc_offsets(radius: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Pixel offsets of a filled disc of ``radius`` pixels (its inside, then its one-pixel rim)."""
+    R = int(np.ceil(radius)) + 1
+    rows, cols = np.mgrid[-R:R + 1, -R:R + 1]
+    d = np.hypot(rows, cols)
+    inside = d <= radius
+    rim = inside & (d > radius - 1.0)
+    return rows[inside & ~rim], cols[inside & ~rim], rows[rim], cols[rim]
+
+
 def _disc_ring(radius: int) -> tuple[np.ndarray, np.ndarray]:
     rows, cols = np.mgrid[-radius - 1:radius + 2, -radius - 1:radius + 2]
     d = np.hypot(rows, cols)
@@ -229,7 +239,8 @@ class FrameRenderer:
                   ("target 95% ellipse", TARGET, ("-", "", "none", 2.5)),
                   ("agents' Gaussian, 95% ellipse", AGENTS_ELLIPSE, ("--", "", "none", 2.0)),
                   ("start points", START, ("", "o", "none", 0)),
-                  ("agents", AGENT, ("", "^", np.array(AGENT) / 255, 0))]
+                  (("agents", AGENT, ("", "^", np.array(AGENT) / 255, 0)) if scenario.robot_radius <= 0 else
+                   (f"robots, radius {scenario.robot_radius:g} (to scale)", AGENT, ("", "o", np.array(AGENT) / 255, 0)))]
         if trails:
             legend.append(("trails", TRAIL, ("-", "", "none", 1.5)))
         self.walls = []
@@ -262,6 +273,10 @@ class FrameRenderer:
         self.tri_fill_r, self.tri_fill_c, self.tri_edge_r, self.tri_edge_c = _triangle_offsets(marker)
         self.ring_r, self.ring_c = _disc_ring(max(2, marker - 2))
         self.start_px = self.to_pixels(trajectory.positions[0])
+        #: robots of a radius are drawn to scale (radius in pixels), points as triangles (None)
+        radius = scenario.robot_radius
+        self.robot_px = max(2.0, radius * self.px_per_unit) if radius > 0 else None
+        self._disc = _disc_offsets(self.robot_px) if self.robot_px is not None else None
         # lookup tables over the Mahalanobis² range [0, m2_max): the density shade φ/φ(μ) = exp(−m²/2)
         # blended from white to sky blue, and the index of the confidence band (for contour lines)
         self._bins, self._m2_max = 4096, 40.0
@@ -355,11 +370,17 @@ class FrameRenderer:
         """The engine's label image for row k, flipped to image orientation (row 0 at the top)."""
         if self.tint_cells:
             s = self.steps[k]
-            cells = self.grid.integrate(self.tr.positions[k], self.tr.mu_d[s], self.tr.Sigma_d[s])
+            cells = self.grid.integrate(self._cell_points(k), self.tr.mu_d[s], self.tr.Sigma_d[s])
             self._mass = cells.mass
             return cells.labels[::-1]
         # consecutive frames: labels tracked from the previous frame's (see VoronoiGrid.label)
-        return self.grid.label(self.tr.positions[k], track=self._previous_row == k - self.every)[::-1]
+        return self.grid.label(self._cell_points(k), track=self._previous_row == k - self.every)[::-1]
+
+    def _cell_points(self, k: int) -> np.ndarray:
+        """The points whose Voronoi cells row k shows: those the law steered (look-ahead or measured points of
+        robots, ``law_positions``), else the agents' positions."""
+        series = self.tr.law_positions if "law_positions" in self.tr.arrays else self.tr.positions
+        return np.asarray(series[k])
 
     def plot_image(self, k: int) -> np.ndarray:
         """The plot rectangle's RGB content (ny, nx, 3) at record row k."""
@@ -399,6 +420,9 @@ class FrameRenderer:
         rows, cols = self.start_px
         self._stamp(img, rows, cols, self.ring_r, self.ring_c, START)
         rows, cols = self.to_pixels(tr.positions[k])
+        if self.robot_px is not None:  # robots of a radius: discs of their real size, unicycles with a heading
+            self._robots(img, k, rows, cols)
+            return img
         radii = self.marker_radii(rows, cols)
         for radius in np.unique(radii):  # one stamp per size
             pick = radii == radius
@@ -406,6 +430,23 @@ class FrameRenderer:
             self._stamp(img, rows[pick], cols[pick], fill_r, fill_c, AGENT)
             self._stamp(img, rows[pick], cols[pick], edge_r, edge_c, AGENT_EDGE)
         return img
+
+    def _robots(self, img, k: int, rows: np.ndarray, cols: np.ndarray) -> None:
+        """Each robot as a disc of its radius in pixels (at least 2), and for unicycles a line from the centre
+        to the rim along the heading θ (docs/model.md §9)."""
+        fill_r, fill_c, rim_r, rim_c = self._disc
+        self._stamp(img, rows, cols, fill_r, fill_c, AGENT)
+        self._stamp(img, rows, cols, rim_r, rim_c, AGENT_EDGE)
+        if "headings" in self.tr.arrays:
+            theta = np.asarray(self.tr.headings[k])
+            steps = np.linspace(0.0, 1.0, max(3, int(np.ceil(self.robot_px)) + 1))
+            # image rows grow downwards: a heading θ moves −sin θ in rows
+            r = (rows[:, None] - np.sin(theta)[:, None] * self.robot_px * steps[None, :]).ravel()
+            c = (cols[:, None] + np.cos(theta)[:, None] * self.robot_px * steps[None, :]).ravel()
+            width = max(1, round(self.robot_px / 4))
+            offs = np.arange(width) - (width - 1) // 2
+            dr, dc = np.meshgrid(offs, offs)
+            self._stamp(img, r, c, dr.ravel(), dc.ravel(), AGENT_EDGE)
 
     def _triangles(self, radius: int):
         cache = self.__dict__.setdefault("_triangle_cache", {})

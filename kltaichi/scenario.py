@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from .laws import LAWS
+from .robots import FILTERS, MODELS
 from .geometry import Corridor, PathSchedule
 from .targets import GaussianPose, Keyframe, KeyframeSchedule, LinearSchedule, StaticTarget, covariance
 
@@ -52,16 +53,41 @@ class Agents:
     cov: tuple[tuple[float, float], tuple[float, float]] | None = None
     seed: int = 0
 
-    def initial_positions(self) -> np.ndarray:
-        """(n, 2) start positions, reproducible from the seed."""
+    def initial_positions(self, separation: float = 0.0, inset: float = 0.0) -> np.ndarray:
+        """(n, 2) start positions, reproducible from the seed.
+
+        For robots of a radius (docs/model.md §9) a random placement keeps every pair at least ``separation``
+        apart and every robot ``inset`` inside the region: points that conflict are drawn again, in index
+        order, from the same generator (the placement without a radius is unchanged)."""
         if self.positions is not None:
             return np.array(self.positions, dtype=float)
         rng = np.random.default_rng(self.seed)
         x0, x1, y0, y1 = self.region
-        if self.placement == "uniform":
-            return np.column_stack([rng.uniform(x0, x1, self.count), rng.uniform(y0, y1, self.count)])
-        p = rng.multivariate_normal(self.mean, self.cov, size=self.count)
-        return np.column_stack([np.clip(p[:, 0], x0, x1), np.clip(p[:, 1], y0, y1)])
+        if inset > 0:
+            x0, x1, y0, y1 = x0 + inset, x1 - inset, y0 + inset, y1 - inset
+            if not (x0 < x1 and y0 < y1):
+                raise ScenarioError(f"agents.region: {list(self.region)} is narrower than two robot radii; "
+                                    f"enlarge it or lower robots.radius")
+
+        def draw(count):
+            if self.placement == "uniform":
+                return np.column_stack([rng.uniform(x0, x1, count), rng.uniform(y0, y1, count)])
+            q = rng.multivariate_normal(self.mean, self.cov, size=count)
+            return np.column_stack([np.clip(q[:, 0], x0, x1), np.clip(q[:, 1], y0, y1)])
+
+        p = draw(self.count)
+        if separation <= 0:
+            return p
+        from .robots import neighbour_pairs
+
+        for _ in range(2000):
+            _, later = neighbour_pairs(p, separation)
+            if not len(later):
+                return p
+            redo = np.unique(later)
+            p[redo] = draw(len(redo))
+        raise ScenarioError(f"agents.count: {self.count} robots {separation:g} apart do not fit in agents.region "
+                            f"{list(self.region)}; enlarge the region, or lower agents.count or robots.radius")
 
 
 @dataclass(frozen=True)
@@ -111,6 +137,38 @@ class Target:
 
 
 @dataclass(frozen=True)
+class Robots:
+    """Robots, not points (docs/model.md §9): a ``radius`` (length; 0 = points), the ``model``
+    ("single-integrator", or "unicycle" steered through the point ``lookahead`` ahead, with forward speed
+    and turn rate limits ``v_max``, ``omega_max`` and start ``heading``, radians or "random"), and the
+    standard deviation ``position_noise`` of the positions the law measures (length)."""
+
+    radius: float = 0.0
+    model: str = "single-integrator"
+    lookahead: float | None = None
+    v_max: float | None = None
+    omega_max: float | None = None
+    heading: float | str | None = None
+    position_noise: float = 0.0
+
+    @property
+    def unicycle(self) -> bool:
+        return self.model == "unicycle"
+
+
+@dataclass(frozen=True)
+class Safety:
+    """The safety filter between the law and the integrator (docs/model.md §9, eq. 9.2): ``filter`` "none",
+    "centralised" (one QP) or "decentralised" (a QP per robot); ``gamma`` (1/s, default 1/h with h the
+    integration step) and the sensing ``range`` (length, default the least separation at which two robots
+    can meet within a step)."""
+
+    filter: str = "none"
+    gamma: float | None = None
+    range: float | None = None
+
+
+@dataclass(frozen=True)
 class Law:
     kind: str = "non-autonomous"
     alpha: float = 1.0
@@ -155,6 +213,40 @@ class Scenario:
     output: Output = field(default_factory=Output)
     description: str = ""
     geometry: Geometry | None = None
+    robots: Robots | None = None
+    safety: Safety | None = None
+
+    @property
+    def robot_radius(self) -> float:
+        return self.robots.radius if self.robots is not None else 0.0
+
+    @property
+    def safety_filter(self) -> str:
+        return self.safety.filter if self.safety is not None else "none"
+
+    def start_separation(self) -> float:
+        """The least distance a random placement keeps between robots: 2r, and for unicycles 2ℓ more, so that
+        their look-ahead points start outside each other's safety radius (docs/model.md §9)."""
+        r = self.robot_radius
+        if r <= 0:
+            return 0.0
+        from .robots import SAFETY_MARGIN
+
+        extra = 2.0 * self.robots.lookahead if self.robots.unicycle and self.safety_filter != "none" else 0.0
+        return (2.0 * r + extra) * (1.0 + 10 * SAFETY_MARGIN)
+
+    def initial_positions(self) -> np.ndarray:
+        """(n, 2) start positions (robot centres), reproducible from ``agents.seed``."""
+        return self.agents.initial_positions(self.start_separation(), self.robot_radius)
+
+    def initial_headings(self) -> np.ndarray | None:
+        """(n,) start headings of unicycle robots, radians (None for single integrators)."""
+        if self.robots is None or not self.robots.unicycle:
+            return None
+        n = len(self.agents.initial_positions()) if self.agents.positions is not None else self.agents.count
+        if self.robots.heading == "random":
+            return np.random.default_rng([self.agents.seed, 2]).uniform(-math.pi, math.pi, n)
+        return np.full(n, float(self.robots.heading))
 
     def schedule(self):
         """The target's schedule: ``.at(t)`` gives μ_d, Σ_d, μ̇_d, Σ̇_d."""
@@ -696,6 +788,7 @@ def scenario_from_dict(data: dict, name: str = "scenario") -> Scenario:
                             f"at most {MAX_STEPS:g}: raise dt or lower t_end")
     _check_target_resolution(target, geometry, workspace)
     _check_target_in_workspace(target, geometry, workspace)
+    robots, safety = _robots_and_safety(top, law, time, agents, extent)
 
     out = top.table("output")
     output = Output(video=out.boolean("video", True), fps=out.number("fps", 30, integer=True, positive=True),
@@ -705,8 +798,69 @@ def scenario_from_dict(data: dict, name: str = "scenario") -> Scenario:
                     checkpoint_every=out.number("checkpoint_every", None, integer=True, positive=True))
     out.finish()
     top.finish()
-    return Scenario(name=name, workspace=workspace, agents=agents, target=target, law=law, time=time,
-                    output=output, description=description, geometry=geometry)
+    scenario = Scenario(name=name, workspace=workspace, agents=agents, target=target, law=law, time=time,
+                        output=output, description=description, geometry=geometry, robots=robots, safety=safety)
+    if robots is not None and robots.radius > 0 and agents.positions is None:
+        scenario.initial_positions()  # a placement that cannot fit the robots is refused here, with one line
+    return scenario
+
+
+def _robots_and_safety(top: "_Table", law: Law, time: Time, agents: Agents, extent):
+    """The ``[robots]`` and ``[safety]`` sections (docs/model.md §9), or None where absent."""
+    robots = safety = None
+    if top.has("robots"):
+        rb = top.table("robots")
+        model = rb.choice("model", MODELS, "single-integrator")
+        radius = rb.number("radius", 0.0, nonnegative=True)
+        noise = rb.number("position_noise", 0.0, nonnegative=True)
+        lookahead = v_max = omega_max = heading = None
+        if model == "unicycle":
+            lookahead = rb.number("lookahead", required=True, positive=True)
+            v_max = rb.number("v_max", required=True, positive=True)
+            omega_max = rb.number("omega_max", required=True, positive=True)
+            heading = rb.raw("heading", "random")
+            if heading != "random" and (isinstance(heading, bool) or not isinstance(heading, (int, float))
+                                        or not math.isfinite(heading)):
+                raise ScenarioError(f"robots.heading: must be an angle in radians or \"random\", got {heading!r}")
+            heading = heading if heading == "random" else float(heading)
+        else:
+            for key in ("lookahead", "v_max", "omega_max", "heading"):
+                if rb.has(key):
+                    raise ScenarioError(f"robots.{key}: applies to model = \"unicycle\" only; remove it or set "
+                                        f"robots.model = \"unicycle\"")
+        rb.finish()
+        robots = Robots(radius=radius, model=model, lookahead=lookahead, v_max=v_max, omega_max=omega_max,
+                        heading=heading, position_noise=noise)
+        if radius > 0 and agents.positions is not None:
+            from .robots import neighbour_pairs
+
+            p = np.array(agents.positions, dtype=float)
+            i, j = neighbour_pairs(p, 2.0 * radius)
+            if len(i):
+                k = int(np.argmin(np.hypot(*(p[i] - p[j]).T)))
+                a, b = sorted((int(i[k]), int(j[k])))
+                raise ScenarioError(f"agents.positions[{b}]: {p[b].tolist()} overlaps agents.positions[{a}] "
+                                    f"({math.dist(p[a], p[b]):.4g} apart, robots of radius {radius:g} need "
+                                    f"{2 * radius:g}); move them apart or lower robots.radius")
+    if top.has("safety"):
+        sf = top.table("safety")
+        kind = sf.choice("filter", FILTERS, "none")
+        h = time.dt / time.substeps
+        gamma = sf.number("gamma", None, positive=True)
+        reach = sf.number("range", None, positive=True)
+        sf.finish()
+        if gamma is not None and gamma * h > 1 + 1e-12:
+            raise ScenarioError(f"safety.gamma: must be at most 1/h = {1 / h:.6g} 1/s (h = time.dt/time.substeps "
+                                f"= {h:g} s), got {gamma:g}; lower it")
+        safety = Safety(filter=kind, gamma=gamma, range=reach)
+        if kind != "none":
+            if robots is None or robots.radius <= 0:
+                raise ScenarioError("safety.filter: keeps robots of a radius apart; set robots.radius > 0 "
+                                    "(a [robots] section) or safety.filter = \"none\"")
+            if not robots.unicycle and law.u_max is None:
+                raise ScenarioError("safety.filter: needs a speed limit to know which robots can meet within a "
+                                    "step; set law.u_max (length/s)")
+    return robots, safety
 
 
 def load_scenario(path) -> Scenario:

@@ -33,6 +33,7 @@ from .laws import command
 from .objectives import evaluate
 from .scenario import Scenario, ScenarioError, dumps_toml, scenario_from_dict, scenario_to_dict
 from .progress import Progress
+from .robots import Fleet, boundary_violations, collisions
 
 #: Scalar series (T,) written to metrics.csv, in this order.
 SCALARS = ("t", "H", "D", "J", "dJdt", "dJdt_partial", "min_pair_distance", "saturated_count", "drift_floored",
@@ -56,6 +57,16 @@ ARRAYS = {
     "wall_distance": "(T_a, n) signed distance to the nearer corridor wall, > 0 between the walls (with a geometry)",
     "min_wall_distance": "(T,) least wall_distance over the agents (with a geometry)",
     "outside_count": "(T,) agents outside the corridor (with a geometry)",
+    "law_positions": "(T_a, n, 2) the points the law steered: measured (noisy) and/or look-ahead points (robots)",
+    "headings": "(T_a, n) unicycle heading θ, radians (robots.model = unicycle)",
+    "unicycle_v": "(T_a, n) unicycle forward speed v (robots.model = unicycle)",
+    "unicycle_omega": "(T_a, n) unicycle turn rate ω, rad/s (robots.model = unicycle)",
+    "collision_count": "(T,) pairs of robots closer than 2r (robots)",
+    "boundary_violations": "(T,) robots whose disc reaches outside the workspace (robots)",
+    "actuator_saturations": "(T,) robots whose command an actuator limit cut (u_max, v_max, omega_max) (robots)",
+    "filter_intervention_mean": "(T,) mean over the robots of ‖u_i − u⁰_i‖, the safety filter's change (robots)",
+    "filter_intervention_max": "(T,) largest ‖u_i − u⁰_i‖ (robots)",
+    "filter_slack": "(T,) relaxation an infeasible filter step needed, 0 when every constraint held (robots)",
 }
 #: A speed beyond this many workspace diagonals per step is divergence when the scenario sets no u_max.
 SPEED_BOUND_DIAGONALS = 100.0
@@ -117,6 +128,22 @@ class Trajectory:
         elif "wall_distance" in a:  # runs recorded before min_wall_distance existed
             corridor = {"min_wall_clearance": float(np.min(a["wall_distance"])),
                         "final_outside_count": int(a["outside_count"][-1])}
+        robots = {}
+        if "collision_count" in a:  # what a testbed counts (docs/model.md §9)
+            collided, outside = np.asarray(a["collision_count"]), np.asarray(a["boundary_violations"])
+            slack = np.asarray(a["filter_slack"])
+            r = self.scenario.robot_radius
+            robots = {"robot_radius": r, "robot_model": (self.scenario.robots.model if self.scenario.robots
+                                                         else "single-integrator"),
+                      "safety_filter": self.scenario.safety_filter,
+                      "collisions": int(collided.sum()), "steps_with_collision": int(np.sum(collided > 0)),
+                      "boundary_violations": int(outside.sum()), "steps_with_boundary_violation": int(np.sum(outside > 0)),
+                      "actuator_saturations": int(np.sum(a["actuator_saturations"])),
+                      "filter_intervention_mean": float(np.mean(a["filter_intervention_mean"])),
+                      "filter_intervention_max": float(np.max(a["filter_intervention_max"])),
+                      "filter_slack_steps": int(np.sum(slack > 0)), "filter_slack_max": float(np.max(slack)),
+                      "min_pair_distance_over_2r": (float(np.min(a["min_pair_distance"])) / (2 * r) if r > 0
+                                                    else None)}
         return {
             "scenario": self.scenario.name,
             "status": self.info.get("status", "finished"),
@@ -135,6 +162,7 @@ class Trajectory:
             "drift_floored_steps": int(np.sum(a["drift_floored"])),
             "min_pair_distance": float(np.min(a["min_pair_distance"])),
             **corridor,
+            **robots,
             **convergence_metrics(a["t"], a["D"], J, a["H"], a["mean_dist_ct"] if "mean_dist_ct" in a else None,
                                   int((a.shapes["positions"] if hasattr(a, "shapes") else a["positions"].shape)[1]),
                                   self.scenario.workspace.extent),
@@ -380,6 +408,9 @@ class _Loop:
         self.rng = np.random.default_rng([scenario.agents.seed, 1])
         self.overflow = 0  # candidate agents the sub-pixel rule dropped (cells smaller than a pixel)
         self.host = 0.0
+        #: The robots' side (radius, filter, unicycles, noise; docs/model.md §9), None for the thesis's points.
+        self.fleet = Fleet(scenario) if scenario.robots is not None or scenario.safety is not None else None
+        self.filter_time = 0.0
         self._pending = None  # (step, reason) when a sub-step diverged: that step reports it
 
     def layout(self, n: int) -> dict:
@@ -395,21 +426,42 @@ class _Loop:
                "agent_step": ((), i), "t_agents": ((), f)}
         if self.corridor is not None:
             out.update({"wall_distance": ((n,), f), "min_wall_distance": ((), f), "outside_count": ((), i)})
+        if self.fleet is not None:
+            out.update({"collision_count": ((), i), "boundary_violations": ((), i), "actuator_saturations": ((), i),
+                        "filter_intervention_mean": ((), f), "filter_intervention_max": ((), f),
+                        "filter_slack": ((), f)})
+            if self.fleet.points_differ:
+                out["law_positions"] = ((n, 2), f)
+            if self.fleet.unicycle:
+                out.update({"headings": ((n,), f), "unicycle_v": ((n,), f), "unicycle_omega": ((n,), f)})
         return out
 
-    def _evaluate(self, t: float, p: np.ndarray):
-        """(target, cells, objective, command, divergence reason or None) at time t and positions p."""
+    def initial_state(self) -> np.ndarray:
+        """The state at step 0: robot centres [n, 2], with headings [n, 3] for unicycles."""
+        s = self.scenario
+        p = project(s.initial_positions(), s.workspace.extent)
+        return self.fleet.initial_state(p, s.initial_headings()) if self.fleet is not None else p
+
+    def _evaluate(self, t: float, state: np.ndarray):
+        """(target, cells, objective, command, robots' control or None, divergence reason or None) at time t
+        and state (positions, or the robots' state, see :class:`kltaichi.robots.Fleet`)."""
         law = self.scenario.law
         target = self.schedule.at(t)
+        p = state if self.fleet is None else self.fleet.law_points(state, self.rng)
         cells = self.grid.integrate(p, target.mean, target.cov, target.mean_rate, target.cov_rate, with_labels=False)
         h0 = time.perf_counter()
         obj = evaluate(p, cells, target, law.alpha, law.beta)
         cmd = command(law.kind, obj, p, law.gain, law.u_max, law.gradient_floor)
+        control = None
+        if self.fleet is not None and np.all(np.isfinite(cmd.u)) and np.all(np.isfinite(state)):
+            f0 = time.perf_counter()
+            control = self.fleet.control(state, p, cmd.u)
+            self.filter_time += time.perf_counter() - f0
         speed = np.hypot(cmd.u[:, 0], cmd.u[:, 1]) if len(p) else np.zeros(0)
         reason = None
-        if not np.all(np.isfinite(p)):
+        if not np.all(np.isfinite(state)):
             reason = "a position is not finite"
-        elif not np.all(np.isfinite(cmd.u)):
+        elif not np.all(np.isfinite(cmd.u)) or (control is not None and not np.all(np.isfinite(control.u))):
             reason = "a commanded velocity is not finite"
         elif not math.isfinite(obj.J):
             reason = f"J is not finite ({obj.J})"
@@ -418,30 +470,42 @@ class _Loop:
             reason = (f"agent {a} commanded {speed[a]:.4g} length/s, beyond "
                       f"{'law.u_max' if law.u_max is not None else 'any reachable speed'} ({self.speed_bound:.4g})")
         self.host += time.perf_counter() - h0
-        return target, cells, obj, cmd, reason
+        return target, cells, obj, cmd, control, reason
 
-    def _advance(self, k: int, p: np.ndarray, u: np.ndarray):
-        """The state at step k + 1: ``time.substeps`` explicit-Euler sub-steps of Δt/S from p, the first with
-        the command u already evaluated at step k, each later one with the command at its own state."""
-        tm, extent = self.scenario.time, self.scenario.workspace.extent
+    def _move(self, state: np.ndarray, cmd, control, h: float) -> np.ndarray:
+        """One integration step of length h: Π_Ω(p + u h), or the robots' own step (kept in Ω)."""
+        extent = self.scenario.workspace.extent
+        if self.fleet is None:
+            return project(state + cmd.u * h, extent)
+        nxt = self.fleet.advance(state, control, h)
+        nxt[:, :2] = project(nxt[:, :2], extent)
+        return nxt
+
+    def _advance(self, k: int, state: np.ndarray, cmd, control):
+        """The state at step k + 1: ``time.substeps`` explicit-Euler sub-steps of Δt/S from the state, the first
+        with the command already evaluated at step k, each later one with the command at its own state."""
+        tm = self.scenario.time
         h = tm.dt / tm.substeps
-        p = project(p + u * h, extent)
+        state = self._move(state, cmd, control, h)
         for s in range(1, tm.substeps):
-            *_, cmd, reason = self._evaluate(k * tm.dt + s * h, p)
+            *_, cmd, control, reason = self._evaluate(k * tm.dt + s * h, state)
             if reason is not None:
                 return None, f"{reason} (sub-step {s} of {tm.substeps})"
-            p = project(p + cmd.u * h, extent)
-        return p, None
+            state = self._move(state, cmd, control, h)
+        return state, None
 
-    def step(self, k: int, p: np.ndarray):
-        """(row, next positions, divergence reason or None) at step k from positions p."""
+    def step(self, k: int, state: np.ndarray):
+        """(row, next state, divergence reason or None) at step k from the state (positions, or the robots'
+        state [n, 2 or 3], see :class:`kltaichi.robots.Fleet`)."""
         if self._pending is not None and self._pending[0] == k:  # a sub-step towards this step diverged
             return None, None, self._pending[1]
         t = k * self.scenario.time.dt
-        target, cells, obj, cmd, reason = self._evaluate(t, p)
+        target, cells, obj, cmd, control, reason = self._evaluate(t, state)
         if reason is not None:
             return None, None, reason
         h0 = time.perf_counter()
+        p = state if self.fleet is None else state[:, :2]  # the true positions
+        steered = p if control is None else control.points  # the points the law steered
         e = p - target.mean
         row = {
             "t": t, "H": obj.H, "D": obj.D, "J": obj.J, "dJdt": cmd.dJ_dt_predicted, "dJdt_partial": obj.dJ_dt,
@@ -452,10 +516,10 @@ class _Loop:
             "cov_error": float(np.linalg.norm(target.cov - obj.sigma_p)),
             "in_target_ellipse": bool(np.all(np.einsum("ni,ij,nj->n", e, np.linalg.inv(target.cov), e)
                                              <= self.chi2_95)),
-            "positions": p, "velocities": cmd.u,
-            "dist_cH": np.linalg.norm(p - obj.coverage_point, axis=1),
-            "dist_cD": np.linalg.norm(p - obj.kl_point, axis=1),
-            "dist_ct": (dist_ct := np.linalg.norm(p - obj.combined_point, axis=1)),
+            "positions": p, "velocities": cmd.u if control is None else control.u,
+            "dist_cH": np.linalg.norm(steered - obj.coverage_point, axis=1),
+            "dist_cD": np.linalg.norm(steered - obj.kl_point, axis=1),
+            "dist_ct": (dist_ct := np.linalg.norm(steered - obj.combined_point, axis=1)),
             "mean_dist_ct": float(np.mean(dist_ct)) if len(dist_ct) else 0.0,
             "saturated": cmd.saturated, "mass": cells.mass, "stalled": obj.stalled, "agent_step": k, "t_agents": t,
         }
@@ -464,19 +528,43 @@ class _Loop:
             clearance, inside = self.corridor.clearance(p)
             row.update(wall_distance=clearance, min_wall_distance=float(np.min(clearance)),
                        outside_count=int(np.sum(~inside)))
+        if self.fleet is not None:
+            row.update(self._robot_row(state, cmd, control))
         self.host += time.perf_counter() - h0
         if k == self.steps:
-            return row, p, None
-        p_next, reason = self._advance(k, p, cmd.u)
+            return row, state, None
+        state_next, reason = self._advance(k, state, cmd, control)
         if reason is not None:  # this step is finite and recorded; the next one is where it diverged
             self._pending = (k + 1, reason)
-            p_next = p
-        return row, p_next, None
+            state_next = state
+        return row, state_next, None
+
+    def _robot_row(self, state: np.ndarray, cmd, control) -> dict:
+        """What a testbed counts at this step (docs/model.md §9): collisions, boundary violations, actuator
+        saturations, the filter's intervention and slack; with the look-ahead/measured points and (v, ω)."""
+        fleet, p = self.fleet, state[:, :2]
+        filtered = control.filtered
+        intervention = filtered.intervention if filtered is not None else np.zeros(len(p))
+        saturated = cmd.saturated if control.actuator_saturated is None else (cmd.saturated
+                                                                               | control.actuator_saturated)
+        row = {"collision_count": collisions(p, fleet.radius),
+               "boundary_violations": boundary_violations(p, fleet.radius, self.scenario.workspace.extent),
+               "actuator_saturations": int(np.sum(saturated)),
+               "filter_intervention_mean": float(np.mean(intervention)) if len(p) else 0.0,
+               "filter_intervention_max": float(np.max(intervention, initial=0.0)),
+               "filter_slack": filtered.slack if filtered is not None else 0.0}
+        if fleet.points_differ:
+            row["law_positions"] = control.points
+        if fleet.unicycle:
+            row.update(headings=state[:, 2], unicycle_v=control.v, unicycle_omega=control.omega)
+        return row
 
 
 def _info(loop: _Loop, wall: float, rows: int, grid_time: dict, status: str, diverged=None) -> dict:
     split = {key: 1e3 * grid_time[key] / max(rows, 1) for key in ("labelling", "reduction")}
     split["host_law"] = 1e3 * loop.host / max(rows, 1)
+    if loop.fleet is not None:
+        split["safety_filter"] = 1e3 * loop.filter_time / max(rows, 1)  # part of host_law
     info = {"status": status, "arch": backend.current().arch, "precision": backend.current().precision,
             "resolution": loop.scenario.workspace.resolution,
             "quadrature": getattr(loop.grid, "quadrature", loop.scenario.workspace.quadrature),
@@ -510,7 +598,7 @@ class Simulation:
     def __init__(self, scenario: Scenario, grid: VoronoiGrid | None = None, target=None):
         self._loop = _Loop(scenario, grid, target)
         self.scenario = scenario
-        self._p = project(scenario.agents.initial_positions(), scenario.workspace.extent)
+        self._p = self._loop.initial_state()
         self.k = 0
         self._rows: list[dict] = []
         self._wall = 0.0
@@ -527,17 +615,19 @@ class Simulation:
 
     @property
     def positions(self) -> np.ndarray:
-        """The agents' positions at the current step (a copy)."""
-        return self._p.copy()
+        """The agents' positions (robot centres) at the current step (a copy)."""
+        return self._p[:, :2].copy()
 
     @positions.setter
     def positions(self, value) -> None:
         p = np.array(value, dtype=np.float64)
-        if p.shape != self._p.shape:
-            raise ValueError(f"positions: expected shape {self._p.shape}, got {p.shape}")
+        if p.shape != (len(self._p), 2):
+            raise ValueError(f"positions: expected shape {(len(self._p), 2)}, got {p.shape}")
         if not np.all(np.isfinite(p)):
             raise ValueError("positions: contain NaN or infinity; give finite coordinates")
-        self._p = project(p, self.scenario.workspace.extent)
+        state = self._p.copy()
+        state[:, :2] = project(p, self.scenario.workspace.extent)
+        self._p = state
 
     def step(self) -> dict:
         """Evaluate and record the current step, then advance the state; a :class:`Diverged` if it diverges."""
@@ -645,7 +735,7 @@ def run(scenario: Scenario, directory, progress: bool = False, grid: VoronoiGrid
     """
     directory = Path(directory)
     loop = _Loop(scenario, grid)
-    p = project(scenario.agents.initial_positions(), scenario.workspace.extent)
+    p = loop.initial_state()
     _prepare_directory(directory)
     _write_scenario(directory, scenario)
     writer = record.RecordWriter(directory / record.RECORD, loop.layout(len(p)), ARRAYS, _record_attrs(scenario))
@@ -690,6 +780,7 @@ def _stream(loop: _Loop, directory: Path, writer, p, k0: int, acc: dict, progres
     rows = steps + 1
     every = checkpoint_every or scenario.output.checkpoint_every
     loop.host = float(acc["host"])
+    loop.filter_time = float(acc.get("filter", 0.0))
     grid_before = dict(loop.grid.timings)
     bar = Progress(rows, f"{scenario.name}: {len(p)} agents, {steps} steps", enabled=progress)
     wall0 = time.perf_counter()
@@ -706,6 +797,7 @@ def _stream(loop: _Loop, directory: Path, writer, p, k0: int, acc: dict, progres
             "scenario_hash": hash_, "versions": record.versions(), "rng_state": loop.rng.bit_generator.state,
             "arch": backend.current().arch, "precision": backend.current().precision,
             "accumulators": {"wall": float(acc["wall"]) + time.perf_counter() - wall0, "host": loop.host,
+                             "filter": loop.filter_time,
                              "overflow": loop.overflow, **grid_time}})
 
     with _Signals() as signals:
