@@ -68,6 +68,9 @@ ARRAYS = {
     "filter_intervention_max": "(T,) largest ‖u_i − u⁰_i‖ (robots)",
     "filter_slack": "(T,) relaxation an infeasible filter step needed, 0 when every constraint held (robots)",
 }
+#: The series recorded only for robots (a [robots] or [safety] section; docs/model.md §9).
+ROBOT_SERIES = ("law_positions", "headings", "unicycle_v", "unicycle_omega", "collision_count", "boundary_violations",
+                "actuator_saturations", "filter_intervention_mean", "filter_intervention_max", "filter_slack")
 #: A speed beyond this many workspace diagonals per step is divergence when the scenario sets no u_max.
 SPEED_BOUND_DIAGONALS = 100.0
 #: Default wall time between checkpoints of a streamed run, seconds.

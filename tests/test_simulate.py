@@ -12,7 +12,7 @@ from kltaichi.cells import VoronoiGrid
 from kltaichi.laws import command
 from kltaichi.objectives import evaluate
 from kltaichi.scenario import load_scenario, scenario_from_dict
-from kltaichi.simulate import ARRAYS, Trajectory, project, simulate
+from kltaichi.simulate import ARRAYS, ROBOT_SERIES, Trajectory, project, simulate
 
 SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
 #: CI runs the thesis's experiments at h = 1 (resolution 150); the scenarios' resolution 600 by hand.
@@ -38,7 +38,8 @@ def runs():
 def test_record_shapes(runs):
     tr = runs["thesis_5_2_1_multi"]
     T, n = 751, 8
-    assert set(ARRAYS) - {"wall_distance", "min_wall_distance", "outside_count"} <= set(tr.arrays)  # need a geometry
+    need_more = {"wall_distance", "min_wall_distance", "outside_count", *ROBOT_SERIES}  # a geometry, robots
+    assert set(ARRAYS) - need_more <= set(tr.arrays) and not set(ROBOT_SERIES) & set(tr.arrays)
     assert tr.positions.shape == (T, n, 2) and tr.velocities.shape == (T, n, 2)
     for key in ("t", "H", "D", "J", "dJdt", "min_pair_distance"):
         assert tr.arrays[key].shape == (T,)
