@@ -173,6 +173,9 @@ def _video_options(parser) -> None:
     parser.add_argument("--tint-cells", action="store_true", help="tint each Voronoi cell by its target mass")
 
 
+_SPLIT_NAMES = {"labelling": "labels", "reduction": "sums", "host_law": "law", "safety_filter": "of which filter"}
+
+
 def _summary_table(summary: dict) -> str:
     rows = [
         ("agents / steps", f"{summary['agents']} / {summary['steps']} (t_end = {summary['t_end']:g} s)"),
@@ -188,9 +191,22 @@ def _summary_table(summary: dict) -> str:
         ("arch / precision / quadrature", f"{summary['arch']} / {summary['precision']} / "
                                            f"{summary.get('quadrature', 'midpoint')}"),
         ("wall time", f"{summary['wall_s']:.2f} s, {summary['ms_per_step']:.2f} ms per step"),
-        ("per step: labels / sums / law", " / ".join(f"{v:.2f}" for v in summary["split_ms_per_step"].values())
-         + " ms"),
+        ("per step: " + " / ".join(_SPLIT_NAMES.get(k, k) for k in summary["split_ms_per_step"]),
+         " / ".join(f"{v:.2f}" for v in summary["split_ms_per_step"].values()) + " ms"),
     ]
+    if "collisions" in summary:  # robots (docs/model.md §9): what a testbed checks before hardware
+        ratio = summary.get("min_pair_distance_over_2r")
+        rows[-3:-3] = [
+            ("robots", f"{summary['robot_model']}, radius {summary['robot_radius']:g}, "
+                       f"safety filter {summary['safety_filter']}"),
+            ("collisions (pairs < 2r)", f"{summary['collisions']} pair-steps in {summary['steps_with_collision']} steps"
+                                        + (f"; closest pair {ratio:.4g}·2r" if ratio is not None else "")),
+            ("boundary violations", f"{summary['boundary_violations']} robot-steps"),
+            ("actuator saturations", f"{summary['actuator_saturations']} robot-steps"),
+            ("filter ‖u − u⁰‖ mean / max", f"{summary['filter_intervention_mean']:.4g} / "
+                                           f"{summary['filter_intervention_max']:.4g} length/s"),
+            ("filter slack", f"{summary['filter_slack_steps']} steps, largest {summary['filter_slack_max']:.4g}"),
+        ]
     width = max(len(k) for k, _ in rows)
     return "\n".join(f"  {k:<{width}}  {v}" for k, v in rows)
 

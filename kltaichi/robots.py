@@ -90,7 +90,7 @@ def boundary_violations(positions: np.ndarray, radius: float, extent) -> int:
 # ------------------------------------------------------------------------------------------------ unicycles
 def lookahead_points(centres: np.ndarray, headings: np.ndarray, lookahead: float) -> np.ndarray:
     """p_ℓ = (x, y) + ℓ (cos θ, sin θ), eq. 9.3: the point the law steers, ℓ ahead of each robot."""
-    return centres + lookahead * np.stack([np.cos(headings), np.sin(headings)], axis=1)
+    return centres + lookahead * np.stack([np.cos(headings), np.sin(headings)], axis=-1)
 
 
 def unicycle_command(u: np.ndarray, headings: np.ndarray, lookahead: float) -> tuple[np.ndarray, np.ndarray]:
@@ -249,7 +249,7 @@ class SafetyFilter:
         solver.setup(sp.identity(2 * n, format="csc") * 2.0, -2.0 * u0.ravel(), A, lower, upper, **settings)
         if self._warm is not None and len(self._warm) == 2 * n:
             solver.warm_start(x=self._warm)
-        res = solver.solve()
+        res = solver.solve(raise_error=False)
         slack = 0.0
         if res.info.status_val not in (1, 2):  # not solved (to tolerance): relax the safety rows with a slack
             soft = m_pair + m_wall
@@ -261,7 +261,7 @@ class SafetyFilter:
             solver.setup(P, np.concatenate([-2.0 * u0.ravel(), np.zeros(soft)]), S,
                          np.concatenate([lower, np.zeros(soft)]), np.concatenate([upper, np.full(soft, np.inf)]),
                          **settings)
-            res = solver.solve()
+            res = solver.solve(raise_error=False)
             if res.x is None or not np.all(np.isfinite(res.x)):
                 raise RuntimeError(f"the centralised safety filter failed ({res.info.status})")
             slack = float(np.max(res.x[2 * n:], initial=0.0))

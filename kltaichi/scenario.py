@@ -636,6 +636,23 @@ def scenario_warnings(s: "Scenario") -> list[str]:
     if s.law.kind == "autonomous" and s.target.kind != "static":
         out.append("law.kind: the autonomous law (4.28) is derived for static targets; with a moving target "
                    "J may increase (use \"non-autonomous\")")
+    if s.safety_filter != "none":
+        from .robots import Fleet, SafetyFilter
+
+        f = Fleet(s).filter
+        least = SafetyFilter.minimum_reach(f.radius, f.h, f.limits)
+        if s.safety.range is not None and s.safety.range < least:
+            out.append(f"safety.range: {s.safety.range:g} is shorter than {least:.4g}, the separation at which two "
+                       f"robots can meet within one step; pairs beyond the range can collide unfiltered")
+        if s.robots.position_noise > 0:
+            out.append("robots.position_noise: the filter sees the measured positions (its radius grows by 3σ); "
+                       "collisions are counted on the true ones and can still occur")
+    if s.robot_radius > 0 and s.agents.positions is not None:
+        from .robots import boundary_violations
+
+        if boundary_violations(np.array(s.agents.positions), s.robot_radius, s.workspace.extent):
+            out.append(f"agents.positions: some robots of radius {s.robot_radius:g} start partly outside the "
+                       f"workspace; they count as boundary violations until they move in")
     if s.law.kind == "non-autonomous" and s.law.beta == 0 and s.law.u_max is None:
         out.append("law.u_max: coverage-only non-autonomous control commands speeds ~1/m_i for agents far from "
                    "the target and can diverge with explicit Euler (docs/model.md §5); set a speed limit")
