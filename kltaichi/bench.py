@@ -1,4 +1,4 @@
-"""Benchmarks: ``kltaichi bench cells``, ``accuracy`` and ``record`` (also ``python -m kltaichi.bench``).
+"""Benchmarks: ``kltaichi bench cells``, ``accuracy``, ``record``, ``sweep`` and ``robots`` (also ``python -m kltaichi.bench``).
 
 ``cells``: speed of the grid engine against the NumPy/SciPy reference.
 
@@ -48,6 +48,12 @@ HELP = """Benchmarks. Every figure is a median over repeated calls or runs after
   record    peak resident memory (MB) of a separate process running --record-size for each of --steps,
             streamed to trajectory.h5 and kept in memory; and thesis_5_2_1_multi's time streamed against in
             memory (ratios).
+  robots    the safety filter's cost inside real runs: its ms per step (mean and median call) and its share of
+            the step time, over the whole run and over its first 50 steps (the rush), for the decentralised
+            filter at 500 robots (scale_500_robots) and the centralised one at 50 (robots_50_unicycle), median
+            of --repeats runs (or their first --filter-steps steps); then the three robot
+            scenarios run to the end (or --t-end seconds): collisions, boundary violations, the closest pair
+            over 2r, and H and D at the end against the same run from the same start without a radius.
   sweep     --members runs of thesis_5_2_1_multi (--member-size pixels,steps) as a sweep on 1 and on 2
             workers of a local Dask cluster: wall times and the speed-up.
 """
@@ -311,6 +317,80 @@ def bench_sweep(members: int, resolution: int, steps: int, out=sys.stdout):
         print(f"speed-up of 2 workers over 1: {times[1] / times[2]:.2f}×", file=out)
 
 
+ROBOT_SCENARIOS = ("robots_50_unicycle", "thesis_5_2_2_tunnel_robots", "scale_500_robots")
+
+
+def _scenario_path(name: str):
+    from pathlib import Path
+
+    return Path(__file__).resolve().parents[1] / "scenarios" / f"{name}.toml"
+
+
+def _without_radius(scenario):
+    """The same scenario from the same start positions with points for robots (radius 0, no filter)."""
+    from .scenario import scenario_from_dict, scenario_to_dict
+
+    d = scenario_to_dict(scenario)
+    d["agents"] = {"positions": scenario.initial_positions().tolist()}
+    if scenario.initial_headings() is not None:
+        d["robots"]["heading"] = scenario.initial_headings().tolist()
+    d["robots"]["radius"] = 0.0
+    d.pop("safety", None)
+    return scenario_from_dict(d, name=f"{scenario.name}_points")
+
+
+def bench_robots(repeats: int, filter_steps: int | None, t_end: float | None, out=sys.stdout):
+    from .scenario import load_scenario
+    from .simulate import Simulation, simulate
+
+    span = "whole runs" if filter_steps is None else f"the first {filter_steps} steps"
+    print(f"safety filter inside real runs ({span}), median of {repeats} runs after a warm-up", file=out)
+    print(f"{'scenario':<28} {'robots':>6} {'filter':<14} {'ms/step':>9} {'filter ms/step':>15} "
+          f"{'median call':>12} {'share':>7} {'share, first 50 steps':>22}", file=out)
+    for name in ("scale_500_robots", "robots_50_unicycle"):
+        scenario = load_scenario(_scenario_path(name))
+        if filter_steps is not None:
+            scenario = scenario.with_overrides(t_end=min(scenario.time.t_end, filter_steps * scenario.time.dt))
+        rows = []
+        for r in range(repeats + 1):  # run 0 (5 steps) compiles the kernels and is not counted
+            sim = Simulation(scenario if r else scenario.with_overrides(t_end=5 * scenario.time.dt))
+            calls, steps = [], []
+            inner = sim._loop.fleet.filter.apply
+
+            def timed(*a, inner=inner, calls=calls, **k):
+                t0 = time.perf_counter()
+                res = inner(*a, **k)
+                calls.append(time.perf_counter() - t0)
+                return res
+
+            sim._loop.fleet.filter.apply = timed
+            while not sim.done:
+                t0 = time.perf_counter()
+                sim.step()
+                steps.append(time.perf_counter() - t0)
+            calls, steps = np.array(calls), np.array(steps)
+            rows.append((1e3 * steps.mean(), 1e3 * calls.mean(), 1e3 * np.median(calls), calls.sum() / steps.sum(),
+                         calls[:50].sum() / steps[:50].sum()))
+        med = [statistics.median(col) for col in zip(*rows[1:])]
+        print(f"{name:<28} {len(sim.positions):>6} {scenario.safety_filter:<14} {med[0]:>9.2f} {med[1]:>15.2f} "
+              f"{med[2]:>12.2f} {100 * med[3]:>6.1f}% {100 * med[4]:>21.1f}%", file=out)
+    print("", file=out)
+    print("robot scenarios against the same runs without a radius (same start)", file=out)
+    print(f"{'scenario':<28} {'t_end':>6} {'collisions':>10} {'outside':>7} {'min d/2r':>9} {'H_end':>10} "
+          f"{'H/H0':>7} {'D_end':>10} {'D/D0':>7} {'min d (points)':>15} {'filter share':>13}", file=out)
+    for name in ROBOT_SCENARIOS:
+        scenario = load_scenario(_scenario_path(name))
+        if t_end is not None:
+            scenario = scenario.with_overrides(t_end=t_end)
+        robots = simulate(scenario).summary()
+        points = simulate(_without_radius(scenario)).summary()
+        share = robots["split_ms_per_step"]["safety_filter"] / robots["ms_per_step"]
+        print(f"{name:<28} {robots['t_end']:>6g} {robots['collisions']:>10} {robots['boundary_violations']:>7} "
+              f"{robots['min_pair_distance_over_2r']:>9.4f} {robots['H']:>10.4g} {robots['H'] / points['H']:>7.3f} "
+              f"{robots['D']:>10.4g} {robots['D'] / points['D']:>7.3f} {points['min_pair_distance']:>15.4g} "
+              f"{100 * share:>12.1f}%", file=out)
+
+
 def _size(text: str):
     try:
         (n, res), = parse_sizes(text)
@@ -320,11 +400,12 @@ def _size(text: str):
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("what", choices=["cells", "accuracy", "record", "sweep"],
+    parser.add_argument("what", choices=["cells", "accuracy", "record", "sweep", "robots"],
                         help="what to benchmark: 'cells' = the grid engine's speed against the NumPy/SciPy "
                              "reference; 'accuracy' = the midpoint and sub-pixel rules against exact polygons; "
                              "'record' = the streamed record's peak memory and time; 'sweep' = a 4-member sweep "
-                             "on 2 workers against 1")
+                             "on 2 workers against 1; 'robots' = the safety filter's cost and the robot scenarios' "
+                             "collisions and outcomes")
     parser.add_argument("--members", type=int, default=4, metavar="M",
                         help="sweep: members of the benchmark sweep (default 4)")
     parser.add_argument("--member-size", type=_int_list, default=(600, 500), metavar="RES,STEPS",
@@ -334,7 +415,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--record-size", type=_size, default=(1000, 300), metavar="NxRES",
                         help="record: agents and grid pixels along x of the memory runs (default 1000x300)")
     parser.add_argument("--t-end", type=float, default=None, metavar="T",
-                        help="record: simulated seconds of thesis_5_2_1_multi in the timing (default its 150 s)")
+                        help="record: simulated seconds of thesis_5_2_1_multi in the timing (default its 150 s); "
+                             "robots: seconds of each robot scenario's full run (default each one's t_end)")
+    parser.add_argument("--filter-steps", type=int, default=None, metavar="S",
+                        help="robots: time the safety filter over the first S steps of each run (default: the "
+                             "whole run)")
     parser.add_argument("--agents", type=_int_list, default=DEFAULT_ACCURACY_AGENTS, metavar="N,N,...",
                         help="accuracy: numbers of agents (default 8,500,10000)")
     parser.add_argument("--resolutions", type=_int_list, default=DEFAULT_ACCURACY_RESOLUTIONS, metavar="R,R,...",
@@ -367,7 +452,7 @@ def run(args) -> int:
                   "(pip install 'kltaichi[test]') or pass --no-reference", file=sys.stderr)
             return 2
     if args.repeats is None:
-        args.repeats = 3 if args.what == "record" else 5
+        args.repeats = 3 if args.what in ("record", "robots") else 5
     try:
         kltaichi.init(args.arch)
     except kltaichi.BackendError as exc:
@@ -384,6 +469,10 @@ def run(args) -> int:
             print("kltaichi bench: error: --member-size must be RES,STEPS", file=sys.stderr)
             return 2
         bench_sweep(args.members, *args.member_size)
+        return 0
+    if args.what == "robots":
+        bench_robots(max(1, args.repeats), None if args.filter_steps is None else max(1, args.filter_steps),
+                     args.t_end)
         return 0
     if args.what == "record":
         bench_record(args.record_size, args.steps, max(1, args.repeats), args.t_end)

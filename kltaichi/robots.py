@@ -300,6 +300,14 @@ class SafetyFilter:
             return u, 0.0, 0
         robots = np.unique(owner[violated])  # only robots with a violated constraint change
         keep = np.isin(owner, robots)
+        # Where u_i = 0 is feasible (every soft row has b ≤ 0: a safe state), the optimum lies within ‖u⁰_i‖ of
+        # u⁰_i, so a row that holds on that whole disc, a·u⁰_i − ‖a‖‖u⁰_i‖ ≥ b, cannot bind: leave it out.
+        zero_ok = np.ones(n, dtype=bool)
+        np.logical_and.at(zero_ok, owner[soft], bound[soft] <= 0)
+        speed0 = np.hypot(u0[:, 0], u0[:, 1])
+        slack_on_disc = (normal[:, 0] * u0[owner, 0] + normal[:, 1] * u0[owner, 1]
+                         - np.hypot(normal[:, 0], normal[:, 1]) * speed0[owner] - bound)
+        keep &= ~(zero_ok[owner] & (slack_on_disc >= 0))
         owner, normal, bound, soft = owner[keep], normal[keep], bound[keep], soft[keep]
         # pad into [robots, m] with the box rows first (hard, always satisfiable by u = 0)
         local = np.searchsorted(robots, owner)
@@ -345,38 +353,45 @@ def _clip_rows(u, dirs, bounds):
 def _half_plane_projection(A: np.ndarray, B: np.ndarray, target: np.ndarray):
     """The point nearest ``target[r]`` satisfying A[r, k]·x ≥ B[r, k] for every k, for all r at once.
 
-    The incremental algorithm (as in the linear programs of optimal reciprocal collision avoidance): with x
-    optimal for rows 0..k−1, a violated row k moves the optimum onto its line, where the problem is one
-    interval, clamped. Exact, O(m²) per robot, vectorised over robots. Returns (x [r, 2], feasible [r])."""
+    An incremental (active-set) algorithm, as in the linear programs of optimal reciprocal collision
+    avoidance: with x optimal for a set S of rows, a row k that x violates moves the optimum for S ∪ {k} onto
+    k's line, where the problem is one interval, clamped. Rows are taken most violated first, so a robot needs
+    about as many rounds as rows bind at its optimum; each row joins S once, and x then satisfies S. Exact,
+    vectorised over robots. Returns (x [r, 2], feasible [r]); an empty interval means no x satisfies the rows."""
     r, m, _ = A.shape
     x = target.copy()
     feasible = np.ones(r, dtype=bool)
     norm2 = np.einsum("rmk,rmk->rm", A, A)
-    for k in range(m):
-        a, b = A[:, k], B[:, k]
-        tol = 1e-12 * (1.0 + np.abs(b))
-        viol = feasible & (norm2[:, k] > 0) & (np.einsum("rk,rk->r", a, x) < b - tol)
-        if not viol.any():
-            continue
-        idx = np.nonzero(viol)[0]
-        ak, bk, nk = a[idx], b[idx], norm2[idx, k]
+    valid = norm2 > 0
+    scale = np.sqrt(np.where(valid, norm2, 1.0))
+    tol = 1e-12 * (1.0 + np.abs(B))
+    in_set = np.zeros((r, m), dtype=bool)
+    for _ in range(m):
+        gap = np.einsum("rmk,rk->rm", A, x) - B
+        viol = valid & ~in_set & (gap < -tol) & feasible[:, None]
+        todo = viol.any(axis=1)
+        if not todo.any():
+            break
+        idx = np.nonzero(todo)[0]
+        k = np.argmin(np.where(viol[idx], gap[idx] / scale[idx], np.inf), axis=1)  # the most violated row
+        ak, bk, nk = A[idx, k], B[idx, k], norm2[idx, k]
         base = ak * (bk / nk)[:, None]  # the line's point nearest the origin
         along = np.stack([-ak[:, 1], ak[:, 0]], axis=1) / np.sqrt(nk)[:, None]
         t = np.einsum("rk,rk->r", along, target[idx] - base)
-        if k:
-            prev_a, prev_b = A[idx, :k], B[idx, :k]
-            den = np.einsum("rmk,rk->rm", prev_a, along)
-            num = prev_b - np.einsum("rmk,rk->rm", prev_a, base)
-            with np.errstate(divide="ignore", invalid="ignore"):
-                ratio = num / den
-            small = np.abs(den) < 1e-14
-            lower = np.max(np.where((den > 0) & ~small, ratio, -np.inf), axis=1)
-            upper = np.min(np.where((den < 0) & ~small, ratio, np.inf), axis=1)
-            parallel_bad = np.any(small & (num > 1e-12 * (1.0 + np.abs(prev_b))), axis=1)
-            bad = parallel_bad | (lower > upper + 1e-12 * (1.0 + np.abs(lower)))
-            feasible[idx[bad]] = False
-            t = np.clip(t, lower, upper)
+        held = in_set[idx]
+        den = np.einsum("rmk,rk->rm", A[idx], along)
+        num = B[idx] - np.einsum("rmk,rk->rm", A[idx], base)
+        small = np.abs(den) < 1e-14
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ratio = num / np.where(small, 1.0, den)
+        lower = np.max(np.where(held & (den > 0) & ~small, ratio, -np.inf), axis=1)
+        upper = np.min(np.where(held & (den < 0) & ~small, ratio, np.inf), axis=1)
+        parallel_bad = np.any(held & small & (num > tol[idx]), axis=1)
+        bad = parallel_bad | (lower > upper + 1e-12 * (1.0 + np.abs(lower)))
+        feasible[idx[bad]] = False
+        t = np.clip(t, lower, np.maximum(upper, lower))
         x[idx] = base + t[:, None] * along
+        in_set[idx, k] = True
     return x, feasible
 
 

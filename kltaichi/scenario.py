@@ -148,7 +148,7 @@ class Robots:
     lookahead: float | None = None
     v_max: float | None = None
     omega_max: float | None = None
-    heading: float | str | None = None
+    heading: float | str | tuple | None = None
     position_noise: float = 0.0
 
     @property
@@ -246,6 +246,8 @@ class Scenario:
         n = len(self.agents.initial_positions()) if self.agents.positions is not None else self.agents.count
         if self.robots.heading == "random":
             return np.random.default_rng([self.agents.seed, 2]).uniform(-math.pi, math.pi, n)
+        if isinstance(self.robots.heading, tuple):
+            return np.array(self.robots.heading, dtype=float)
         return np.full(n, float(self.robots.heading))
 
     def schedule(self):
@@ -836,10 +838,19 @@ def _robots_and_safety(top: "_Table", law: Law, time: Time, agents: Agents, exte
             v_max = rb.number("v_max", required=True, positive=True)
             omega_max = rb.number("omega_max", required=True, positive=True)
             heading = rb.raw("heading", "random")
-            if heading != "random" and (isinstance(heading, bool) or not isinstance(heading, (int, float))
-                                        or not math.isfinite(heading)):
-                raise ScenarioError(f"robots.heading: must be an angle in radians or \"random\", got {heading!r}")
-            heading = heading if heading == "random" else float(heading)
+            n_robots = len(agents.positions) if agents.positions is not None else agents.count
+            if isinstance(heading, list):
+                arr = _numbers(heading, lambda shape: shape == (n_robots,))
+                if arr is None or not np.all(np.isfinite(arr)):
+                    raise ScenarioError(f"robots.heading: a list must hold one finite angle (radians) per robot, "
+                                        f"{n_robots} in all")
+                heading = tuple(float(a) for a in arr)
+            elif heading != "random" and (isinstance(heading, bool) or not isinstance(heading, (int, float))
+                                          or not math.isfinite(heading)):
+                raise ScenarioError(f"robots.heading: must be an angle in radians, a list of one per robot, or "
+                                    f"\"random\", got {heading!r}")
+            elif heading != "random":
+                heading = float(heading)
         else:
             for key in ("lookahead", "v_max", "omega_max", "heading"):
                 if rb.has(key):

@@ -89,8 +89,8 @@ KEY_DOCS = {
     "robots.lookahead": ("length", "unicycle: the law steers the point ℓ ahead of each robot (eq. 9.3)"),
     "robots.v_max": ("length/s", "unicycle: forward speed limit, −v_max ≤ v ≤ v_max"),
     "robots.omega_max": ("rad/s", "unicycle: turn rate limit, −omega_max ≤ ω ≤ omega_max"),
-    "robots.heading": ("rad", "unicycle: start heading of every robot, or \"random\" (from agents.seed)",
-                       "number or \"random\""),
+    "robots.heading": ("rad", "unicycle: start heading of every robot, one per robot (a list), or \"random\" "
+                       "(from agents.seed)", "number, list of numbers or \"random\""),
     "robots.position_noise": ("length", "σ of the positions the law measures, p̂ = p + N(0, σ²I) per step"),
     "safety": ("", "the safety filter between the law and the integrator (docs/model.md §9, eq. 9.2)"),
     "safety.filter": ("", "none, centralised (one sparse QP per step, OSQP) or decentralised (a QP per robot)"),

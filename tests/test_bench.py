@@ -50,3 +50,16 @@ def test_bench_sweep_runs():
     assert res.returncode == 0, res.stderr
     lines = res.stdout.splitlines()
     assert "--workers 1" in lines[1] and "(2/2 members ok)" in lines[2] and "speed-up of 2 workers over 1" in lines[3]
+
+
+def test_bench_robots_runs():
+    """`bench robots` in a tiny size: the filter-cost rows and one row per robot scenario, with no collisions."""
+    res = subprocess.run([sys.executable, "-m", "kltaichi.bench", "robots", "--repeats", "1", "--filter-steps", "3",
+                          "--t-end", "0.4"], capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr
+    lines = res.stdout.splitlines()
+    assert any(line.startswith("scale_500_robots") and "decentralised" in line for line in lines)
+    rows = [line.split() for line in lines if line.split() and line.split()[0] in
+            ("robots_50_unicycle", "thesis_5_2_2_tunnel_robots", "scale_500_robots") and "%" in line]
+    full = [r for r in rows if r[1] == "0.4"]
+    assert len(full) == 3 and all(r[2] == "0" and r[3] == "0" for r in full)  # collisions, boundary violations
