@@ -30,6 +30,7 @@ bench: $(VENV)/.installed-test
 	$(BIN)/kltaichi bench accuracy
 	$(BIN)/kltaichi bench record
 	$(BIN)/kltaichi bench sweep
+	$(BIN)/kltaichi bench robots
 
 clean:
 	rm -rf $(VENV) out .pytest_cache
