@@ -254,3 +254,37 @@ def test_markers_are_sized_from_the_local_spacing_and_do_not_overlap(n, run8):
             seen[q] = i
     if n == 8:
         assert radii.max() == r.max_marker  # sparse agents keep the full size
+
+
+def test_robots_are_drawn_to_scale_with_their_heading():
+    """Robots of radius r are discs of r·(pixels per length unit) around the pixel computed from the frame's axes
+    (here independently: x right, y up), with a heading line from the centre towards θ."""
+    from kltaichi.render import AGENT_EDGE
+
+    with open(SCENARIOS / "robots_50_unicycle.toml", "rb") as f:
+        d = tomllib.load(f)
+    d["workspace"]["resolution"] = 100
+    d["time"]["t_end"] = 0.2
+    d["agents"] = {"positions": [[30.0, 40.0], [100.0, 110.0], [120.0, 30.0]]}
+    d["law"]["beta"] = 0.0
+    d["robots"].update(radius=3.0, heading=[0.0, 1.5707963267948966, 3.141592653589793])
+    d["safety"] = {"filter": "none"}
+    tr = simulate(scenario_from_dict(d))
+    r = FrameRenderer(tr, size=(1280, 720))
+    img = r.plot_image(0)
+    ny, nx = img.shape[:2]
+    scale = nx / 150.0
+    radius_px = 3.0 * scale
+    assert r.robot_px == pytest.approx(radius_px)
+    theta = np.asarray(tr.headings[0])
+    for (x, y), th in zip(np.asarray(tr.positions[0]), theta):
+        row, col = (150.0 - y) / 150.0 * ny, x / 150.0 * nx  # y up: larger y is nearer the top
+        inside = img[int(round(row + 0.5 * radius_px * np.sin(th + 2))), int(round(col + 0.5 * radius_px *
+                                                                                   np.cos(th + 2)))]
+        assert np.abs(inside.astype(int) - AGENT).sum() < 30  # filled disc
+        outside = img[int(round(row)), int(round(col - np.cos(th) * (radius_px + 3)))]
+        assert np.abs(outside.astype(int) - AGENT).sum() > 30  # nothing drawn beyond the radius
+        tip = img[int(round(row - np.sin(th) * 0.6 * radius_px)), int(round(col + np.cos(th) * 0.6 * radius_px))]
+        assert np.abs(tip.astype(int) - AGENT_EDGE).sum() < 30  # the heading line points along θ
+        back = img[int(round(row + np.sin(th) * 0.6 * radius_px)), int(round(col - np.cos(th) * 0.6 * radius_px))]
+        assert np.abs(back.astype(int) - AGENT).sum() < 30  # and not backwards
