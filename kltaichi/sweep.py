@@ -244,7 +244,7 @@ def member_row(sweep: Sweep, member: Member, outcome: dict, directory: Path) -> 
             row.update(status="failed", error="summary.json unreadable")
     split = summary.get("split_ms_per_step", {})
     flat = {**summary, "ms_labelling": split.get("labelling"), "ms_reduction": split.get("reduction"),
-            "ms_host_law": split.get("host_law")}
+            "ms_host_law": split.get("host_law"), "ms_safety_filter": split.get("safety_filter")}
     for key in RESULT_SCALARS:
         row[key] = flat.get(key)
     for key, value in flat.items():  # every other scalar of the summary

@@ -236,3 +236,20 @@ def test_ctrl_c_stops_the_sweep_and_a_rerun_finishes_it(tmp_path):
     res = cli("sweep", path, "--out", out, "--workers", 2, "--quiet")
     assert res.returncode == 0, res.stderr
     assert [r["status"] for r in read_csv(out / "results.csv")] == ["ok"] * 6
+
+
+def test_sweep_rows_carry_what_a_testbed_counts(tmp_path):
+    """Robot members (docs/model.md §9): results.csv holds collisions, boundary violations, the filter's
+    intervention and cost, per member."""
+    path = sweep_file(tmp_path / "robots.toml", '"safety.filter" = ["none", "centralised"]',
+                      '"robots.radius" = 2.5\n"law.u_max" = 20.0')
+    rows = run_sweep(load_sweep(path), tmp_path / "out", workers=1, progress=False)
+    by_filter = {json.loads((tmp_path / "out" / "runs" / r["name"] / "summary.json").read_text())["safety_filter"]: r
+                 for r in rows}
+    assert set(by_filter) == {"none", "centralised"}
+    table = {r["name"]: r for r in read_csv(tmp_path / "out" / "results.csv")}
+    filtered = table[by_filter["centralised"]["name"]]
+    assert int(filtered["collisions"]) == 0 and int(filtered["boundary_violations"]) == 0
+    assert float(filtered["filter_intervention_max"]) >= 0 and float(filtered["ms_safety_filter"]) > 0
+    assert float(filtered["min_pair_distance_over_2r"]) >= 1.0
+    assert "collisions" in table[by_filter["none"]["name"]]
