@@ -124,7 +124,7 @@ def build_parser() -> argparse.ArgumentParser:
     figures = sub.add_parser(
         "figures", help="write the thesis's figure set for a saved run",
         description="Write the figure set (snapshots, αH/βD/J, moments, moment errors, distances to the stationary "
-                    "points) of a run saved by `kltaichi run` into DIR; for a sweep directory (`kltaichi sweep`), "
+                    "points; for robots the safety figure) of a run saved by `kltaichi run` into DIR; for a sweep directory (`kltaichi sweep`), "
                     "the sweep's figures.")
     figures.add_argument("directory", metavar="DIR", help="output directory of a previous `kltaichi run`")
     figures.add_argument("--format", choices=["png", "pdf"], default="png", help="file format (default png)")

@@ -15,6 +15,8 @@ from .geometry import confidence_radius2, ellipse_points
 from .render import AGENT, AGENTS_ELLIPSE, CONTOUR_LEVELS, OKABE_ITO, TARGET, WALL
 
 FIGURES = ("snapshots", "indices", "moments", "moment_errors", "distances")
+#: Written too when the run has robots (a [robots] or [safety] section).
+ROBOT_FIGURES = ("safety",)
 #: Above this many agents, per-agent curves become a median and a 5–95% band.
 MANY_AGENTS = 20
 
@@ -186,14 +188,50 @@ def distances(trajectory):
     return fig
 
 
+def safety(trajectory):
+    """Robots (docs/model.md §9): the closest pair over 2r (below 1 is a collision), the safety filter's
+    intervention ‖u_i − u_i⁰‖ (mean and largest over the robots) and, per step, collisions, boundary
+    violations and actuator saturations."""
+    tr = trajectory
+    r = tr.scenario.robot_radius
+    fig = _figure(3.5, 5.0)
+    top, middle, bottom = fig.subplots(3, 1, sharex=True)
+    t = np.asarray(tr.t)
+    if r > 0:
+        top.plot(t, np.asarray(tr.min_pair_distance) / (2 * r), color=_rgb(OKABE_ITO["blue"]), lw=1.0,
+                 label="closest pair / 2r")
+        top.axhline(1.0, color=_rgb(OKABE_ITO["vermillion"]), lw=1.0, ls="--", label="contact (2r)")
+        top.set_ylabel("distance / 2r")
+    else:
+        top.plot(t, tr.min_pair_distance, color=_rgb(OKABE_ITO["blue"]), lw=1.0, label="closest pair")
+        top.set_ylabel("distance (length)")
+    top.legend(fontsize=7, frameon=False)
+    middle.plot(t, tr.filter_intervention_max, color=_rgb(OKABE_ITO["vermillion"]), lw=0.8, label="largest")
+    middle.plot(t, tr.filter_intervention_mean, color=_rgb(OKABE_ITO["blue"]), lw=1.0, label="mean")
+    middle.set_ylabel(r"$\|u_i - u_i^0\|$ (length/s)", fontsize=8)
+    middle.legend(fontsize=7, frameon=False, title=f"filter: {tr.scenario.safety_filter}", title_fontsize=7)
+    for key, label, colour in (("collision_count", "collisions (pairs)", "vermillion"),
+                               ("boundary_violations", "boundary violations", "orange"),
+                               ("actuator_saturations", "actuator saturations", "green")):
+        bottom.step(t, tr.arrays[key], where="post", color=_rgb(OKABE_ITO[colour]), lw=1.0, label=label)
+    bottom.set_ylabel("per step")
+    bottom.set_xlabel("t (s)")
+    bottom.legend(fontsize=7, frameon=False)
+    for ax in (top, middle, bottom):
+        ax.grid(True, alpha=0.25)
+    return fig
+
+
 def write_figures(trajectory, directory, fmt: str = "png") -> list[Path]:
-    """Write every figure of :data:`FIGURES` as ``DIR/<name>.<fmt>`` (png or pdf); return the paths."""
+    """Write every figure of :data:`FIGURES` as ``DIR/<name>.<fmt>`` (png or pdf), and for robots
+    :data:`ROBOT_FIGURES`; return the paths."""
     if fmt not in ("png", "pdf"):
         raise ValueError(f"figure format must be png or pdf, got {fmt!r}")
     d = Path(directory)
     d.mkdir(parents=True, exist_ok=True)
     paths = []
-    for name in FIGURES:
+    names = FIGURES + (ROBOT_FIGURES if "collision_count" in trajectory.arrays else ())
+    for name in names:
         fig = globals()[name](trajectory)
         path = d / f"{name}.{fmt}"
         _save(fig, path)

@@ -327,3 +327,19 @@ def test_scenario_refusals_name_the_field():
     crowded = small_robots(**{"robots.radius": 3.0})
     crowded["agents"]["count"] = 400
     assert _message(crowded).startswith("agents.count:")
+
+
+def test_safety_figure_plots_the_record(tmp_path):
+    from kltaichi.figures import safety, write_figures
+
+    d = small_robots(**{"safety.filter": "centralised", "robots.radius": 1.5, "law.u_max": 10.0})
+    tr = simulate(scenario_from_dict(d))
+    fig = safety(tr)
+    top, middle, bottom = fig.axes
+    np.testing.assert_allclose(top.lines[0].get_ydata(), tr.min_pair_distance / 3.0)
+    np.testing.assert_allclose(top.lines[1].get_ydata(), [1.0, 1.0])
+    np.testing.assert_allclose(middle.lines[0].get_ydata(), tr.filter_intervention_max)
+    np.testing.assert_allclose(middle.lines[1].get_ydata(), tr.filter_intervention_mean)
+    np.testing.assert_array_equal(bottom.lines[2].get_ydata(), tr.actuator_saturations)
+    names = [p.name for p in write_figures(tr, tmp_path)]
+    assert "safety.png" in names
