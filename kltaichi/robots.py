@@ -212,6 +212,11 @@ class SafetyFilter:
         sign = np.where(wall % 2 == 0, 1.0, -1.0)
         return agent, axis, sign, clear[agent, wall]
 
+    def _constraints(self, p, headings):
+        """Every row's data: the pairs (i, j, p_i − p_j, h_ij), the walls (agent, axis, sign, clearance) and the
+        actuator limits (directions, bounds)."""
+        return (*self._pairs(p), *self._walls(p), *self.limits.rows(headings, len(p)))
+
     def apply(self, points: np.ndarray, u0: np.ndarray, headings: np.ndarray | None = None) -> Filtered:
         """The filtered velocities for robots at ``points`` commanded ``u0`` [n, 2]."""
         p = np.asarray(points, dtype=np.float64)
@@ -227,11 +232,8 @@ class SafetyFilter:
         import osqp
         import scipy.sparse as sp
 
-        n = len(p)
-        g = self.gamma
-        i, j, d, barrier = self._pairs(p)
-        agent, axis, sign, clear = self._walls(p)
-        dirs, bounds = self.limits.rows(headings, n)
+        n, g = len(p), self.gamma
+        i, j, d, barrier, agent, axis, sign, clear, dirs, bounds = self._constraints(p, headings)
         m_pair, m_wall, per = len(i), len(agent), dirs.shape[1]
         rows = [np.repeat(np.arange(m_pair), 4), m_pair + np.arange(m_wall),
                 m_pair + m_wall + np.repeat(np.arange(n * per), 2)]
@@ -275,11 +277,8 @@ class SafetyFilter:
 
     # ---------------------------------------------------------------- decentralised: n small exact QPs
     def _decentralised(self, p, u0, headings):
-        n = len(p)
-        g = self.gamma
-        i, j, d, barrier = self._pairs(p)
-        agent, axis, sign, clear = self._walls(p)
-        dirs, bounds = self.limits.rows(headings, n)
+        n, g = len(p), self.gamma
+        i, j, d, barrier, agent, axis, sign, clear, dirs, bounds = self._constraints(p, headings)
         # half-planes a·u ≥ b per robot: its half of each pair, its walls, then its actuator box (both sides)
         owner = np.concatenate([i, j, agent])
         normal = np.concatenate([2 * d, -2 * d, np.stack([np.where(axis == 0, sign, 0.0),
