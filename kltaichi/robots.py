@@ -26,8 +26,8 @@ MODELS = ("single-integrator", "unicycle")
 #: The filter keeps robots this much (relative) beyond 2r apart and r inside Ω, so that a solver's residual
 #: (OSQP solves to ~1e-9) cannot turn a touching pair into a recorded collision.
 SAFETY_MARGIN = 1e-5
-#: Weight of the slack in the relaxed centralised QP (the slack's units are the constraint's: length²/s).
-SLACK_WEIGHT = 1e6
+#: Weight of the slack in the relaxed centralised QP (the safety rows normalised, so the slack is in length/s).
+SLACK_WEIGHT = 1e3
 
 
 # ------------------------------------------------------------------------------------------------ pairs
@@ -253,27 +253,49 @@ class SafetyFilter:
             solver.warm_start(x=self._warm)
         res = solver.solve(raise_error=False)
         slack = 0.0
-        if res.info.status_val not in (1, 2):  # not solved (to tolerance): relax the safety rows with a slack
-            soft = m_pair + m_wall
-            S = sp.vstack([sp.hstack([A[:soft], sp.identity(soft, format="csc")]),
-                           sp.hstack([A[soft:], sp.csc_matrix((m - soft, soft))]),
-                           sp.hstack([sp.csc_matrix((soft, 2 * n)), sp.identity(soft, format="csc")])]).tocsc()
-            P = sp.block_diag([sp.identity(2 * n) * 2.0, sp.identity(soft) * 2.0 * SLACK_WEIGHT], format="csc")
-            solver = osqp.OSQP()
-            solver.setup(P, np.concatenate([-2.0 * u0.ravel(), np.zeros(soft)]), S,
-                         np.concatenate([lower, np.zeros(soft)]), np.concatenate([upper, np.full(soft, np.inf)]),
-                         **settings)
-            res = solver.solve(raise_error=False)
-            if res.x is None or not np.all(np.isfinite(res.x)):
-                raise RuntimeError(f"the centralised safety filter failed ({res.info.status})")
-            slack = float(np.max(res.x[2 * n:], initial=0.0))
-        x = np.asarray(res.x[:2 * n], dtype=np.float64)
+        if res.info.status_val not in (1, 2):  # infeasible (or not solved): relax the safety rows
+            relaxed = self._relaxed(A, lower, upper, u0, m_pair + m_wall, settings)
+            if relaxed is None:  # OSQP did not converge even loosely: each robot's exact relaxed QP instead
+                u, slack, active = self._decentralised(p, u0, headings)
+                self._warm = None
+                return u, slack, active
+            x, slack = relaxed
+        else:
+            x = res.x
+        x = np.asarray(x[:2 * n], dtype=np.float64)
         self._warm = x.copy()
         u = x.reshape(n, 2)
         if per:  # the actuator rows hold to the solver's tolerance; make them exact
             u = _clip_rows(u, dirs, bounds)
         active = int(np.sum(np.abs(A @ u.ravel() - lower) < 1e-7 * (1 + np.abs(lower))))
         return u, slack, active
+
+    @staticmethod
+    def _relaxed(A, lower, upper, u0, soft: int, settings):
+        """The least change with the ``soft`` safety rows, normalised to unit length, all relaxed by one slack
+        s ≥ 0 (length/s) weighted SLACK_WEIGHT: (u, s), or None if OSQP does not solve it (tightly, then
+        loosely). The actuator rows stay hard; u = 0 satisfies them, so the relaxed problem is feasible."""
+        import osqp
+        import scipy.sparse as sp
+
+        m, k = A.shape
+        norms = np.sqrt(np.asarray(A[:soft].multiply(A[:soft]).sum(axis=1)).ravel())
+        norms = np.where(norms > 0, norms, 1.0)
+        scale = sp.diags(np.concatenate([1.0 / norms, np.ones(m - soft)]))
+        column = sp.csc_matrix(np.concatenate([np.ones(soft), np.zeros(m - soft)])[:, None])
+        S = sp.vstack([sp.hstack([scale @ A, column]),
+                       sp.hstack([sp.csc_matrix((1, k)), sp.identity(1)])]).tocsc()
+        lo = np.concatenate([lower[:soft] / norms, lower[soft:], [0.0]])
+        hi = np.concatenate([upper[:soft], upper[soft:], [np.inf]])
+        P = sp.block_diag([sp.identity(k) * 2.0, sp.identity(1) * 2.0 * SLACK_WEIGHT], format="csc")
+        q = np.concatenate([-2.0 * u0.ravel(), [0.0]])
+        for eps in (settings["eps_abs"], 1e-7):
+            solver = osqp.OSQP()
+            solver.setup(P, q, S, lo, hi, **{**settings, "eps_abs": eps, "eps_rel": eps, "max_iter": 50000})
+            res = solver.solve(raise_error=False)
+            if res.info.status_val in (1, 2) and np.all(np.isfinite(res.x)):
+                return res.x[:k], float(max(res.x[k], 0.0))
+        return None
 
     # ---------------------------------------------------------------- decentralised: n small exact QPs
     def _decentralised(self, p, u0, headings):
@@ -325,7 +347,8 @@ class SafetyFilter:
         if not ok.all():  # relax the soft rows of those robots uniformly by the least slack that suffices
             bad = np.nonzero(~ok)[0]
             scale = np.hypot(A[bad, :, 0], A[bad, :, 1])
-            hi = np.max(np.where(S[bad], B[bad] / np.where(scale > 0, scale, 1.0), 0.0), axis=1)  # u = 0 feasible
+            scale = np.where(scale > 0, scale, 1.0)  # a zero row (coincident robots) relaxes by s itself
+            hi = np.max(np.where(S[bad], B[bad] / scale, 0.0), axis=1)  # u = 0 feasible
             lo = np.zeros(len(bad))
             best = np.zeros((len(bad), 2))
             for _ in range(48):
@@ -365,6 +388,7 @@ def _half_plane_projection(A: np.ndarray, B: np.ndarray, target: np.ndarray):
     scale = np.sqrt(np.where(valid, norm2, 1.0))
     tol = 1e-12 * (1.0 + np.abs(B))
     in_set = np.zeros((r, m), dtype=bool)
+    feasible &= ~np.any(~valid & (B > tol), axis=1)  # 0·x ≥ b > 0 (coincident robots): no x satisfies it
     for _ in range(m):
         gap = np.einsum("rmk,rk->rm", A, x) - B
         viol = valid & ~in_set & (gap < -tol) & feasible[:, None]

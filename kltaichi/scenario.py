@@ -224,20 +224,24 @@ class Scenario:
     def safety_filter(self) -> str:
         return self.safety.filter if self.safety is not None else "none"
 
-    def start_separation(self) -> float:
-        """The least distance a random placement keeps between robots: 2r, and for unicycles 2ℓ more, so that
-        their look-ahead points start outside each other's safety radius (docs/model.md §9)."""
+    def start_spacing(self) -> tuple[float, float]:
+        """(separation, inset) a random placement keeps: robots 2r apart and r inside the region; with a safety
+        filter its safety radius R instead of r (docs/model.md §9), and for unicycles ℓ more on each, so that
+        the look-ahead points start outside each other's safety radius and R inside Ω."""
         r = self.robot_radius
         if r <= 0:
-            return 0.0
-        from .robots import SAFETY_MARGIN
+            return 0.0, 0.0
+        from .robots import SAFETY_MARGIN, Fleet
 
-        extra = 2.0 * self.robots.lookahead if self.robots.unicycle and self.safety_filter != "none" else 0.0
-        return (2.0 * r + extra) * (1.0 + 10 * SAFETY_MARGIN)
+        if self.safety_filter == "none":
+            return 2.0 * r * (1.0 + 10 * SAFETY_MARGIN), r
+        radius = Fleet(self).filter.radius
+        ell = self.robots.lookahead if self.robots.unicycle else 0.0
+        return 2.0 * (radius + ell) * (1.0 + 10 * SAFETY_MARGIN), (radius + ell) * (1.0 + 10 * SAFETY_MARGIN)
 
     def initial_positions(self) -> np.ndarray:
         """(n, 2) start positions (robot centres), reproducible from ``agents.seed``."""
-        return self.agents.initial_positions(self.start_separation(), self.robot_radius)
+        return self.agents.initial_positions(*self.start_spacing())
 
     def initial_headings(self) -> np.ndarray | None:
         """(n,) start headings of unicycle robots, radians (None for single integrators)."""

@@ -41,7 +41,10 @@ SCALARS = ("t", "H", "D", "J", "dJdt", "dJdt_partial", "min_pair_distance", "sat
 #: Every recorded series with its shape: T = steps + 1 rows (one per step), T_a rows for the per-agent series
 #: (every ``output.record_every`` steps and the last one; T_a = T by default), n agents.
 ARRAYS = {
-    "t": "(T,)", "positions": "(T_a, n, 2)", "velocities": "(T_a, n, 2)", "H": "(T,)", "D": "(T,)", "J": "(T,)",
+    "t": "(T,)", "positions": "(T_a, n, 2)",
+    "velocities": "(T_a, n, 2) the command for the point the law steers (after a safety filter; for unicycles the "
+                  "look-ahead point's velocity, while positions holds the robots' centres)",
+    "H": "(T,)", "D": "(T,)", "J": "(T,)",
     "dJdt": "(T,) J̇ along the commanded velocities: Σ ∂J/∂p_i·u_i + ∂J/∂t",
     "dJdt_partial": "(T,) ∂J/∂t (agents held fixed), eqs. 4.32–4.37",
     "mu_P": "(T, 2)", "Sigma_P": "(T, 2, 2)", "mu_d": "(T, 2)", "Sigma_d": "(T, 2, 2)",
@@ -439,6 +442,16 @@ class _Loop:
                 out.update({"headings": ((n,), f), "unicycle_v": ((n,), f), "unicycle_omega": ((n,), f)})
         return out
 
+    def filter_warm(self, value=None):
+        """The centralised safety filter's warm start (its previous solution), as a list for the checkpoint;
+        with ``value``, restore it (so a resumed run solves the same QPs from the same start, bit for bit)."""
+        f = self.fleet.filter if self.fleet is not None else None
+        if f is None:
+            return None
+        if value is not None:
+            f._warm = np.array(value, dtype=np.float64)
+        return None if f._warm is None else f._warm.tolist()
+
     def initial_state(self) -> np.ndarray:
         """The state at step 0: robot centres [n, 2], with headings [n, 3] for unicycles."""
         s = self.scenario
@@ -772,6 +785,7 @@ def resume(directory, progress: bool = False, grid: VoronoiGrid | None = None,
         raise record.RunFileError(f"{directory / record.RECORD}: unreadable ({record._short(exc)}); the record is "
                                   f"damaged, start the run again") from None
     loop.rng.bit_generator.state = state["rng_state"]
+    loop.filter_warm(state.get("filter_warm"))
     acc = state["accumulators"]
     loop.overflow = int(acc["overflow"])
     return _stream(loop, directory, writer, state["positions"], int(state["step"]), acc, progress, checkpoint_every)
@@ -799,6 +813,7 @@ def _stream(loop: _Loop, directory: Path, writer, p, k0: int, acc: dict, progres
             "positions": positions, "step": step, "rows": committed[0], "agent_rows": committed[1],
             "scenario_hash": hash_, "versions": record.versions(), "rng_state": loop.rng.bit_generator.state,
             "arch": backend.current().arch, "precision": backend.current().precision,
+            "filter_warm": loop.filter_warm(),
             "accumulators": {"wall": float(acc["wall"]) + time.perf_counter() - wall0, "host": loop.host,
                              "filter": loop.filter_time,
                              "overflow": loop.overflow, **grid_time}})

@@ -170,6 +170,64 @@ def test_half_plane_projection_against_enumeration():
         np.testing.assert_allclose(x[s], best, atol=1e-8)
 
 
+def _normalised_rows(f, p, extent):
+    """The safety rows of filter f at p, as (A [m, 2n], b [m]) normalised to unit length, written here."""
+    n = len(p)
+    R_ = f.radius
+    A, b = [], []
+    for i, j in itertools.combinations(range(n), 2):
+        d = p[i] - p[j]
+        if np.hypot(*d) < f.reach:
+            row = np.zeros(2 * n)
+            row[2 * i:2 * i + 2], row[2 * j:2 * j + 2] = 2 * d, -2 * d
+            A.append(row)
+            b.append(-f.gamma * (d @ d - 4 * R_ ** 2))
+    x0, x1, y0, y1 = extent
+    for k in range(n):
+        for axis, sign, wall in ((0, 1.0, x0), (0, -1.0, x1), (1, 1.0, y0), (1, -1.0, y1)):
+            clear = sign * (p[k, axis] - wall) - R_
+            if clear < f.reach:
+                row = np.zeros(2 * n)
+                row[2 * k + axis] = sign
+                A.append(row)
+                b.append(-f.gamma * clear)
+    A, b = np.array(A), np.array(b)
+    norm = np.linalg.norm(A, axis=1)
+    norm[norm == 0] = 1.0
+    return A / norm[:, None], b / norm
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_infeasible_centralised_steps_take_the_least_uniform_slack(seed):
+    """Overlapping robots in a box too small to part them within the limits: the relaxed QP's u satisfies every
+    normalised safety row relaxed by the reported slack, the limits hold, and the slack is the least uniform
+    relaxation (a linear program, solved here by SciPy) to 1%."""
+    from scipy.optimize import linprog
+
+    rng = np.random.default_rng(seed)
+    n = 12
+    p = rng.uniform(0.3, 4.7, (n, 2))
+    u0 = rng.normal(size=(n, 2)) * 3
+    f = R.SafetyFilter("centralised", 0.5, (0, 5, 0, 5), 0.1, 10.0, R.Limits(u_max=1.0))
+    A, b = _normalised_rows(f, p, (0, 5, 0, 5))
+    out = f.apply(p, u0)
+    assert out.slack > 0
+    assert np.all(np.abs(out.u) <= 1.0 + 1e-9)
+    assert np.max(b - A @ out.u.ravel()) <= out.slack + 1e-7
+    c = np.zeros(2 * n + 1)
+    c[-1] = 1.0
+    lp = linprog(c, A_ub=-np.hstack([A, np.ones((len(A), 1))]), b_ub=-b, bounds=[(-1, 1)] * (2 * n) + [(0, None)])
+    assert lp.status == 0
+    assert lp.x[-1] - 1e-7 <= out.slack <= 1.01 * lp.x[-1] + 1e-7
+
+
+def test_coincident_robots_are_infeasible_and_relaxed():
+    p = np.array([[10.0, 10.0], [10.0, 10.0], [20.0, 20.0]])
+    for kind in ("centralised", "decentralised"):
+        out = R.SafetyFilter(kind, 1.0, EXTENT, 0.2, 5.0, R.Limits(u_max=1.0)).apply(p, np.zeros((3, 2)))
+        assert out.slack > 0 and np.all(np.isfinite(out.u))
+
+
 def test_crowding_relaxes_with_a_recorded_slack():
     """Robots already overlapping (measured with noise, say) in a corner: the barrier asks more than the
     actuators allow; the filter relaxes it, records the slack and still returns limited velocities."""
@@ -276,9 +334,28 @@ def test_noise_is_reproducible_from_the_seed():
     assert 0.25 < np.std(eps) < 0.35
 
 
-def test_a_unicycle_run_resumes_bit_for_bit(tmp_path):
-    """The state [x, y, θ] and the noise generator survive a checkpoint."""
-    d = small_robots(**{"robots.position_noise": 0.2})
+def test_random_unicycle_starts_put_lookahead_points_outside_the_safety_radius():
+    """Whatever the headings, filtered unicycles start with their look-ahead points 2R apart and R inside Ω."""
+    from kltaichi.robots import Fleet
+
+    s = load_scenario(SCENARIOS / "robots_50_unicycle.toml")
+    fleet = Fleet(s)
+    look = R.lookahead_points(s.initial_positions(), s.initial_headings(), s.robots.lookahead)
+    R_ = fleet.filter.radius
+    assert len(R.neighbour_pairs(look, 2 * R_)[0]) == 0
+    assert R.boundary_violations(look, R_, s.workspace.extent) == 0
+
+
+@pytest.mark.parametrize("changes", [{"robots.position_noise": 0.2},
+                                     {"agents.count": 150, "robots.model": "single-integrator"}],
+                         ids=["unicycle-noise", "centralised-150"])
+def test_a_robot_run_resumes_bit_for_bit(tmp_path, changes):
+    """The state [x, y, θ], the noise generator and the centralised filter's warm start survive a checkpoint."""
+    d = small_robots(**{k: v for k, v in changes.items() if k != "robots.model"})
+    if changes.get("robots.model") == "single-integrator":
+        d["robots"] = {"radius": 1.0, "model": "single-integrator"}
+        d["law"]["u_max"] = 15.0
+        d["agents"]["region"] = [5.0, 90.0, 5.0, 90.0]
     scenario = scenario_from_dict(d)
     full = run(scenario, tmp_path / "full")
     original = sim._Loop.step
@@ -297,8 +374,10 @@ def test_a_unicycle_run_resumes_bit_for_bit(tmp_path):
     finally:
         sim._Loop.step = original
     resumed = resume(tmp_path / "cut")
-    for key in ("positions", "headings", "law_positions", "unicycle_omega", "filter_intervention_max", "J"):
-        np.testing.assert_array_equal(np.asarray(resumed.arrays[key]), np.asarray(full.arrays[key]))
+    for key in ("positions", "headings", "law_positions", "unicycle_omega", "velocities", "filter_intervention_max",
+                "J"):
+        if key in full.arrays:
+            np.testing.assert_array_equal(np.asarray(resumed.arrays[key]), np.asarray(full.arrays[key]))
 
 
 # ---------------------------------------------------------------------------------------------- refusals
@@ -343,3 +422,28 @@ def test_safety_figure_plots_the_record(tmp_path):
     np.testing.assert_array_equal(bottom.lines[2].get_ydata(), tr.actuator_saturations)
     names = [p.name for p in write_figures(tr, tmp_path)]
     assert "safety.png" in names
+
+
+def test_the_centralised_warm_start_is_part_of_the_state():
+    """OSQP's answer depends (in the last bits) on its warm start, so a checkpoint keeps it: a filter restored
+    from the JSON the checkpoint writes continues bit for bit, a cold one does not."""
+    import json
+
+    rng = np.random.default_rng(5)
+    grid = np.stack(np.meshgrid(np.arange(10), np.arange(6)), -1).reshape(-1, 2) * 1.2 + 1.0
+    p = grid.astype(float)
+    make = lambda: R.SafetyFilter("centralised", 0.5, EXTENT, 0.1, 10.0, R.Limits(u_max=3.0))  # noqa: E731
+    running = make()
+    commands = [(np.array([8.0, 5.0]) - p) + rng.normal(size=p.shape) for _ in range(30)]
+    for u0 in commands[:10]:
+        p = p + running.apply(p, u0).u * 0.1
+    restored, cold = make(), make()
+    restored._warm = np.array(json.loads(json.dumps(running._warm.tolist())))
+    differs = 0
+    for u0 in commands[10:]:
+        a, b, c = running.apply(p, u0), restored.apply(p, u0), cold.apply(p, u0)
+        np.testing.assert_array_equal(a.u, b.u)
+        differs += not np.array_equal(a.u, c.u)
+        cold._warm = None
+        p = p + a.u * 0.1
+    assert differs > 0
