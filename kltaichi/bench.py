@@ -41,7 +41,9 @@ HELP = """Benchmarks. Every figure is a median over repeated calls or runs after
 
   cells     ms per VoronoiGrid.integrate() call for each --sizes pair (agents x pixels), cold and warm (agents
             moved a little since the previous call), against the NumPy/SciPy reference (k-d tree labels,
-            bincount sums) in the same process; ratios are reference / engine.
+            bincount sums) in the same process; ratios are reference / engine; max Δm/m is the largest
+            difference of the cell masses of the engine's midpoint rule and the reference, over the largest mass
+            (rounding only).
   accuracy  the midpoint and sub-pixel rules against exact polygon cell integrals, for each of --agents at
             each of --resolutions: relative mass error and centroid error (length units), ms per call; and
             the resolution at which the midpoint rule would reach the sub-pixel rule's error at 600x600.
@@ -96,7 +98,7 @@ def bench_cells(sizes, repeats: int, reference: bool, reference_limit: int, work
           f"reference k-d tree workers={workers}", file=out)
     header = f"{'n':>6} {'res':>5} {'cold ms':>9} {'labels':>9} {'warm ms':>9} {'labels':>11}"
     if reference:
-        header += f" {'ref ms':>9} {'ref/cold':>9} {'ref/warm':>9}"
+        header += f" {'ref ms':>9} {'ref/cold':>9} {'ref/warm':>9} {'max Δm/m':>10}"
     print(header, file=out)
     rows = []
     for n, res in sizes:
@@ -123,8 +125,14 @@ def bench_cells(sizes, repeats: int, reference: bool, reference_limit: int, work
 
             ref_ms = _median_ms(lambda: reference_integrals(p, EXTENT, res, MEAN, COV, MEAN_RATE, COV_RATE,
                                                             workers=workers), max(3, repeats // 2))
-            line += f" {ref_ms:>9.1f} {ref_ms / cold_ms:>8.1f}x {ref_ms / warm_ms:>8.1f}x"
-            row.update(ref_ms=ref_ms)
+            # the same midpoint sums from the engine and from the reference: they differ by rounding only
+            ref = reference_integrals(p, EXTENT, res, MEAN, COV, MEAN_RATE, COV_RATE, workers=workers)
+            mid = VoronoiGrid(EXTENT, res, quadrature="midpoint").integrate(p, MEAN, COV, MEAN_RATE, COV_RATE,
+                                                                             with_labels=False)
+            scale = max(float(np.max(ref["mass"])), 1e-300)
+            diff = float(np.max(np.abs(mid.mass - ref["mass"]))) / scale
+            line += f" {ref_ms:>9.1f} {ref_ms / cold_ms:>8.1f}x {ref_ms / warm_ms:>8.1f}x {diff:>10.1e}"
+            row.update(ref_ms=ref_ms, mass_difference=diff)
         elif reference:
             line += f" {'(skipped: --reference-limit)':>29}"
         print(line, file=out, flush=True)

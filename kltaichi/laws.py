@@ -35,16 +35,12 @@ class Command:
     dJ_dt_predicted: float
 
 
-def saturate(u: np.ndarray, u_max: float | None) -> tuple[np.ndarray, np.ndarray]:
-    """Scale each u_i with ‖u_i‖ > u_max down to length u_max; return (u, which were scaled).
-
-    Speeds are formed with ``hypot``, so a huge command is limited, not overflowed to inf or 0."""
+def limit_speed(speed: np.ndarray, u_max: float | None) -> tuple[np.ndarray, np.ndarray]:
+    """The one speed limit (docs/model.md §5): signed speeds s_i along the unit directions ĝ_i clipped to
+    [−u_max, u_max], so ‖u_i‖ = |s_i| ≤ u_max with the direction kept; returns (speeds, which were limited)."""
     if u_max is None:
-        return u, np.zeros(len(u), dtype=bool)
-    speed = np.hypot(u[:, 0], u[:, 1])
-    over = speed > u_max
-    scale = np.where(over, u_max / np.where(over, speed, 1.0), 1.0)
-    return u * scale[:, None], over
+        return speed, np.zeros(len(speed), dtype=bool)
+    return np.clip(speed, -u_max, u_max), np.abs(speed) > u_max
 
 
 def _unit(g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -96,9 +92,7 @@ def command(law: str, objective, positions, gain: float, u_max: float | None = N
         direction, speed, floored = non_autonomous(objective, positions, gain, gradient_floor)
     else:
         raise ValueError(f"law must be one of {LAWS}, got {law!r}")
-    saturated = np.zeros(len(speed), dtype=bool) if u_max is None else np.abs(speed) > u_max
-    if u_max is not None:
-        speed = np.clip(speed, -u_max, u_max)
+    speed, saturated = limit_speed(speed, u_max)
     u = direction * speed[:, None]
     _, norm = _unit(objective.gradient)
     predicted = float(np.sum(norm * speed) + objective.dJ_dt)  # Σ g_i·u_i + ∂J/∂t

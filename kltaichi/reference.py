@@ -416,3 +416,47 @@ class PolygonGrid:
                              coverage_rate=r["coverage_rate"], pixel_count=np.zeros(n, np.int64),
                              degenerate=degenerate, labels=None, labelling="polygon",
                              first_moment=r["first_moment"], neighbour_distance=nd)
+
+
+class ReferenceGrid:
+    """Drop-in for :class:`kltaichi.VoronoiGrid` in NumPy/SciPy: k-d tree labels and midpoint sums
+    (:func:`reference_integrals`), no Taichi.
+
+    For runs that must not launch Taichi kernels: mutation testing forks one process per mutant, and Taichi
+    must not be forked after initialisation (``make mutate``, docs/mutation.md). The host code (the loop, the
+    frames, the figures) then runs unchanged on this grid. Tests and tools only; needs SciPy.
+    """
+
+    quadrature = "midpoint"
+
+    def __init__(self, extent=(0.0, 150.0, 0.0, 150.0), resolution: int = 600, labelling: str = "auto",
+                 warm_start: bool = True, quadrature: str = "midpoint"):
+        self.extent = _check_box(extent)
+        self.nx = int(resolution)
+        self.h = (self.extent[1] - self.extent[0]) / self.nx
+        self.ny = max(1, int(round((self.extent[3] - self.extent[2]) / self.h)))
+        self.timings = {"labelling": 0.0, "reduction": 0.0, "calls": 0}
+
+    def pixel_centres(self) -> tuple[np.ndarray, np.ndarray]:
+        X, Y, _ = pixel_centres(self.extent, self.nx)
+        return X[0], Y[:, 0]
+
+    def label(self, positions, *, track: bool = True) -> np.ndarray:
+        return reference_labels(np.asarray(positions, float), self.extent, self.nx)[0]
+
+    def integrate(self, positions, mean, cov, mean_rate=None, cov_rate=None, *, with_labels=True, method=None):
+        from kltaichi.cells import CellIntegrals
+
+        t0 = time.perf_counter()
+        p = np.asarray(positions, float)
+        r = reference_integrals(p, self.extent, self.nx, mean, cov, mean_rate, cov_rate)
+        mass = r["mass"]
+        degenerate = ~(mass > 0)
+        centroid = np.where(degenerate[:, None], p, r["first_moment"] / np.where(degenerate, 1.0, mass)[:, None])
+        self.timings["reduction"] += time.perf_counter() - t0
+        self.timings["calls"] += 1
+        return CellIntegrals(mass=mass, centroid=centroid, coverage=r["coverage"], coverage_rate=r["coverage_rate"],
+                             pixel_count=r["pixel_count"], degenerate=degenerate,
+                             labels=r["labels"] if with_labels else None, labelling="reference",
+                             first_moment=r["first_moment"], quadrature="midpoint",
+                             neighbour_distance=np.full(len(p), np.inf))

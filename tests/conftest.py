@@ -16,6 +16,27 @@ import pytest
 
 import kltaichi
 
+#: ``KLTAICHI_MUTATE=1`` (set by ``make mutate``): mutation testing forks a process per mutant, and Taichi must not
+#: be forked after initialisation. The host code then runs on :class:`kltaichi.reference.ReferenceGrid` (NumPy/SciPy
+#: midpoint sums) in place of the engine, so that no Taichi kernel runs (Taichi is initialised, once, before the
+#: forks), and tests marked ``engine`` (they check the engine itself, or need its sub-pixel accuracy) are
+#: skipped. See docs/mutation.md.
+MUTATING = os.environ.get("KLTAICHI_MUTATE") == "1"
+if MUTATING:
+    import kltaichi.cells
+    import kltaichi.simulate
+    from kltaichi.reference import ReferenceGrid
+
+    kltaichi.VoronoiGrid = kltaichi.cells.VoronoiGrid = kltaichi.simulate.VoronoiGrid = ReferenceGrid
+
+
+def pytest_collection_modifyitems(config, items):
+    if MUTATING:
+        skip = pytest.mark.skip(reason="needs the Taichi engine; mutation testing runs on the reference grid")
+        for item in items:
+            if "engine" in item.keywords:
+                item.add_marker(skip)
+
 
 @dataclass(frozen=True)
 class Tolerances:

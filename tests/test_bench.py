@@ -13,6 +13,16 @@ def test_bench_cells_runs():
     assert len(lines) == 4 and lines[2].split()[:2] == ["8", "64"] and lines[3].split()[:2] == ["50", "128"]
 
 
+def test_bench_cells_engine_and_reference_agree():
+    """The printed difference between the engine's and the reference's midpoint cell masses is rounding."""
+    res = subprocess.run([sys.executable, "-m", "kltaichi.bench", "cells", "--sizes", "50x128", "--repeats", "1"],
+                         capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    header, row = [line for line in res.stdout.splitlines() if line.split() and line.split()[0] in ("n", "50")]
+    assert header.split()[-1] == "Δm/m"
+    assert float(row.split()[-1]) < 1e-10
+
+
 def test_bench_rejects_bad_sizes():
     res = subprocess.run([sys.executable, "-m", "kltaichi.bench", "cells", "--sizes", "8by64"],
                          capture_output=True, text=True, timeout=60)

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from kltaichi.laws import command, non_autonomous, saturate
+from kltaichi.laws import command, limit_speed, non_autonomous
 from kltaichi.objectives import Objective
 from kltaichi.targets import GaussianPose, LinearSchedule, StaticTarget, covariance
 
@@ -63,21 +63,30 @@ def test_vanishing_gradients_with_moving_target_are_floored():
 
 
 def test_speed_limit_saturates_and_reports():
-    u = np.array([[3.0, 4.0], [0.3, 0.4], [0.0, 0.0]])
-    v, flag = saturate(u, 1.0)
-    assert flag.tolist() == [True, False, False]
-    np.testing.assert_allclose(v[0], [0.6, 0.8])
-    np.testing.assert_array_equal(v[1:], u[1:])
-    w, none = saturate(u, None)
-    assert not none.any() and w is u
+    """The law's command through its one speed limit: a command beyond u_max keeps its direction at length
+    u_max and is flagged; one within it is unchanged; without u_max nothing is limited."""
+    g = np.array([[-3.0, -4.0], [-0.3, -0.4], [0.0, 0.0]])  # u = −k g for the autonomous law
+    cmd = command("autonomous", fake_objective(g, np.zeros((3, 2))), np.zeros((3, 2)), gain=1.0, u_max=1.0)
+    assert cmd.saturated.tolist() == [True, False, False]
+    np.testing.assert_allclose(cmd.u[0], [0.6, 0.8])
+    np.testing.assert_allclose(cmd.u[1:], -g[1:])
+    # the prediction uses the limited command: Σ g·u
+    assert cmd.dJ_dt_predicted == pytest.approx(float(np.sum(g * cmd.u)))
+    free = command("autonomous", fake_objective(g, np.zeros((3, 2))), np.zeros((3, 2)), gain=1.0)
+    np.testing.assert_allclose(free.u, -g)
+    assert not free.saturated.any()
+    speed, limited = limit_speed(np.array([2.0, -2.0, 1.0, -0.5]), 1.0)
+    np.testing.assert_array_equal(speed, [1.0, -1.0, 1.0, -0.5])
+    assert limited.tolist() == [True, True, False, False]  # exactly u_max is not limited
 
 
 def test_huge_commands_are_limited_not_lost():
-    """A command of 1e160 is saturated to u_max in its direction (no overflow of ‖u‖² to inf, or of the
+    """A command of 1e160 is limited to u_max in its direction (no overflow of ‖u‖² to inf, or of the
     scale factor to 0)."""
-    v, flag = saturate(np.array([[1e160, 0.0], [0.0, -1e200]]), 10.0)
-    np.testing.assert_allclose(v, [[10.0, 0.0], [0.0, -10.0]])
-    assert flag.all()
+    g = np.array([[-1e160, 0.0], [0.0, 1e200]])
+    cmd = command("autonomous", fake_objective(g, np.zeros((2, 2))), np.zeros((2, 2)), gain=1.0, u_max=10.0)
+    np.testing.assert_allclose(cmd.u, [[10.0, 0.0], [0.0, -10.0]])
+    assert cmd.saturated.all()
 
 
 def test_tiny_gradient_moves_at_the_speed_limit():
@@ -89,6 +98,49 @@ def test_tiny_gradient_moves_at_the_speed_limit():
     cmd = command("non-autonomous", fake_objective(g, ct, dJ_dt=0.0), p, gain=1.0, u_max=10.0)
     np.testing.assert_allclose(cmd.u[0], [-10.0, 0.0])
     assert cmd.saturated.tolist() == [True, False]
+
+
+def _drift_reference(g, dJdt, floor):
+    """The drift term of (4.30–4.31), written out: −λ_i ∂J/∂t g_i/‖g_i‖² with λ_i = ‖g_i‖²/Σ_j‖g_j‖², the sum
+    held at ``floor`` when it is smaller (so the term is −∂J/∂t g_i / max(Σ_j‖g_j‖², floor))."""
+    total = sum(float(gi @ gi) for gi in g)
+    return np.array([-dJdt * gi / max(total, floor) for gi in g])
+
+
+@pytest.mark.parametrize("dJdt", [4.0, -4.0])
+def test_floored_drift_value_and_sign(dJdt):
+    """With Σ‖g_j‖² below the floor, each agent's drift is −∂J/∂t g_i/floor: its value and its sign (against
+    the motion of J when ∂J/∂t > 0), and it is flagged. The tracking term is zero here (c̃ = p)."""
+    p = np.zeros((3, 2))
+    g = np.array([[1e-7, 0.0], [0.0, -2e-7], [3e-7, 1e-7]])
+    floor = 1e-9
+    cmd = command("non-autonomous", fake_objective(g, p, dJ_dt=dJdt), p, gain=1.0, gradient_floor=floor)
+    assert cmd.drift_floored
+    np.testing.assert_allclose(cmd.u, _drift_reference(g, dJdt, floor), rtol=1e-12)
+    # J̇ = Σ g·u + ∂J/∂t: the floored drift cancels only part of ∂J/∂t, with the right sign
+    assert cmd.dJ_dt_predicted == pytest.approx(dJdt * (1 - np.sum(g * g) / floor), rel=1e-12)
+    unfloored = command("non-autonomous", fake_objective(g, p, dJ_dt=dJdt), p, gain=1.0, gradient_floor=1e-15)
+    assert not unfloored.drift_floored
+    np.testing.assert_allclose(unfloored.u, _drift_reference(g, dJdt, 1e-15), rtol=1e-12)
+    assert unfloored.dJ_dt_predicted == pytest.approx(0.0, abs=1e-9 * abs(dJdt))
+
+
+def test_others_share_the_drift_when_one_agent_is_stationary():
+    """Agent 0 at its stationary point (g_0 = 0): λ_0 = 0 and the others' shares λ_j = ‖g_j‖²/Σ_{k≠0}‖g_k‖²
+    sum to 1, so their drift still cancels ∂J/∂t exactly."""
+    rng = np.random.default_rng(7)
+    p = rng.normal(size=(4, 2))
+    g = np.vstack([[0.0, 0.0], rng.normal(size=(3, 2))])
+    ct = p.copy()  # no tracking term: the drift alone
+    dJdt = 2.5
+    cmd = command("non-autonomous", fake_objective(g, ct, dJ_dt=dJdt), p, gain=1.0)
+    np.testing.assert_array_equal(cmd.u[0], [0.0, 0.0])
+    others = g[1:]
+    share = np.sum(others * others, axis=1) / np.sum(others * others)
+    assert share.sum() == pytest.approx(1.0)
+    expected = -share[:, None] * dJdt * others / np.sum(others * others, axis=1)[:, None]
+    np.testing.assert_allclose(cmd.u[1:], expected, rtol=1e-12)
+    assert float(np.sum(g * cmd.u)) == pytest.approx(-dJdt, rel=1e-12)
 
 
 def test_unknown_law():
