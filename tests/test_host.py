@@ -1,0 +1,236 @@
+"""The host side checked against independent computations: the loop's record (the in-ellipse flag, the corridor
+containment, J̇ against J's actual change, explicit Euler), the figures' plotted data, and the frames' pixels.
+
+Small runs, so that mutation testing (``make mutate``, docs/mutation.md) can afford them per mutant; every
+expected value is computed here without the package's own helpers.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from kltaichi.scenario import scenario_from_dict
+from kltaichi.simulate import Simulation, simulate
+
+SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
+CHI2_95 = -2.0 * math.log(0.05)  # χ²₂ quantile at 0.95: P(m² ≤ r²) = 1 − exp(−r²/2)
+
+
+def scenario(name="thesis_5_2_1_multi", resolution=96, t_end=2.0, **changes):
+    with open(SCENARIOS / f"{name}.toml", "rb") as f:
+        d = tomllib.load(f)
+    d["workspace"]["resolution"] = resolution
+    d["time"]["t_end"] = t_end
+    d["output"].update(video=False, figures=False)
+    for key, value in changes.items():
+        section, field = key.split("__")
+        d.setdefault(section, {})[field] = value
+    return scenario_from_dict(d)
+
+
+@pytest.fixture(scope="module")
+def multi():
+    return simulate(scenario())
+
+
+@pytest.fixture(scope="module")
+def tunnel():
+    return simulate(scenario("thesis_5_2_2_tunnel", t_end=40.0, time__dt=0.4))
+
+
+# ---------------------------------------------------------------------------------------------- the record
+def _mahalanobis2(p, mean, cov):
+    (a, b), (_, c) = cov
+    det = a * c - b * b
+    e = p - mean
+    return (c * e[:, 0] ** 2 - 2 * b * e[:, 0] * e[:, 1] + a * e[:, 1] ** 2) / det
+
+
+def test_in_ellipse_flag_against_mahalanobis(multi):
+    """Every step's flag is 'every agent's Mahalanobis² ≤ χ²₂(0.95)', recomputed from the record."""
+    for k in range(len(multi.t)):
+        m2 = _mahalanobis2(multi.positions[k], multi.mu_d[k], multi.Sigma_d[k])
+        assert bool(multi.in_target_ellipse[k]) == bool(np.all(m2 <= CHI2_95))
+
+
+@pytest.mark.parametrize("m2, inside", [(5.9, True), (6.05, False), (5.99, True), (6.5, False)])
+def test_in_ellipse_flag_at_the_threshold(m2, inside):
+    """Agents on a ray at a chosen Mahalanobis² of a static target: the flag flips at χ²₂(0.95) ≈ 5.9915."""
+    mean, sx, sy = np.array([75.0, 75.0]), 12.0, 8.0
+    radius = math.sqrt(m2)
+    positions = [[75.0 + radius * sx, 75.0], [75.0, 75.0 + 1.0], [70.0, 72.0]]
+    s = scenario("thesis_5_1", t_end=0.2, agents__positions=positions,
+                 target__start={"mean": mean.tolist(), "sigma_x": sx, "sigma_y": sy, "rho": 0.0})
+    row = Simulation(s).step()
+    assert row["in_target_ellipse"] is inside or bool(row["in_target_ellipse"]) == inside
+
+
+def _centreline_distance(q):
+    """Distance from points q to the thesis tunnel's centre-line, sampled finely (an independent polyline)."""
+    s1 = np.linspace(0, 1, 3001)[:, None]
+    line1 = np.array([40.0, 60.0]) + s1 * np.array([0.0, 30.0])
+    a = np.linspace(math.pi, math.pi / 2, 6001)
+    arc = np.column_stack([80.0 + 40.0 * np.cos(a), 90.0 + 40.0 * np.sin(a)])
+    line2 = np.array([80.0, 130.0]) + s1 * np.array([40.0, 0.0])
+    path = np.vstack([line1, arc, line2])
+    d = np.sqrt(((q[:, None, :] - path[None, :, :]) ** 2).sum(-1))
+    return d.min(axis=1), path[d.argmin(axis=1)]
+
+
+def test_corridor_containment_against_an_independent_centreline(tunnel):
+    """wall_distance = width/2 − (distance to the centre-line) for agents beside the tunnel's pieces, and the
+    outside count and least clearance are consistent with it, at every recorded step."""
+    for k in range(0, len(tunnel.t), 10):
+        q = np.asarray(tunnel.positions[k])
+        dist, foot = _centreline_distance(q)
+        # where the nearest centre-line point is inside the pieces (not an end), the clearance is 10 − dist
+        interior = (np.hypot(*(foot - [40.0, 60.0]).T) > 0.05) & (np.hypot(*(foot - [120.0, 130.0]).T) > 0.05)
+        np.testing.assert_allclose(np.asarray(tunnel.wall_distance[k])[interior], 10.0 - dist[interior], atol=2e-2)
+        assert tunnel.min_wall_distance[k] == pytest.approx(np.min(tunnel.wall_distance[k]))
+        assert tunnel.outside_count[k] >= np.sum(np.asarray(tunnel.wall_distance[k]) <= 0)
+
+
+def test_recorded_dJdt_is_the_rate_of_the_recorded_J():
+    """J̇ recorded at step k (Σ ∂J/∂p_i·u_i + ∂J/∂t) against the actual change of J: the forward difference
+    (J_{k+1} − J_k)/Δt differs from J̇_k by O(Δt) (Euler), the centred one from (J̇_k + J̇_{k+1})/2 by O(Δt²)."""
+    s = scenario("thesis_5_2_1_multi", resolution=300, t_end=0.5, time__dt=0.05)
+    tr = simulate(s)
+    J, dJdt, dt = np.asarray(tr.J), np.asarray(tr.dJdt), 0.05
+    forward = np.diff(J) / dt
+    scale = np.max(np.abs(dJdt))
+    assert np.all(np.sign(forward[:3]) == np.sign(dJdt[:3]))
+    assert np.max(np.abs(forward - dJdt[:-1])) < 0.05 * scale
+    assert np.max(np.abs(forward - 0.5 * (dJdt[:-1] + dJdt[1:]))) < 0.01 * scale
+
+
+def test_positions_follow_explicit_euler_written_out(multi):
+    """p_{k+1} = clip(p_k + u_k Δt) into Ω, recomputed here (not with the package's projection)."""
+    p, u = np.asarray(multi.positions), np.asarray(multi.velocities)
+    x0, x1, y0, y1 = multi.scenario.workspace.extent
+    nxt = p[:-1] + u[:-1] * multi.scenario.time.dt
+    nxt[..., 0] = np.minimum(np.maximum(nxt[..., 0], x0), x1)
+    nxt[..., 1] = np.minimum(np.maximum(nxt[..., 1], y0), y1)
+    np.testing.assert_array_equal(p[1:], nxt)
+
+
+def test_summary_values_against_the_record(multi):
+    s = multi.summary()
+    law = multi.scenario.law
+    assert s["H"] == multi.H[-1] and s["D"] == multi.D[-1] and s["J"] == multi.J[-1]
+    assert s["alpha_H"] == pytest.approx(law.alpha * multi.H[-1]) and s["beta_D"] == pytest.approx(law.beta * multi.D[-1])
+    assert s["J"] == pytest.approx(law.alpha * multi.H[-1] + law.beta * multi.D[-1], rel=1e-12)
+    p = np.asarray(multi.positions[-1])
+    d = np.sqrt(((p[:, None] - p[None]) ** 2).sum(-1)) + np.diag(np.full(len(p), np.inf))
+    assert multi.min_pair_distance[-1] == pytest.approx(d.min(), rel=1e-12)
+    np.testing.assert_allclose(multi.mean_error, np.hypot(*(np.asarray(multi.mu_d) - multi.mu_P).T), rtol=1e-12)
+    mean_p = p.mean(axis=0)
+    np.testing.assert_allclose(multi.mu_P[-1], mean_p, rtol=1e-12)
+    cov_p = (p - mean_p).T @ (p - mean_p) / (len(p) - 1)
+    np.testing.assert_allclose(multi.Sigma_P[-1], cov_p, rtol=1e-10)
+    assert s["steps"] == len(multi.t) - 1 and s["t_end"] == pytest.approx(multi.t[-1])
+    assert s["mean_dist_ct"] == pytest.approx(np.mean(multi.dist_ct[-1]))
+    assert s["max_dist_ct"] == pytest.approx(np.max(multi.dist_ct[-1]))
+
+
+# ---------------------------------------------------------------------------------------------- figures
+def test_indices_and_moment_figures_plot_the_record(multi):
+    from kltaichi.figures import indices, moment_errors, moments
+
+    law = multi.scenario.law
+    ax = indices(multi).axes[0]
+    lines = {line.get_label(): line for line in ax.lines}
+    np.testing.assert_allclose(lines[r"$\alpha H$"].get_ydata(), law.alpha * multi.H)
+    np.testing.assert_allclose(lines[r"$\beta D$"].get_ydata(), law.beta * multi.D)
+    np.testing.assert_allclose(lines[r"$J = \alpha H + \beta D$"].get_ydata(), multi.J)
+    np.testing.assert_allclose(lines[r"$\alpha H$"].get_xdata(), multi.t)
+    assert ax.get_yscale() == "log"
+    top, bottom = moments(multi).axes
+    got = {line.get_label(): line.get_ydata() for line in top.lines + bottom.lines}
+    np.testing.assert_allclose(got[r"$\mu_{P,x}$"], multi.mu_P[:, 0])
+    np.testing.assert_allclose(got[r"$\mu_{d,y}$"], multi.mu_d[:, 1])
+    np.testing.assert_allclose(got[r"$\Sigma_{P,xy}$"], multi.Sigma_P[:, 0, 1])
+    np.testing.assert_allclose(got[r"$\Sigma_{d,yy}$"], multi.Sigma_d[:, 1, 1])
+    np.testing.assert_allclose(got[r"$\Sigma_{P,xx}$"], multi.Sigma_P[:, 0, 0])
+    errs = {line.get_label(): line.get_ydata() for line in moment_errors(multi).axes[0].lines}
+    np.testing.assert_allclose(errs[r"$\|\mu_d - \mu_P\|$ (length)"], multi.mean_error)
+    np.testing.assert_allclose(errs[r"$\|\Sigma_d - \Sigma_P\|_F$ (length²)"], multi.cov_error)
+
+
+def test_distance_figure_plots_each_agent(multi):
+    from kltaichi.figures import distances
+
+    axes = distances(multi).axes
+    assert len(axes) == 3
+    for ax, key in zip(axes, ("dist_cH", "dist_cD", "dist_ct")):
+        data = np.asarray(multi.arrays[key])
+        assert len(ax.lines) == data.shape[1]
+        for i, line in enumerate(ax.lines):
+            np.testing.assert_allclose(line.get_ydata(), np.maximum(data[:, i], 1e-12))
+        assert ax.get_yscale() == "log"
+
+
+def test_distance_figure_bands_for_many_agents():
+    from kltaichi.figures import MANY_AGENTS, distances
+
+    tr = simulate(scenario("scale_500", t_end=0.6, agents__count=MANY_AGENTS + 5))
+    ax = distances(tr).axes[0]
+    med = ax.lines[0].get_ydata()
+    np.testing.assert_allclose(med, np.percentile(np.maximum(tr.dist_cH, 1e-12), 50, axis=1))
+
+
+def test_snapshot_rows_are_the_documented_times(multi):
+    """Four snapshots at evenly spread record rows, first and last included; their agents are the record's."""
+    from kltaichi.figures import snapshot_rows, snapshots
+
+    rows = snapshot_rows(multi)
+    T = len(multi.t)
+    assert rows == sorted({int(round(v)) for v in np.linspace(0, T - 1, 4)}) and rows[0] == 0 and rows[-1] == T - 1
+    fig = snapshots(multi, resolution=64)
+    panels = [ax for ax in fig.axes if ax.get_title()]
+    assert len(panels) == 4
+    for ax, k in zip(panels, rows):
+        assert f"{multi.t[k]:g}" in ax.get_title() or f"{multi.t[k]:.1f}" in ax.get_title()
+        offsets = [c.get_offsets() for c in ax.collections if len(c.get_offsets()) == len(multi.positions[k])]
+        assert any(np.allclose(o, multi.positions[k]) for o in offsets)
+
+
+# ---------------------------------------------------------------------------------------------- frames
+def test_frame_pixels_against_an_independent_mapping(multi):
+    """An agent at a known world position is drawn at the pixel computed here from the frame's plot box
+    (x right, y up), and an agent higher in the world is drawn higher in the image."""
+    from kltaichi.render import AGENT, FrameRenderer
+
+    r = FrameRenderer(multi, size=(1280, 720))
+    L = r.layout
+    k = len(multi.t) - 1
+    frame = r.frame(k)
+    x0, x1, y0, y1 = multi.scenario.workspace.extent
+    p = np.asarray(multi.positions[k])
+    cols = L.col0 + (p[:, 0] - x0) / (x1 - x0) * r.nx
+    rows = L.row0 + (y1 - p[:, 1]) / (y1 - y0) * r.ny
+    for row, col in zip(rows, cols):
+        patch = frame[int(row) - 1:int(row) + 2, int(col) - 1:int(col) + 2].reshape(-1, 3).astype(int)
+        assert np.min(np.abs(patch - AGENT).sum(axis=1)) < 30
+    hi, lo = int(np.argmax(p[:, 1])), int(np.argmin(p[:, 1]))
+    assert rows[hi] < rows[lo]
+    # a point far from every agent is not the agent colour
+    assert np.abs(frame[L.row0 + 2, L.col0 + 2].astype(int) - AGENT).sum() > 30
+
+
+def test_frame_boundaries_are_the_label_changes(multi):
+    from kltaichi.render import BOUNDARY, FrameRenderer
+
+    r = FrameRenderer(multi, size=(960, 540))
+    k = len(multi.t) // 2
+    img = r.plot_image(k)
+    labels = r.grid.label(multi.positions[k], track=False)[::-1]
+    edge = np.zeros(labels.shape, bool)
+    edge[:, :-1] |= labels[:, :-1] != labels[:, 1:]
+    edge[:-1, :] |= labels[:-1, :] != labels[1:, :]
+    drawn = np.all(img == BOUNDARY, axis=-1)
+    assert drawn.sum() > 50 and np.all(edge[drawn]) and drawn[edge].mean() > 0.8
