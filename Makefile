@@ -5,7 +5,7 @@ PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 
-.PHONY: demo test bench clean
+.PHONY: demo test bench mutate clean
 
 $(BIN)/activate:
 	$(PYTHON) -m venv $(VENV)
@@ -32,5 +32,11 @@ bench: $(VENV)/.installed-test
 	$(BIN)/kltaichi bench sweep
 	$(BIN)/kltaichi bench robots
 
+# Mutation testing (docs/mutation.md; not part of `make test`): about half an hour on 2 cores.
+mutate: $(VENV)/.installed-test
+	rm -rf mutants
+	KLTAICHI_MUTATE=1 KLTAICHI_ARCH=cpu $(BIN)/mutmut run --max-children $$(nproc)
+	$(BIN)/python tests/mutation_score.py
+
 clean:
-	rm -rf $(VENV) out .pytest_cache
+	rm -rf $(VENV) out .pytest_cache mutants
