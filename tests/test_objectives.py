@@ -198,3 +198,98 @@ def test_tiny_mass_cell_is_not_stalled():
     assert not obj.stalled[3] and np.all(obj.gradient[3] != 0)
     cmd = command("non-autonomous", obj, p, gain=1.0, u_max=10.0)
     assert np.hypot(*cmd.u[3]) == pytest.approx(10.0) and cmd.u[3][0] < 0
+
+
+# ---------------------------------------------------------------------------------------------- written out
+def _cells(n, rng, degenerate=()):
+    """CellIntegrals with random (but consistent) values, no grid."""
+    from kltaichi.cells import CellIntegrals
+
+    mass = rng.uniform(0.01, 0.2, n)
+    centroid = rng.uniform(20, 120, (n, 2))
+    for i in degenerate:
+        mass[i] = 0.0
+    deg = np.zeros(n, bool)
+    deg[list(degenerate)] = True
+    return CellIntegrals(mass=mass, centroid=centroid, coverage=rng.uniform(1, 5, n), coverage_rate=rng.normal(size=n),
+                         pixel_count=np.ones(n, np.int64), degenerate=deg, labels=None, labelling="test",
+                         first_moment=mass[:, None] * centroid, neighbour_distance=np.full(n, np.inf))
+
+
+def _kl(mu_p, s_p, mu_d, s_d):
+    inv = np.linalg.inv(s_d)
+    e = mu_d - mu_p
+    return 0.5 * (np.trace(inv @ s_p) + e @ inv @ e + np.log(np.linalg.det(s_d) / np.linalg.det(s_p)) - 2)
+
+
+@pytest.mark.parametrize("alpha, beta", [(10.0, 2e4), (10.0, 0.0), (0.0, 5e3)])
+def test_evaluate_against_written_out_formulas(alpha, beta):
+    """Every field of the Objective from fabricated cell integrals, each recomputed from the thesis's
+    equations (4.3, 4.8, 4.9, 4.13, 4.23–4.27, 4.33, 4.36–4.37) with plain NumPy."""
+    rng = np.random.default_rng(int(alpha + beta))
+    n = 7
+    p = rng.uniform(20, 120, (n, 2))
+    cells = _cells(n, rng)
+    sched = LinearSchedule(GaussianPose((50.0, 60.0), 15.0, 11.0, 0.3), GaussianPose((90.0, 70.0), 20.0, 9.0, -0.2), 50.0)
+    target = sched.at(12.0)
+    obj = evaluate(p, cells, target, alpha, beta)
+    mu_p = p.mean(axis=0)
+    s_p = (p - mu_p).T @ (p - mu_p) / (n - 1)
+    inv_d = np.linalg.inv(target.cov)
+    D = _kl(mu_p, s_p, target.mean, target.cov)
+    assert obj.H == pytest.approx(cells.coverage.sum()) and obj.dH_dt == pytest.approx(cells.coverage_rate.sum())
+    assert obj.D == pytest.approx(D, rel=1e-12)
+    assert obj.J == pytest.approx(alpha * cells.coverage.sum() + beta * D, rel=1e-12)
+    np.testing.assert_allclose(obj.mu_p, mu_p)
+    np.testing.assert_allclose(obj.sigma_p, s_p)
+    # ∂D/∂t by central differences of D along the schedule (agents fixed)
+    eps = 1e-5
+    dD = (_kl(mu_p, s_p, sched.at(12 + eps).mean, sched.at(12 + eps).cov)
+          - _kl(mu_p, s_p, sched.at(12 - eps).mean, sched.at(12 - eps).cov)) / (2 * eps)
+    assert obj.dD_dt == pytest.approx(dD, rel=1e-6)
+    assert obj.dJ_dt == pytest.approx(alpha * cells.coverage_rate.sum() + (beta * dD if beta else 0.0), rel=1e-6)
+    # c_iᴰ (4.24), ∂J/∂p_i (4.26), W_i (4.26), c̃_i = p_i + W_i⁻¹ ∂J/∂p_i (4.27)
+    m = target.cov @ np.linalg.inv(s_p)
+    c_d = (n - 1) / n * target.mean + mu_p / n + (p - mu_p) @ m.T if beta > 0 else p
+    np.testing.assert_allclose(obj.kl_point, c_d, rtol=1e-12)
+    np.testing.assert_allclose(obj.coverage_point, cells.centroid)
+    W = np.array([-2 * alpha * cells.mass[i] * np.eye(2) - beta / (n - 1) * inv_d for i in range(n)])
+    np.testing.assert_allclose(obj.weight, W, rtol=1e-12)
+    grad = np.array([-2 * alpha * cells.mass[i] * (cells.centroid[i] - p[i]) - beta / (n - 1) * inv_d @ (c_d[i] - p[i])
+                     for i in range(n)])
+    np.testing.assert_allclose(obj.gradient, grad, rtol=1e-10, atol=1e-12)
+    if beta > 0:
+        # the KL part of the gradient is ∂D/∂p_i (4.23), written out
+        dDdp = -(inv_d @ (target.mean - mu_p)) / n + (p - mu_p) @ (inv_d - np.linalg.inv(s_p)).T / (n - 1)
+        np.testing.assert_allclose(grad + 2 * alpha * cells.mass[:, None] * (cells.centroid - p), beta * dDdp,
+                                   rtol=1e-8, atol=1e-10)
+    ct = np.array([p[i] + np.linalg.solve(W[i], grad[i]) for i in range(n)]) if (alpha > 0 or beta > 0) else p
+    np.testing.assert_allclose(obj.combined_point, ct, rtol=1e-10)
+    assert not obj.stalled.any() and not obj.sigma_p_regularised
+
+
+def test_coverage_only_stalls_exactly_the_massless_cells():
+    rng = np.random.default_rng(3)
+    p = rng.uniform(20, 120, (5, 2))
+    cells = _cells(5, rng, degenerate=(2,))
+    target = LinearSchedule(GaussianPose((50.0, 60.0), 15.0, 11.0, 0.3), GaussianPose((50.0, 60.0), 15.0, 11.0, 0.3),
+                            10.0).at(1.0)
+    obj = evaluate(p, cells, target, 10.0, 0.0)
+    assert obj.stalled.tolist() == [False, False, True, False, False]
+    np.testing.assert_array_equal(obj.combined_point[2], p[2])
+    np.testing.assert_allclose(np.delete(obj.combined_point, 2, 0), np.delete(cells.centroid, 2, 0))
+    np.testing.assert_array_equal(obj.gradient[2], [0.0, 0.0])
+
+
+def test_regularisation_values():
+    """Σ_P + εI with ε = ½·10⁻⁹ tr Σ_d exactly where Σ_P is singular or worse conditioned than 10¹²."""
+    s_d = np.array([[400.0, 30.0], [30.0, 100.0]])
+    singular = np.array([[4.0, 2.0], [2.0, 1.0]])
+    out, flag = regularised_covariance(singular, s_d)
+    assert flag
+    np.testing.assert_allclose(out, singular + 0.5e-9 * 500.0 * np.eye(2), rtol=0, atol=1e-15)
+    fine = np.diag([1.0, 1e-11])  # condition 1e11: kept
+    assert regularised_covariance(fine, s_d)[1] is False
+    bad = np.diag([1.0, 1e-13])  # condition 1e13: regularised
+    assert regularised_covariance(bad, s_d)[1] is True
+    assert objectives.SINGULAR_CONDITION == 1e12
