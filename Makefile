@@ -34,9 +34,7 @@ bench: $(VENV)/.installed-test
 
 # Mutation testing (docs/mutation.md; not part of `make test`): about half an hour on 2 cores.
 mutate: $(VENV)/.installed-test
-	rm -rf mutants
-	KLTAICHI_MUTATE=1 KLTAICHI_ARCH=cpu $(BIN)/mutmut run --max-children $$(nproc)
-	$(BIN)/python tests/mutation_score.py
+	$(BIN)/python tests/mutate.py
 
 clean:
-	rm -rf $(VENV) out .pytest_cache mutants
+	rm -rf $(VENV) out .pytest_cache mutants mutants-work

@@ -148,6 +148,7 @@ def tunnel_run():
     return simulate(load_scenario(SCENARIOS / "thesis_5_2_2_tunnel.toml").with_overrides(resolution=150))
 
 
+@pytest.mark.engine  # a full run: too long to repeat per mutant (tests/test_host.py checks a short one)
 def test_tunnel_run(tunnel_run):
     """Once the target's centre is 20 units into the tunnel no agent is outside the walls for the rest of the
     run; D stays small during the slide; the agents end at the stationary points of the final target."""

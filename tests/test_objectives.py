@@ -103,6 +103,7 @@ def test_kl_time_derivative_matches_finite_difference(rng):
     assert analytic == pytest.approx(fd, rel=1e-7)
 
 
+@pytest.mark.engine  # needs the engine's smooth sub-pixel sums; the fabricated-cell tests below check evaluate()
 def test_dJ_dp_matches_finite_difference_through_the_grid(grid, rng):
     """∂J/∂p_i = α m_iᴴ(c_iᴴ − p_i) + β ∂D/∂p_i (4.26) against central differences of J from the grid."""
     alpha, beta = 10.0, 2e4
@@ -135,6 +136,7 @@ def test_gradient_identities(grid, rng):
                                rtol=1e-12, atol=1e-12 * np.abs(direct).max())
 
 
+@pytest.mark.engine
 @pytest.mark.parametrize("alpha,beta", [(10.0, 2e4), (10.0, 0.0), (0.0, 2e4)])
 def test_dJ_dt_matches_finite_difference_through_the_grid(grid, rng, alpha, beta):
     """∂J/∂t = α ∂H/∂t + β ∂D/∂t (4.32–4.37) against a central difference in t, agents fixed."""

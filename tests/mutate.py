@@ -1,0 +1,122 @@
+"""Mutation testing in groups, and the score per module (``make mutate``; docs/mutation.md).
+
+    python tests/mutate.py [--jobs N] [--group core|host] [--survivors]
+
+Each group mutates some modules against the tests that check them: ``core`` (laws, objectives, targets,
+geometry; pure-NumPy unit tests, fast) and ``host`` (simulate, figures, render; small runs on the reference
+grid). A group runs in its own copy of the repository (under ``mutants-work/``) with its own ``[tool.mutmut]``
+section, so that each mutant runs only the tests of its group. The environment sets ``KLTAICHI_MUTATE=1``:
+the host code then runs on :class:`kltaichi.reference.ReferenceGrid`, since mutmut forks a process per mutant
+and Taichi must not be forked after launching kernels.
+
+A mutant counts as killed when a test failed on it (or it timed out). The score is killed / (mutants −
+equivalent), the equivalent mutants being listed with a reason in tests/equivalent_mutants.toml.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import subprocess
+import sys
+import tomllib
+from collections import Counter, defaultdict
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+WORK = ROOT / "mutants-work"
+GROUPS = {
+    "core": (["laws", "objectives", "targets", "geometry"],
+             ["test_laws", "test_objectives", "test_geometry", "test_keyframes", "test_targets"]),
+    "host": (["simulate", "figures", "render"], ["test_host", "test_render"]),
+}
+KILLED = {"killed", "timeout"}
+TARGETS = {"laws": 0.90, "objectives": 0.90, "targets": 0.90, "geometry": 0.90, "figures": 0.75, "render": 0.75}
+
+
+def _config(modules, tests) -> str:
+    def toml_list(items):
+        return "[" + ", ".join(f'"{i}"' for i in items) + "]"
+
+    return ("[tool.mutmut]\n"
+            'source_paths = ["kltaichi"]\n'
+            f"only_mutate = {toml_list(f'kltaichi/{m}.py' for m in modules)}\n"
+            f"pytest_add_cli_args_test_selection = {toml_list(f'tests/{t}.py' for t in tests)}\n"
+            'also_copy = ["scenarios"]\n'
+            "timeout_multiplier = 4.0\n")
+
+
+def run_group(name: str, jobs: int) -> Path:
+    modules, tests = GROUPS[name]
+    work = WORK / name
+    shutil.rmtree(work, ignore_errors=True)
+    work.mkdir(parents=True)
+    for part in ("kltaichi", "tests", "scenarios"):
+        shutil.copytree(ROOT / part, work / part, ignore=shutil.ignore_patterns("__pycache__"))
+    text = (ROOT / "pyproject.toml").read_text()
+    head = text.split("[tool.mutmut]")[0]
+    (work / "pyproject.toml").write_text(head + _config(modules, tests))
+    env = dict(os.environ, KLTAICHI_MUTATE="1", KLTAICHI_ARCH="cpu")
+    subprocess.run([sys.executable, "-m", "mutmut", "run", "--max-children", str(jobs)], cwd=work, env=env,
+                   check=False, stdout=subprocess.DEVNULL)
+    return work
+
+
+def results(work: Path) -> dict[str, str]:
+    out = subprocess.run([sys.executable, "-m", "mutmut", "results", "--all", "true"], cwd=work,
+                         capture_output=True, text=True, check=True,
+                         env=dict(os.environ, KLTAICHI_MUTATE="1")).stdout
+    status = {}
+    for line in out.splitlines():
+        name, sep, state = line.strip().rpartition(": ")
+        if sep and name.startswith("kltaichi."):
+            status[name] = state.strip()
+    return status
+
+
+def report(status: dict, survivors: bool) -> None:
+    listed = tomllib.loads((ROOT / "tests" / "equivalent_mutants.toml").read_text())["equivalent"]
+    per, left = defaultdict(Counter), defaultdict(list)
+    for name, state in status.items():
+        module = name.split(".")[1]
+        if name in listed:
+            per[module]["equivalent"] += 1
+            continue
+        per[module]["killed" if state in KILLED else state] += 1
+        if state not in KILLED:
+            left[module].append(f"{name}: {state}")
+    print(f"{'module':<12} {'mutants':>8} {'equivalent':>11} {'killed':>7} {'survived':>9} {'no tests':>9} "
+          f"{'score':>7} {'target':>7}")
+    for module in sorted(per):
+        c = per[module]
+        total = sum(c.values())
+        counted = total - c["equivalent"]
+        score = c["killed"] / counted if counted else 1.0
+        target = TARGETS.get(module)
+        print(f"{module:<12} {total:>8} {c['equivalent']:>11} {c['killed']:>7} {c['survived']:>9} "
+              f"{c['no tests']:>9} {100 * score:>6.1f}% {'' if target is None else f'{100 * target:.0f}%':>7}")
+    if survivors:
+        for module in sorted(left):
+            print(f"\n{module}:")
+            print("\n".join(f"  {s}" for s in sorted(left[module])))
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="mutants run at once (default: cores)")
+    parser.add_argument("--group", choices=sorted(GROUPS), action="append",
+                        help="run only this group (repeatable; default: all)")
+    parser.add_argument("--report-only", action="store_true", help="score the last runs without running again")
+    parser.add_argument("--survivors", action="store_true", help="list every survivor")
+    args = parser.parse_args(argv)
+    status = {}
+    for name in args.group or sorted(GROUPS):
+        work = WORK / name if args.report_only else run_group(name, args.jobs)
+        status.update(results(work))
+    report(status, args.survivors)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
