@@ -165,3 +165,174 @@ def test_tunnel_run(tunnel_run):
     assert tr.in_target_ellipse[into:].all()
     summary = tr.summary()
     assert summary["final_outside_count"] == 0 and summary["min_wall_clearance"] < 0  # negative: outside at start
+
+
+# ---------------------------------------------------------------------------------------------- written out
+def _dense_centreline():
+    """The thesis tunnel's centre-line sampled every ~0.005 units, with arc length and unit tangent, written
+    out here: up from (40, 60) to (40, 90), a quarter circle around (80, 90) to (80, 130), right to (120, 130)."""
+    u = np.linspace(0.0, 1.0, 6001)
+    line1 = np.column_stack([np.full_like(u, 40.0), 60.0 + 30.0 * u])
+    a = np.pi - u * np.pi / 2
+    arc = np.column_stack([80.0 + 40.0 * np.cos(a), 90.0 + 40.0 * np.sin(a)])
+    line2 = np.column_stack([80.0 + 40.0 * u, np.full_like(u, 130.0)])
+    pts = np.vstack([line1, arc, line2])
+    tangents = np.vstack([np.tile([0.0, 1.0], (len(u), 1)), np.column_stack([np.sin(a), -np.cos(a)]),
+                          np.tile([1.0, 0.0], (len(u), 1))])
+    s = np.concatenate([30.0 * u, 30.0 + 20.0 * np.pi * u, 30.0 + 20.0 * np.pi + 40.0 * u])
+    return pts, tangents, s
+
+
+def test_projection_against_a_dense_centreline(tunnel):
+    """Arc length, signed offset (left of travel > 0) and wall distance of points near the tunnel, against the
+    nearest point of a densely sampled centre-line."""
+    pts, tangents, s_ref = _dense_centreline()
+    rng = np.random.default_rng(0)
+    radius, theta = rng.uniform(32, 48, 40), rng.uniform(np.pi / 2 + 0.05, np.pi - 0.05, 40)
+    q = np.vstack([rng.uniform([30, 60], [50, 90], (40, 2)),  # beside the first line
+                   np.column_stack([80.0 + radius * np.cos(theta), 90.0 + radius * np.sin(theta)]),  # the bend
+                   rng.uniform([82, 121], [118, 139], (40, 2))])  # beside the last line
+    d = np.linalg.norm(q[:, None] - pts[None], axis=-1)
+    k = d.argmin(axis=1)
+    normal = np.column_stack([-tangents[k, 1], tangents[k, 0]])
+    offset = np.einsum("ij,ij->i", q - pts[k], normal)
+    s, off = tunnel.project(q)
+    np.testing.assert_allclose(s, s_ref[k], atol=0.02)
+    np.testing.assert_allclose(off, offset, atol=1e-3)
+    clearance, inside = tunnel.clearance(q)
+    np.testing.assert_allclose(clearance, 10.0 - np.abs(offset), atol=1e-3)
+    assert np.array_equal(inside, np.abs(offset) < 10.0)
+    np.testing.assert_allclose(tunnel.wall_distance(q), clearance)
+    assert np.array_equal(tunnel.inside(q), inside)
+
+
+def test_centreline_points_tangents_and_curvature(tunnel):
+    pts, tangents, s_ref = _dense_centreline()
+    pick = np.arange(0, len(s_ref), 997)
+    p, t, kappa = tunnel.centreline(s_ref[pick])
+    np.testing.assert_allclose(p, pts[pick], atol=1e-9)
+    np.testing.assert_allclose(t, tangents[pick], atol=1e-9)
+    on_arc = (s_ref[pick] > 30.0 + 1e-9) & (s_ref[pick] < 30.0 + 20.0 * np.pi - 1e-9)
+    np.testing.assert_allclose(np.abs(kappa[on_arc]), 1.0 / 40.0)
+    assert np.all(kappa[s_ref[pick] < 30.0 - 1e-9] == 0.0)
+    # the clockwise quarter turn has negative curvature (the centre is to the right of travel)
+    assert np.all(kappa[on_arc] < 0)
+
+
+def test_walls_are_the_centreline_offset_by_half_the_width(tunnel):
+    left, right = tunnel.walls(samples_per_unit=4.0)
+    assert len(left) == len(right) == int(tunnel.length * 4.0)
+    pts, _, _ = _dense_centreline()
+    for wall in (left, right):
+        d = np.linalg.norm(wall[:, None] - pts[None], axis=-1).min(axis=1)
+        np.testing.assert_allclose(d, 10.0, atol=1e-3)
+    _, off_left = tunnel.project(left)
+    _, off_right = tunnel.project(right)
+    np.testing.assert_allclose(off_left, 10.0, atol=1e-9)
+    np.testing.assert_allclose(off_right, -10.0, atol=1e-9)
+    np.testing.assert_allclose(left[0], [30.0, 60.0])  # left of travel going up is −x
+    np.testing.assert_allclose(right[-1], [120.0, 120.0], atol=1e-9)
+    assert len(tunnel.walls()[0]) == int(tunnel.length * 2.0)
+
+
+@pytest.mark.parametrize("pieces, message", [
+    ([{"kind": "line", "to": [40.0, 60.0]}], "piece 0: a line of zero length"),
+    ([{"kind": "arc", "centre": [40.0, 60.0], "to": [50.0, 60.0]}], "piece 0: the arc's centre is its start point"),
+    ([{"kind": "arc", "centre": [50.0, 60.0], "to": [50.0, 75.0]}], "piece 0: the arc's start and end are not equidistant"),
+    ([{"kind": "line", "to": [40.0, 70.0]}, {"kind": "spiral", "to": [1.0, 1.0]}],
+     "piece 1: kind must be 'line' or 'arc', got 'spiral'"),
+])
+def test_corridor_pieces_are_checked(pieces, message):
+    with pytest.raises(ValueError) as exc:
+        Corridor.from_points([40.0, 60.0], pieces, 10.0)
+    assert message in str(exc.value)
+
+
+def test_arc_equidistance_tolerance():
+    """Start and end radii may differ by rounding (1e-9 relative), not more."""
+    ok = Corridor.from_points([40.0, 60.0], [{"kind": "arc", "centre": [50.0, 60.0], "to": [60.0, 60.0 + 1e-9]}], 4.0)
+    assert ok.length == pytest.approx(10.0 * math.pi, rel=1e-6)
+    with pytest.raises(ValueError, match="not equidistant"):
+        Corridor.from_points([40.0, 60.0], [{"kind": "arc", "centre": [50.0, 60.0], "to": [60.0, 60.0 + 1e-3]}], 4.0)
+    with pytest.raises(ValueError, match="width must be > 0"):
+        Corridor.from_points([40.0, 60.0], [{"kind": "line", "to": [40.0, 70.0]}], 0.0)
+
+
+def test_a_first_arc_takes_the_shorter_way_and_later_arcs_follow_the_tangent():
+    """Without an incoming tangent an arc sweeps the shorter way; after a line it continues smoothly."""
+    quarter = Corridor.from_points([50.0, 40.0], [{"kind": "arc", "centre": [50.0, 50.0], "to": [60.0, 50.0]}], 4.0)
+    assert quarter.length == pytest.approx(5.0 * math.pi)  # a quarter of radius 10, counter-clockwise
+    p, t, kappa = quarter.centreline(np.array([0.0, 5.0 * math.pi]))
+    np.testing.assert_allclose(t[0], [1.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(t[1], [0.0, 1.0], atol=1e-12)
+    assert kappa[0] == pytest.approx(0.1)
+    # after a line going +x, the same end point needs three quarters clockwise? no: the tangent (1, 0) at
+    # (50, 40) with the centre above is counter-clockwise: a quarter again; going −x it is three quarters
+    back = Corridor.from_points([60.0, 40.0], [{"kind": "line", "to": [50.0, 40.0]},
+                                               {"kind": "arc", "centre": [50.0, 50.0], "to": [60.0, 50.0]}], 4.0)
+    assert back.length == pytest.approx(10.0 + 15.0 * math.pi)
+    _, t, kappa = back.centreline(np.array([10.0 + 1e-6]))
+    np.testing.assert_allclose(t[0], [-1.0, 0.0], atol=1e-6)
+    assert kappa[0] == pytest.approx(-0.1)
+    ints = Corridor.from_points([60, 40], [{"kind": "line", "to": [50, 40]},
+                                           {"kind": "arc", "centre": [50, 50], "to": [60, 50]}], 4)
+    q = np.array([[47.3, 51.9], [61.0, 44.0]])
+    np.testing.assert_allclose(np.stack(ints.project(q)), np.stack(back.project(q)))
+
+
+def test_ellipse_points_lie_on_the_contour_evenly():
+    mean, cov = np.array([3.0, -2.0]), np.array([[9.0, 2.0], [2.0, 4.0]])
+    for c, count in ((0.95, 720), (0.5, 37)):
+        pts = ellipse_points(mean, cov, c, count)
+        assert pts.shape == (count, 2)
+        e = pts - mean
+        m2 = np.einsum("ni,ij,nj->n", e, np.linalg.inv(cov), e)
+        np.testing.assert_allclose(m2, -2 * math.log(1 - c), rtol=1e-12)
+        assert not np.allclose(pts[0], pts[-1])  # no repeated end point
+        # evenly spaced in the whitened angle
+        w = e @ np.linalg.cholesky(np.linalg.inv(cov))
+        ang = np.unwrap(np.arctan2(w[:, 1], w[:, 0]))
+        np.testing.assert_allclose(np.abs(np.diff(ang)), 2 * math.pi / count, rtol=1e-9)
+    default = ellipse_points(mean, cov)
+    assert default.shape == (720, 2)
+    np.testing.assert_allclose(np.einsum("ni,ij,nj->n", default - mean, np.linalg.inv(cov), default - mean),
+                               -2 * math.log(0.05), rtol=1e-12)
+
+
+@pytest.mark.parametrize("angle", [0.3, -1.2, math.pi / 2, -math.pi / 2 + 1e-3, 1.5])
+def test_gaussian_to_ellipse_values(angle):
+    """Known semi-axes and angle back from Σ = R diag(s²) Rᵀ, angle in (−π/2, π/2]."""
+    k = math.sqrt(-2 * math.log(0.05))
+    r = np.array([[math.cos(angle), -math.sin(angle)], [math.sin(angle), math.cos(angle)]])
+    cov = r @ np.diag([(12.0 / k) ** 2, (5.0 / k) ** 2]) @ r.T
+    centre, (a, b), got = gaussian_to_ellipse([1, 2], cov)
+    np.testing.assert_array_equal(centre, [1.0, 2.0])
+    assert centre.dtype == np.float64
+    assert (a, b) == pytest.approx((12.0, 5.0), rel=1e-10)
+    expected = angle if -math.pi / 2 < angle <= math.pi / 2 else angle - math.pi
+    assert got == pytest.approx(expected, abs=1e-9)
+    assert -math.pi / 2 < got <= math.pi / 2
+    c2, (a2, b2), _ = gaussian_to_ellipse([0, 0], cov, 0.5)
+    k2 = math.sqrt(-2 * math.log(0.5))
+    assert (a2, b2) == pytest.approx((12.0 / k * k2, 5.0 / k * k2), rel=1e-10)
+    m, s = ellipse_to_gaussian([1, 2], (12.0, 5.0), angle)
+    np.testing.assert_allclose(s, cov, rtol=1e-12, atol=1e-12)
+    assert m.dtype == np.float64
+
+
+def test_check_inside_margin_and_the_crossing_it_names(tunnel):
+    """A design with clearance c passes with the default margin 0 and is refused with a margin above c;
+    the message names the first arc length where it crosses, which lies at the end of the slide."""
+    fits = PathSchedule(tunnel, (18.0, 6.0), 0.95, -25.0, 112.0, 90.0, 150.0)
+    fits.check_inside()
+    with pytest.raises(ValueError, match="crosses a wall"):
+        fits.check_inside(margin=5.0)
+    long = PathSchedule(tunnel, (34.0, 4.0), 0.95, -25.0, 112.0, 90.0, 150.0)  # too long for the bend
+    with pytest.raises(ValueError) as exc:
+        long.check_inside()
+    s_named = float(str(exc.value).split("s = ")[1].split(" ")[0])
+    assert -25.0 < s_named < 112.0
+    # it is the first crossing: the slide up to just before it fits, and one just past it does not
+    PathSchedule(tunnel, (34.0, 4.0), 0.95, -25.0, s_named - 0.5, 90.0, 150.0).check_inside()
+    with pytest.raises(ValueError):
+        PathSchedule(tunnel, (34.0, 4.0), 0.95, s_named - 0.5, s_named + 0.5, 90.0, 150.0).check_inside()
