@@ -120,3 +120,20 @@ def test_keyframe_schedule_holds_and_interpolates():
     tau = 0.25
     np.testing.assert_allclose(smooth.mean, np.array([10.0, 20.0]) * tau * tau * (3 - 2 * tau))
     np.testing.assert_allclose(smooth.mean_rate, np.array([10.0, 20.0]) * 6 * tau * (1 - tau) / 10.0)
+
+
+def test_states_are_float_arrays_of_the_documented_shapes():
+    """Integer input becomes float64 arrays of shapes (2,), (2, 2), (2,), (2, 2), for every kind of target."""
+    states = [StaticTarget((1, 2), ((4, 1), (1, 3))).at(0.0),
+              CallableTarget(lambda t: ((1, 2), ((4, 1), (1, 3)))).at(0.0),
+              CallableTarget(lambda t: ((1, 2), ((4, 1), (1, 3)), (0, 1), ((1, 0), (0, 1)))).at(0.0)]
+    for st in states:
+        for value, shape in zip((st.mean, st.cov, st.mean_rate, st.cov_rate), ((2,), (2, 2), (2,), (2, 2))):
+            assert value.shape == shape and value.dtype == np.float64
+
+
+def test_callable_target_refuses_a_singular_covariance_and_names_the_rates():
+    with pytest.raises(ValueError, match="symmetric positive definite"):
+        CallableTarget(lambda t: ([0, 0], [[1.0, 1.0], [1.0, 1.0]])).at(0.0)  # det = 0
+    with pytest.raises(ValueError, match=r"mean_rate must be finite with shape \(2,\)"):
+        CallableTarget(lambda t: ([0, 0], np.eye(2), [0, 0, 0], np.eye(2))).at(0.0)
