@@ -336,3 +336,88 @@ def test_check_inside_margin_and_the_crossing_it_names(tunnel):
     PathSchedule(tunnel, (34.0, 4.0), 0.95, -25.0, s_named - 0.5, 90.0, 150.0).check_inside()
     with pytest.raises(ValueError):
         PathSchedule(tunnel, (34.0, 4.0), 0.95, s_named - 0.5, s_named + 0.5, 90.0, 150.0).check_inside()
+
+
+def test_arc_projection_beyond_its_ends():
+    """Points outside an arc's angular range project to the nearer end (by angle), inside it to their angle."""
+    from kltaichi.geometry import Arc
+
+    arc = Arc((0.0, 0.0), 10.0, 0.0, math.pi / 2)  # counter-clockwise quarter from +x to +y
+    for phi, s_expected in ((0.3, 3.0), (1.2, 12.0), (-0.4, 0.0), (math.pi / 2 + 0.4, 5 * math.pi),
+                            (math.pi + 0.7, 5 * math.pi), (-math.pi / 2 - 0.2, 0.0),
+                            (math.pi / 4 + math.pi - 0.01, 5 * math.pi), (math.pi / 4 + math.pi + 0.01, 0.0)):
+        q = 12.0 * np.array([[math.cos(phi), math.sin(phi)]])
+        s, off = arc.project(q)
+        assert s[0] == pytest.approx(s_expected, abs=1e-9), phi
+        assert off[0] == pytest.approx(-2.0)  # outside the circle is right of a counter-clockwise travel
+    cw = Arc((0.0, 0.0), 10.0, math.pi / 2, -math.pi / 2)  # clockwise from +y to +x
+    s, off = cw.project(np.array([[0.0, 8.0], [8.0, 0.0], [6.0, 6.0]]))
+    np.testing.assert_allclose(s, [0.0, 5 * math.pi, 2.5 * math.pi], atol=1e-9)
+    np.testing.assert_allclose(off, [-2.0, -2.0, -(10.0 - math.hypot(6, 6))], atol=1e-9)
+    p, t, kappa = cw.point(np.array([[0.0, 5 * math.pi]]))
+    assert p.shape == (1, 2, 2) and kappa.shape == (1, 2) and np.all(kappa == -0.1)
+
+
+def test_projection_beyond_the_mouths_and_shapes(tunnel):
+    """Before the mouth and after the exit the centre-line runs straight on: s < 0 and s > L there."""
+    L = tunnel.length
+    q = np.array([[43.0, 52.0], [37.0, 41.0], [126.0, 133.0], [131.0, 125.0]])
+    s, off = tunnel.project(q)
+    np.testing.assert_allclose(s, [-8.0, -19.0, L + 6.0, L + 11.0], atol=1e-9)
+    np.testing.assert_allclose(off, [-3.0, 3.0, 3.0, -5.0], atol=1e-9)
+    clearance, inside = tunnel.clearance(q)
+    np.testing.assert_allclose(clearance, [7.0, 7.0, 7.0, 5.0])
+    assert not inside.any()  # between the walls' continuations, but outside the tunnel
+    grid = np.array([[[40, 70], [45, 80], [40, 60]], [[80, 130], [120, 130], [100, 125]]])  # ints, shape (2, 3, 2)
+    s2, off2 = tunnel.project(grid)
+    assert s2.shape == off2.shape == (2, 3)
+    np.testing.assert_allclose(s2[0], [10.0, 20.0, 0.0], atol=1e-9)
+    np.testing.assert_allclose(s2[1], [30.0 + 20 * math.pi, L, 50.0 + 20 * math.pi], atol=1e-9)
+    np.testing.assert_allclose(off2[0], [0.0, -5.0, 0.0], atol=1e-9)
+    # on the wall is not inside; at the mouth and the exit lines, between the walls, is
+    c, ins = tunnel.clearance(np.array([[30.0, 70.0], [40.0, 60.0], [120.0, 130.0], [45.0, 60.0]]))
+    np.testing.assert_allclose(c, [0.0, 10.0, 10.0, 5.0], atol=1e-12)
+    assert ins.tolist() == [False, True, True, True]
+
+
+def test_centreline_beyond_the_ends_and_shapes(tunnel):
+    L = tunnel.length
+    p, t, kappa = tunnel.centreline(np.array([[-5.0, 0.0, 30.0], [L, L + 4.0, 30.0 + 10 * math.pi]]))
+    assert p.shape == (2, 3, 2) and t.shape == (2, 3, 2) and kappa.shape == (2, 3)
+    np.testing.assert_allclose(p[0], [[40.0, 55.0], [40.0, 60.0], [40.0, 90.0]], atol=1e-9)
+    np.testing.assert_allclose(p[1, :2], [[120.0, 130.0], [124.0, 130.0]], atol=1e-9)
+    np.testing.assert_allclose(p[1, 2], [80.0 - 40 * math.cos(math.pi / 4), 90.0 + 40 * math.sin(math.pi / 4)])
+    np.testing.assert_allclose(t[0, 0], [0.0, 1.0]) and np.testing.assert_allclose(t[1, 1], [1.0, 0.0])
+    assert kappa[0, 0] == 0.0 and kappa[1, 1] == 0.0 and kappa[1, 2] == pytest.approx(-1 / 40)
+    p1, _, _ = tunnel.centreline([10, 20])  # a list of ints
+    np.testing.assert_allclose(p1, [[40.0, 70.0], [40.0, 80.0]])
+
+
+def test_arc_after_a_diagonal_line_continues_its_tangent():
+    """The incoming tangent (1, 1)/√2 picks the sweep whose start tangent agrees with it."""
+    c = Corridor.from_points([0.0, 0.0], [{"kind": "line", "to": [10.0, 10.0]},
+                                           {"kind": "arc", "centre": [20.0, 0.0], "to": [30.0, 10.0]}], 2.0)
+    _, t, kappa = c.centreline(np.array([math.hypot(10, 10) + 1e-7]))
+    np.testing.assert_allclose(t[0], [1 / math.sqrt(2), 1 / math.sqrt(2)], atol=1e-6)
+    assert kappa[0] < 0  # around (20, 0), below: clockwise
+    assert c.length == pytest.approx(math.hypot(10, 10) + math.hypot(10, 10) * math.pi / 2)
+
+
+def test_corridor_width_and_radius_tolerances():
+    Corridor.from_points([0.0, 0.0], [{"kind": "line", "to": [0.0, 5.0]}], 0.5)  # any positive width
+    # the radii may differ by 1e-9 of the radius (at least of 1): 1e-8 on a radius of 100 is accepted,
+    # 1.5e-9 on a radius of 0.5 is not
+    Corridor.from_points([0.0, 0.0], [{"kind": "arc", "centre": [100.0, 0.0], "to": [200.0 + 1e-8, 0.0]}], 1.0)
+    with pytest.raises(ValueError, match="not equidistant"):
+        Corridor.from_points([0.0, 0.0], [{"kind": "arc", "centre": [0.5, 0.0], "to": [1.0 + 1.5e-9, 0.0]}], 1.0)
+
+
+def test_small_covariances_and_the_angle_range():
+    tiny = np.diag([0.25, 0.04])
+    pts = ellipse_points([0.0, 0.0], tiny, 0.95, 8)
+    np.testing.assert_allclose(np.einsum("ni,ij,nj->n", pts, np.linalg.inv(tiny), pts), -2 * math.log(0.05))
+    for angle in (-1.1, -1.25, -1.35, -1.45, -1.55, 1.56, 1.3):
+        r = np.array([[math.cos(angle), -math.sin(angle)], [math.sin(angle), math.cos(angle)]])
+        cov = r @ np.diag([9.0, 1.0]) @ r.T
+        _, _, got = gaussian_to_ellipse([0.0, 0.0], cov)
+        assert got == pytest.approx(angle, abs=1e-9)
