@@ -44,7 +44,8 @@ def _config(modules, tests) -> str:
             f"only_mutate = {toml_list(f'kltaichi/{m}.py' for m in modules)}\n"
             f"pytest_add_cli_args_test_selection = {toml_list(f'tests/{t}.py' for t in tests)}\n"
             'also_copy = ["scenarios"]\n'
-            "timeout_multiplier = 4.0\n")
+            "timeout_multiplier = 4.0\n"
+            "timeout_constant = 30.0\n")
 
 
 def run_group(name: str, jobs: int) -> Path:
@@ -84,17 +85,18 @@ def report(status: dict, survivors: bool) -> None:
             per[module]["equivalent"] += 1
             continue
         per[module]["killed" if state in KILLED else state] += 1
+        per[module]["timeouts"] += state == "timeout"
         if state not in KILLED:
             left[module].append(f"{name}: {state}")
-    print(f"{'module':<12} {'mutants':>8} {'equivalent':>11} {'killed':>7} {'survived':>9} {'no tests':>9} "
-          f"{'score':>7} {'target':>7}")
+    print(f"{'module':<12} {'mutants':>8} {'equivalent':>11} {'killed':>7} {'(timeout)':>9} {'survived':>9} "
+          f"{'no tests':>9} {'score':>7} {'target':>7}")
     for module in sorted(per):
         c = per[module]
-        total = sum(c.values())
+        total = sum(v for k, v in c.items() if k != "timeouts")
         counted = total - c["equivalent"]
         score = c["killed"] / counted if counted else 1.0
         target = TARGETS.get(module)
-        print(f"{module:<12} {total:>8} {c['equivalent']:>11} {c['killed']:>7} {c['survived']:>9} "
+        print(f"{module:<12} {total:>8} {c['equivalent']:>11} {c['killed']:>7} {c['timeouts']:>9} {c['survived']:>9} "
               f"{c['no tests']:>9} {100 * score:>6.1f}% {'' if target is None else f'{100 * target:.0f}%':>7}")
     if survivors:
         for module in sorted(left):
