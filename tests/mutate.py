@@ -3,8 +3,8 @@
     python tests/mutate.py [--jobs N] [--group core|host] [--survivors]
 
 Each group mutates some modules against the tests that check them: ``core`` (laws, objectives, targets,
-geometry; pure-NumPy unit tests, fast) and ``host`` (simulate, figures, render; small runs on the reference
-grid). A group runs in its own copy of the repository (under ``mutants-work/``) with its own ``[tool.mutmut]``
+geometry; pure-NumPy unit tests, fast), ``frames`` (figures, render) and ``loop`` (simulate), the last two with
+small runs on the reference grid. A group runs in its own copy of the repository (under ``mutants-work/``) with its own ``[tool.mutmut]``
 section, so that each mutant runs only the tests of its group. The environment sets ``KLTAICHI_MUTATE=1``:
 the host code then runs on :class:`kltaichi.reference.ReferenceGrid`, since mutmut forks a process per mutant
 and Taichi must not be forked after launching kernels.
@@ -28,28 +28,30 @@ ROOT = Path(__file__).resolve().parents[1]
 WORK = ROOT / "mutants-work"
 GROUPS = {
     "core": (["laws", "objectives", "targets", "geometry"],
-             ["test_laws", "test_objectives", "test_geometry", "test_keyframes", "test_targets"]),
-    "host": (["simulate", "figures", "render"], ["test_host", "test_render"]),
+             ["test_laws", "test_objectives", "test_geometry", "test_keyframes", "test_targets"], []),
+    # the frames' and figures' tests, without those that run the CLI in a subprocess (10 s each)
+    "frames": (["figures", "render"], ["test_host", "test_render"], ["-k", "not cli_render and not size_option"]),
+    "loop": (["simulate"], ["test_host"], []),
 }
 KILLED = {"killed", "timeout"}
 TARGETS = {"laws": 0.90, "objectives": 0.90, "targets": 0.90, "geometry": 0.90, "figures": 0.75, "render": 0.75}
 
 
-def _config(modules, tests) -> str:
+def _config(modules, tests, extra) -> str:
     def toml_list(items):
         return "[" + ", ".join(f'"{i}"' for i in items) + "]"
 
     return ("[tool.mutmut]\n"
             'source_paths = ["kltaichi"]\n'
             f"only_mutate = {toml_list(f'kltaichi/{m}.py' for m in modules)}\n"
-            f"pytest_add_cli_args_test_selection = {toml_list(f'tests/{t}.py' for t in tests)}\n"
+            f"pytest_add_cli_args_test_selection = {toml_list([*(f'tests/{t}.py' for t in tests), *extra])}\n"
             'also_copy = ["scenarios"]\n'
             "timeout_multiplier = 4.0\n"
             "timeout_constant = 30.0\n")
 
 
 def run_group(name: str, jobs: int) -> Path:
-    modules, tests = GROUPS[name]
+    modules, tests, extra = GROUPS[name]
     work = WORK / name
     shutil.rmtree(work, ignore_errors=True)
     work.mkdir(parents=True)
@@ -57,7 +59,7 @@ def run_group(name: str, jobs: int) -> Path:
         shutil.copytree(ROOT / part, work / part, ignore=shutil.ignore_patterns("__pycache__"))
     text = (ROOT / "pyproject.toml").read_text()
     head = text.split("[tool.mutmut]")[0]
-    (work / "pyproject.toml").write_text(head + _config(modules, tests))
+    (work / "pyproject.toml").write_text(head + _config(modules, tests, extra))
     env = dict(os.environ, KLTAICHI_MUTATE="1", KLTAICHI_ARCH="cpu")
     subprocess.run([sys.executable, "-m", "mutmut", "run", "--max-children", str(jobs)], cwd=work, env=env,
                    check=False, stdout=subprocess.DEVNULL)
