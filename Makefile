@@ -32,7 +32,7 @@ bench: $(VENV)/.installed-test
 	$(BIN)/kltaichi bench sweep
 	$(BIN)/kltaichi bench robots
 
-# Mutation testing (docs/mutation.md; not part of `make test`): about half an hour on 2 cores.
+# Mutation testing (docs/mutation.md; not part of `make test`): about an hour on 2 cores.
 mutate: $(VENV)/.installed-test
 	$(BIN)/python tests/mutate.py
 
