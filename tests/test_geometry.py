@@ -389,6 +389,7 @@ def test_centreline_beyond_the_ends_and_shapes(tunnel):
     np.testing.assert_allclose(p[1, 2], [80.0 - 40 * math.cos(math.pi / 4), 90.0 + 40 * math.sin(math.pi / 4)])
     np.testing.assert_allclose(t[0, 0], [0.0, 1.0]) and np.testing.assert_allclose(t[1, 1], [1.0, 0.0])
     assert kappa[0, 0] == 0.0 and kappa[1, 1] == 0.0 and kappa[1, 2] == pytest.approx(-1 / 40)
+    assert kappa[0, 2] == pytest.approx(-1 / 40)  # s = 30 starts the bend
     p1, _, _ = tunnel.centreline([10, 20])  # a list of ints
     np.testing.assert_allclose(p1, [[40.0, 70.0], [40.0, 80.0]])
 
@@ -421,3 +422,66 @@ def test_small_covariances_and_the_angle_range():
         cov = r @ np.diag([9.0, 1.0]) @ r.T
         _, _, got = gaussian_to_ellipse([0.0, 0.0], cov)
         assert got == pytest.approx(angle, abs=1e-9)
+
+
+def test_a_corridor_that_starts_and_ends_on_arcs():
+    """Quarter arc, line, quarter arc: the continuations beyond both ends run along the end tangents, and
+    junction points take the next piece's curvature."""
+    c = Corridor.from_points([0.0, 0.0], [{"kind": "arc", "centre": [0.0, 10.0], "to": [10.0, 10.0]},
+                                           {"kind": "line", "to": [10.0, 30.0]},
+                                           {"kind": "arc", "centre": [20.0, 30.0], "to": [20.0, 40.0]}], 4.0)
+    q5 = 5.0 * math.pi
+    assert c.length == pytest.approx(2 * q5 + 20.0)
+    p, t, kappa = c.centreline(np.array([-3.0, 0.0, q5, q5 + 20.0, 2 * q5 + 20.0, 2 * q5 + 24.0]))
+    np.testing.assert_allclose(p[0], [-3.0, 0.0], atol=1e-9)  # the start tangent is +x: back along −x
+    np.testing.assert_allclose(t[0], [1.0, 0.0], atol=1e-12)
+    assert kappa[0] == 0.0 and kappa[1] == pytest.approx(0.1)  # counter-clockwise around (0, 10)
+    assert kappa[2] == 0.0  # the junction belongs to the line
+    assert kappa[3] == pytest.approx(-0.1)  # and this one to the clockwise arc around (20, 30)
+    np.testing.assert_allclose(p[4], [20.0, 40.0], atol=1e-9)
+    np.testing.assert_allclose(p[5], [24.0, 40.0], atol=1e-9)  # beyond the end, along +x
+    assert kappa[5] == 0.0
+    s, off = c.project(np.array([[-3.0, 1.0], [-0.5, -2.0], [24.0, 41.0], [20.5, 38.0]]))
+    np.testing.assert_allclose(s, [-3.0, -0.5, 2 * q5 + 24.0, 2 * q5 + 20.5], atol=1e-9)
+    np.testing.assert_allclose(off, [1.0, -2.0, 1.0, -2.0], atol=1e-9)
+
+
+def test_just_beyond_the_mouth(tunnel):
+    s, off = tunnel.project(np.array([[43.0, 59.5], [37.0, 59.9]]))
+    np.testing.assert_allclose(s, [-0.5, -0.1], atol=1e-12)
+    np.testing.assert_allclose(off, [-3.0, 3.0], atol=1e-12)
+
+
+def test_smoothstep_is_held_outside_its_span():
+    assert smoothstep(1.5) == pytest.approx((1.0, 0.0))
+    assert smoothstep(-0.5) == pytest.approx((0.0, 0.0))
+    value, rate = smoothstep(0.5)
+    assert value == pytest.approx(0.5)
+
+
+def test_path_schedule_positions_and_confidence(tunnel):
+    """The target's mean at known times against the centre-line written out, and its ellipse at the
+    schedule's own confidence level."""
+    sched = PathSchedule(tunnel, (18.0, 6.0), 0.9, s_start=-25.0, s_end=112.0, t_start=90.0, duration=150.0)
+    np.testing.assert_allclose(sched.at(0.0).mean, [40.0, 35.0], atol=1e-9)
+    np.testing.assert_allclose(sched.at(400.0).mean, [80.0 + 112.0 - 30.0 - 20 * math.pi, 130.0], atol=1e-9)
+    a = math.pi - 13.5 / 40.0  # s = 43.5 at the middle of the slide: 13.5 along the bend
+    np.testing.assert_allclose(sched.at(165.0).mean, [80.0 + 40 * math.cos(a), 90.0 + 40 * math.sin(a)], atol=1e-9)
+    centre, (major, minor), _ = gaussian_to_ellipse(sched.at(165.0).mean, sched.at(165.0).cov, 0.9)
+    assert (major, minor) == pytest.approx((18.0, 6.0), rel=1e-9)
+
+
+def test_check_inside_message_values(tunnel):
+    """The refusal names the confidence level and both semi-axes, and the overshoot is positive."""
+    long = PathSchedule(tunnel, (34.0, 4.0), 0.9, -25.0, 112.0, 90.0, 150.0)
+    with pytest.raises(ValueError) as exc:
+        long.check_inside()
+    msg = str(exc.value)
+    assert msg.startswith("the 90% ellipse (semi-axes 34 × 4) crosses a wall at arc length s = ")
+    assert float(msg.split("(by ")[1].split(" ")[0]) > 0
+    narrow = PathSchedule(tunnel, (10.0, 9.5), 0.95, 5.0, 20.0, 90.0, 150.0)  # 0.5 from the walls
+    narrow.check_inside()
+    with pytest.raises(ValueError) as exc:
+        narrow.check_inside(margin=1.0)
+    by = float(str(exc.value).split("(by ")[1].split(" ")[0])
+    assert by == pytest.approx(0.5, abs=0.011)
