@@ -91,15 +91,16 @@ def report(status: dict, survivors: bool) -> None:
         if state not in KILLED:
             left[module].append(f"{name}: {state}")
     print(f"{'module':<12} {'mutants':>8} {'equivalent':>11} {'killed':>7} {'(timeout)':>9} {'survived':>9} "
-          f"{'no tests':>9} {'score':>7} {'target':>7}")
+          f"{'no tests':>9} {'unrun':>6} {'score':>7} {'target':>7}")
     for module in sorted(per):
         c = per[module]
         total = sum(v for k, v in c.items() if k != "timeouts")
-        counted = total - c["equivalent"]
+        counted = total - c["equivalent"] - c["not checked"]  # a run stopped early: score what ran
         score = c["killed"] / counted if counted else 1.0
         target = TARGETS.get(module)
         print(f"{module:<12} {total:>8} {c['equivalent']:>11} {c['killed']:>7} {c['timeouts']:>9} {c['survived']:>9} "
-              f"{c['no tests']:>9} {100 * score:>6.1f}% {'' if target is None else f'{100 * target:.0f}%':>7}")
+              f"{c['no tests']:>9} {c['not checked']:>6} {100 * score:>6.1f}% "
+              f"{'' if target is None else f'{100 * target:.0f}%':>7}")
     if survivors:
         for module in sorted(left):
             print(f"\n{module}:")
