@@ -247,7 +247,7 @@ class Scenario:
         """(n,) start headings of unicycle robots, radians (None for single integrators)."""
         if self.robots is None or not self.robots.unicycle:
             return None
-        n = len(self.agents.initial_positions()) if self.agents.positions is not None else self.agents.count
+        n = len(self.agents.positions) if self.agents.positions is not None else self.agents.count
         if self.robots.heading == "random":
             return np.random.default_rng([self.agents.seed, 2]).uniform(-math.pi, math.pi, n)
         if isinstance(self.robots.heading, tuple):

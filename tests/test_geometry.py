@@ -387,7 +387,8 @@ def test_centreline_beyond_the_ends_and_shapes(tunnel):
     np.testing.assert_allclose(p[0], [[40.0, 55.0], [40.0, 60.0], [40.0, 90.0]], atol=1e-9)
     np.testing.assert_allclose(p[1, :2], [[120.0, 130.0], [124.0, 130.0]], atol=1e-9)
     np.testing.assert_allclose(p[1, 2], [80.0 - 40 * math.cos(math.pi / 4), 90.0 + 40 * math.sin(math.pi / 4)])
-    np.testing.assert_allclose(t[0, 0], [0.0, 1.0]) and np.testing.assert_allclose(t[1, 1], [1.0, 0.0])
+    np.testing.assert_allclose(t[0, 0], [0.0, 1.0])
+    np.testing.assert_allclose(t[1, 1], [1.0, 0.0])
     assert kappa[0, 0] == 0.0 and kappa[1, 1] == 0.0 and kappa[1, 2] == pytest.approx(-1 / 40)
     assert kappa[0, 2] == pytest.approx(-1 / 40)  # s = 30 starts the bend
     p1, _, _ = tunnel.centreline([10, 20])  # a list of ints

@@ -67,7 +67,7 @@ def test_in_ellipse_flag_at_the_threshold(m2, inside):
     s = scenario("thesis_5_1", t_end=0.2, agents__positions=positions,
                  target__start={"mean": mean.tolist(), "sigma_x": sx, "sigma_y": sy, "rho": 0.0})
     row = Simulation(s).step()
-    assert row["in_target_ellipse"] is inside or bool(row["in_target_ellipse"]) == inside
+    assert bool(row["in_target_ellipse"]) == inside
 
 
 def _centreline_distance(q):
