@@ -23,11 +23,21 @@ import kltaichi
 #: skipped. See docs/mutation.md.
 MUTATING = os.environ.get("KLTAICHI_MUTATE") == "1"
 if MUTATING:
+    import sys
+
     import kltaichi.cells
     import kltaichi.simulate
     from kltaichi.reference import ReferenceGrid
 
-    kltaichi.VoronoiGrid = kltaichi.cells.VoronoiGrid = kltaichi.simulate.VoronoiGrid = ReferenceGrid
+    # the modules from sys.modules: ``kltaichi.simulate`` is the function the package re-exports
+    for name in ("kltaichi", "kltaichi.cells", "kltaichi.simulate"):
+        sys.modules[name].VoronoiGrid = ReferenceGrid
+
+    def _no_engine(self, *args, **kwargs):
+        raise RuntimeError("the Taichi engine was built under KLTAICHI_MUTATE=1 (a forked child would hang): "
+                           "mark the test 'engine' or pass it a ReferenceGrid")
+
+    kltaichi.cells.grid.VoronoiGrid.__init__ = _no_engine
 
 
 def pytest_collection_modifyitems(config, items):

@@ -47,7 +47,7 @@ def _config(modules, tests, extra) -> str:
             f"pytest_add_cli_args_test_selection = {toml_list([*(f'tests/{t}.py' for t in tests), *extra])}\n"
             'also_copy = ["scenarios"]\n'
             "timeout_multiplier = 4.0\n"
-            "timeout_constant = 30.0\n")
+            "timeout_constant = 10.0\n")
 
 
 def run_group(name: str, jobs: int) -> Path:
