@@ -7,6 +7,7 @@ one line (:class:`ScenarioError`); nothing is written before a scenario has vali
 
 from __future__ import annotations
 
+import functools
 import math
 import tomllib
 from dataclasses import asdict, dataclass, field
@@ -506,6 +507,12 @@ def _pose(t: _Table) -> GaussianPose:
 TARGET_MASS_REFUSE, TARGET_MASS_WARN = 0.5, 0.9
 
 
+@functools.cache
+def _gauss_legendre(nodes: int) -> tuple[np.ndarray, np.ndarray]:
+    """Gauss–Legendre nodes and weights on [−1, 1], computed once (an eigenvalue problem: ~2 ms each)."""
+    return np.polynomial.legendre.leggauss(nodes)
+
+
 def _gaussian_mass_in_box(mean, cov, extent, nodes: int = 96) -> float:
     """∫_Ω φ_d: the x-marginal times the conditional y-probability, by Gauss–Legendre in x (to ~1e-10)."""
     x0, x1, y0, y1 = extent
@@ -515,7 +522,7 @@ def _gaussian_mass_in_box(mean, cov, extent, nodes: int = 96) -> float:
     lo, hi = max(x0, mx - 12 * sx), min(x1, mx + 12 * sx)
     if hi <= lo:
         return 0.0
-    u, w = np.polynomial.legendre.leggauss(nodes)
+    u, w = _gauss_legendre(nodes)
     x = 0.5 * (hi - lo) * u + 0.5 * (hi + lo)
     px = np.exp(-0.5 * (x - mx) ** 2 / sxx) / math.sqrt(2 * math.pi * sxx)
     m = my + sxy / sxx * (x - mx)
