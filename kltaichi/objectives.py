@@ -36,7 +36,7 @@ def regularised_covariance(sigma_p: np.ndarray, sigma_d: np.ndarray) -> tuple[np
     gradients finite (D is then large, and the KL term pushes the agents apart); it is recorded.
     """
     eig = np.linalg.eigvalsh(sigma_p)
-    if eig[0] > 0 and eig[-1] / eig[0] < SINGULAR_CONDITION:
+    if eig[0] > 0 and eig[-1] / eig[0] <= SINGULAR_CONDITION:
         return sigma_p, False
     return sigma_p + 0.5e-9 * np.trace(sigma_d) * np.eye(2), True
 

@@ -486,3 +486,70 @@ def test_check_inside_message_values(tunnel):
         narrow.check_inside(margin=1.0)
     by = float(str(exc.value).split("(by ")[1].split(" ")[0])
     assert by == pytest.approx(0.5, abs=0.011)
+
+
+# ---------------------------------------------------------------------------------------------- more cases
+@pytest.mark.parametrize("c", [0.0, 1.0, 1.5, -0.2])
+def test_confidence_outside_the_open_unit_interval_is_refused(c):
+    with pytest.raises(ValueError, match="confidence must lie strictly between 0 and 1"):
+        confidence_scale(c)
+
+
+def test_ellipse_angle_is_in_the_documented_range_for_every_orientation():
+    """gaussian_to_ellipse returns the major axis's angle in (−π/2, π/2], equal to the design angle modulo π."""
+    for deg in range(-180, 181, 5):
+        angle = math.radians(deg)
+        mean, cov = ellipse_to_gaussian((0.0, 0.0), (9.0, 3.0), angle, 0.95)
+        _, axes, back = gaussian_to_ellipse(mean, cov, 0.95)
+        assert -math.pi / 2 < back <= math.pi / 2 + 1e-12, deg
+        turn = (back - angle) / math.pi
+        assert abs(turn - round(turn)) < 1e-9, deg
+        np.testing.assert_allclose(axes, (9.0, 3.0), rtol=1e-12)
+
+
+def test_arc_after_a_kink_turns_the_way_of_the_incoming_direction():
+    """A line at 35° then an arc whose start radius points at 30°: the start tangent of the counter-clockwise
+    sweep, (−sin 30°, cos 30°), has a positive product with the incoming direction, the clockwise one a
+    negative one, so the arc turns counter-clockwise, by 90° to its end at 120°."""
+    start = np.array([0.0, 0.0])
+    here = np.array([10.0, 7.0])
+    r = 5.0
+    c = here - r * np.array([math.cos(math.radians(30)), math.sin(math.radians(30))])
+    to = c + r * np.array([math.cos(math.radians(120)), math.sin(math.radians(120))])
+    corridor = Corridor.from_points(start, [{"kind": "line", "to": here.tolist()},
+                                            {"kind": "arc", "centre": c.tolist(), "to": to.tolist()}], 2.0)
+    incoming = here / np.linalg.norm(here)
+    assert float(np.array([-0.5, math.sqrt(3) / 2]) @ incoming) > 0
+    assert corridor.pieces[1].sweep == pytest.approx(math.pi / 2)
+    assert corridor.length == pytest.approx(np.hypot(10.0, 7.0) + r * math.pi / 2)
+
+
+def test_projection_onto_the_first_of_several_pieces():
+    """An L of two lines: points beside the first leg project onto it (s along it, signed offset), not onto
+    the last piece or a continuation."""
+    corridor = Corridor.from_points([0.0, 0.0], [{"kind": "line", "to": [50.0, 0.0]},
+                                                 {"kind": "line", "to": [50.0, 40.0]}], 10.0)
+    s, off = corridor.project(np.array([[10.0, 2.0], [25.0, -3.0], [50.0, 30.0], [60.0, 45.0]]))
+    np.testing.assert_allclose(s, [10.0, 25.0, 80.0, 95.0])
+    np.testing.assert_allclose(off, [2.0, -3.0, 0.0, -10.0])
+
+
+def test_ellipse_too_wide_across_a_straight_corridor_is_refused():
+    """On a corridor along x, an ellipse whose minor (across) semi-axis exceeds the half width is refused,
+    though its major axis fits along the corridor; one that fits across passes."""
+    corridor = Corridor.from_points([0.0, 50.0], [{"kind": "line", "to": [100.0, 50.0]}], 10.0)
+    PathSchedule(corridor, (20.0, 4.5), 0.95, 30.0, 70.0, 0.0, 10.0).check_inside()
+    with pytest.raises(ValueError, match="crosses a wall at arc length s = 30.00"):
+        PathSchedule(corridor, (20.0, 5.5), 0.95, 30.0, 70.0, 0.0, 10.0).check_inside()
+    # along y too (the normal turns with the tangent)
+    vertical = Corridor.from_points([50.0, 0.0], [{"kind": "line", "to": [50.0, 100.0]}], 10.0)
+    with pytest.raises(ValueError, match="crosses a wall"):
+        PathSchedule(vertical, (20.0, 5.5), 0.95, 30.0, 70.0, 0.0, 10.0).check_inside()
+
+
+def test_walls_are_sampled_at_the_requested_density():
+    corridor = Corridor.from_points([0.0, 0.0], [{"kind": "line", "to": [40.0, 0.0]}], 4.0)
+    left, right = corridor.walls(samples_per_unit=2.0)
+    assert left.shape == right.shape == (80, 2)
+    short_left, _ = Corridor.from_points([0.0, 0.0], [{"kind": "line", "to": [0.4, 0.0]}], 4.0).walls(2.0)
+    np.testing.assert_allclose(short_left, [[0.0, 2.0], [0.4, 2.0]])  # at least both ends, and only them

@@ -234,3 +234,38 @@ def test_frame_boundaries_are_the_label_changes(multi):
     edge[:-1, :] |= labels[:-1, :] != labels[1:, :]
     drawn = np.all(img == BOUNDARY, axis=-1)
     assert drawn.sum() > 50 and np.all(edge[drawn]) and drawn[edge].mean() > 0.8
+
+
+@pytest.mark.parametrize("radius", [0.8, 0.0])
+def test_safety_figure_plots_the_robot_record(radius):
+    """The robots' figure (docs/model.md §9): the closest pair over 2r (or in length units for point robots)
+    with the contact line at 1, the filter's largest and mean intervention, and the per-step counts as
+    post-steps, all read back from the artists and compared with the record."""
+    from kltaichi.figures import safety
+
+    tr = simulate(scenario("robots_50_unicycle", resolution=64, t_end=1.0, agents__count=10,
+                           robots__radius=radius, robots__lookahead=0.5,
+                           safety__filter="centralised" if radius > 0 else "none"))
+    top, middle, bottom = safety(tr).axes
+    t = np.asarray(tr.t)
+    closest = np.asarray(tr.min_pair_distance)
+    line = top.lines[0]
+    np.testing.assert_allclose(line.get_xdata(), t)
+    np.testing.assert_allclose(line.get_ydata(), closest / (2 * radius) if radius > 0 else closest)
+    if radius > 0:
+        contact = top.lines[1]
+        assert contact.get_label() == "contact (2r)" and np.all(np.asarray(contact.get_ydata()) == 1.0)
+        assert top.get_ylabel() == "distance / 2r"
+    else:
+        assert len(top.lines) == 1 and top.get_ylabel() == "distance (length)"
+    got = {ln.get_label(): np.asarray(ln.get_ydata()) for ln in middle.lines}
+    np.testing.assert_allclose(got["largest"], tr.filter_intervention_max)
+    np.testing.assert_allclose(got["mean"], tr.filter_intervention_mean)
+    assert np.all(got["largest"] >= got["mean"] - 1e-12)
+    assert middle.get_legend().get_title().get_text() == f"filter: {tr.scenario.safety_filter}"
+    steps = {ln.get_label(): ln for ln in bottom.lines}
+    for key, label in (("collision_count", "collisions (pairs)"), ("boundary_violations", "boundary violations"),
+                       ("actuator_saturations", "actuator saturations")):
+        np.testing.assert_allclose(steps[label].get_ydata(), np.asarray(tr.arrays[key]))
+        assert steps[label].get_drawstyle() == "steps-post"
+    assert bottom.get_xlabel() == "t (s)"

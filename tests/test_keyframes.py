@@ -91,3 +91,57 @@ def test_bad_key_frames_are_refused_with_one_line(frames, message):
     with pytest.raises(ScenarioError, match="target.interpolation: must be one of"):
         scenario_from_dict(_scenario([{"t": 0.0, "mean": [50.0, 50.0], "sigma_x": 10.0, "sigma_y": 10.0},
                                       {"t": 5.0, "mean": [60.0, 50.0], "sigma_x": 10.0, "sigma_y": 10.0}], "cubic"))
+
+
+def _reference_state(frames, t, confidence=0.95):
+    """The key-frame schedule written out for frames given by semi-axes: (mean, Σ, μ̇, Σ̇), linear in the
+    mean, the standard deviations and the angle (each leg turning the shorter way, modulo 180°), the rates
+    one-sided from the right at a key frame, held with zero rates outside the span."""
+    scale = math.sqrt(-2 * math.log(1 - confidence))
+    times = [f[0] for f in frames]
+    angles = [math.radians(frames[0][4])]
+    for f in frames[1:]:
+        turn = math.radians(f[4]) - angles[-1]
+        turn = turn - math.pi * round(turn / math.pi)  # into [−90°, 90°]
+        angles.append(angles[-1] + turn)
+
+    def cov(s1, s2, th):
+        R = np.array([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]])
+        return R @ np.diag([s1 * s1, s2 * s2]) @ R.T
+
+    if t < times[0] or t >= times[-1]:
+        k = 0 if t < times[0] else len(frames) - 1
+        f = frames[k]
+        return np.array(f[1], float), cov(f[2] / scale, f[3] / scale, angles[k]), np.zeros(2), np.zeros((2, 2))
+    i = max(k for k in range(len(times)) if times[k] <= t)
+    (ta, ma, aa, ba, _), (tb, mb, ab, bb, _) = frames[i], frames[i + 1]
+    tau = (t - ta) / (tb - ta)
+
+    def state(u):
+        return (np.array(ma, float) + u * (np.array(mb, float) - np.array(ma, float)),
+                cov((aa + u * (ab - aa)) / scale, (ba + u * (bb - ba)) / scale,
+                    angles[i] + u * (angles[i + 1] - angles[i])))
+
+    mean, c = state(tau)
+    e = 1e-6  # the rate by a one-sided difference in τ (exact for the mean, O(e) for Σ)
+    m2, c2 = state(tau + e)
+    return mean, c, (m2 - mean) / (e * (tb - ta)), (c2 - c) / (e * (tb - ta))
+
+
+def test_three_key_frames_against_a_written_out_schedule():
+    """Three legs starting at a non-zero angle (integer means): the state and rates at interior times, at
+    each key frame (rates from the leg that starts there), before the start and after the end (the end frame,
+    held, with rates of the right shapes), against :func:`_reference_state`."""
+    frames = [(0.0, (40, 50), 30.0, 12.0, 20.0), (10.0, (60, 70), 24.0, 16.0, 75.0),
+              (25.0, (90, 60), 36.0, 10.0, 170.0), (40.0, (70, 40), 20.0, 20.0, 30.0)]
+    schedule = KeyframeSchedule(tuple(Keyframe(t, m, semi_axes=(a, b), angle=ang) for t, m, a, b, ang in frames))
+    for t in (-3.0, 0.0, 4.0, 10.0, 17.5, 25.0, 33.0, 39.999, 40.0, 55.0):
+        st = schedule.at(t)
+        mean, cov, mean_rate, cov_rate = _reference_state(frames, t)
+        assert st.mean.dtype == np.float64 and st.mean.shape == (2,)
+        assert st.mean_rate.shape == (2,) and st.cov_rate.shape == (2, 2)
+        np.testing.assert_allclose(st.mean, mean, rtol=1e-13, atol=1e-12, err_msg=f"t = {t}")
+        np.testing.assert_allclose(st.cov, cov, rtol=1e-11, atol=1e-10, err_msg=f"t = {t}")
+        np.testing.assert_allclose(st.mean_rate, mean_rate, rtol=1e-8, atol=1e-9, err_msg=f"t = {t}")
+        np.testing.assert_allclose(st.cov_rate, cov_rate, rtol=1e-4, atol=1e-4, err_msg=f"t = {t}")
+    assert np.abs(schedule.at(0.0).mean_rate).max() > 1.0  # the first leg's velocity, not the hold's zero

@@ -143,6 +143,77 @@ def test_others_share_the_drift_when_one_agent_is_stationary():
     assert float(np.sum(g * cmd.u)) == pytest.approx(-dJdt, rel=1e-12)
 
 
+def test_stationary_agent_has_zero_direction_and_speed_without_warnings():
+    """g_i = 0: the returned direction ĝ_i and speed are both 0 (not just their product), and no
+    floating-point warning is raised on the way (0/0 never formed)."""
+    import warnings
+
+    from kltaichi.laws import autonomous
+
+    p = np.zeros((2, 2))
+    g = np.array([[0.0, 0.0], [3.0, 4.0]])
+    ct = np.array([[1.0, 0.0], [-1.0, 0.0]])  # agent 0 is not at c̃ yet its gradient vanishes (stalled)
+    with warnings.catch_warnings(), np.errstate(all="raise"):
+        warnings.simplefilter("error")
+        direction, speed = autonomous(fake_objective(g, ct), gain=2.0)
+        np.testing.assert_array_equal(direction, [[0.0, 0.0], [0.6, 0.8]])
+        np.testing.assert_array_equal(speed, [0.0, -10.0])
+        direction, speed, floored = non_autonomous(fake_objective(g, ct, dJ_dt=1.0), p, gain=1.0,
+                                                   gradient_floor=1e-12)
+        np.testing.assert_array_equal(direction, [[0.0, 0.0], [0.6, 0.8]])
+        assert speed[0] == 0.0 and not floored
+        # agent 1: −k‖c̃ − p‖²/‖g‖ − ∂J/∂t ‖g‖/Σ‖g‖² = −1/5 − 5/25
+        assert speed[1] == pytest.approx(-0.4, rel=1e-14)
+
+
+@pytest.mark.parametrize("dJdt", [0.0, 1.0, -3.0])
+def test_all_gradients_zero(dJdt):
+    """Every g_i = 0: no motion at all; the step counts as floored exactly when ∂J/∂t ≠ 0."""
+    p = np.zeros((3, 2))
+    direction, speed, floored = non_autonomous(fake_objective(np.zeros((3, 2)), p + 1.0, dJ_dt=dJdt), p,
+                                               gain=1.0, gradient_floor=1e-12)
+    np.testing.assert_array_equal(speed, np.zeros(3))
+    np.testing.assert_array_equal(direction, np.zeros((3, 2)))
+    assert floored is (dJdt != 0.0)
+
+
+def test_floor_decision_uses_the_sum_of_all_squared_gradients():
+    """The floor acts when Σ_j‖g_j‖² < floor, strictly, summed over every agent (not the largest one,
+    nor n times it), and for any ∂J/∂t ≠ 0 (also 1)."""
+    p = np.zeros((2, 2))
+
+    def floored(g, floor, dJdt=1.0):
+        return command("non-autonomous", fake_objective(np.asarray(g, float), p, dJ_dt=dJdt), p, gain=1.0,
+                       gradient_floor=floor).drift_floored
+
+    two_equal = [[1e-6, 0.0], [0.0, 1e-6]]  # Σ = 2e-12, largest² = 1e-12
+    assert not floored(two_equal, 1.5e-12)
+    assert floored(two_equal, 2.5e-12)
+    unequal = [[1e-6, 0.0], [0.0, 1e-9]]  # Σ = 1.000001e-12, n·largest² = 2e-12
+    assert floored(unequal, 1.5e-12)
+    exact = [[2.0 ** -20, 0.0], [0.0, 0.0]]  # Σ = 2⁻⁴⁰ exactly: at the floor is not below it
+    assert not floored(exact, 2.0 ** -40)
+    assert floored(exact, 2.0 ** -40 * (1 + 1e-15))
+    assert not floored(unequal, 1.5e-12, dJdt=0.0)
+
+
+def test_command_defaults_and_flag_types():
+    """The documented defaults: gradient_floor = 1e-12, no speed limit; the flags are plain bools (the
+    autonomous law never floors), ``saturated`` a bool array."""
+    p = np.zeros((2, 2))
+    g = np.array([[1e-4, 0.0], [0.0, 2e-4]])  # Σ‖g‖² = 5e-8: above the default floor, below 1
+    obj = fake_objective(g, p, dJ_dt=1.0)
+    default = command("non-autonomous", obj, p, gain=1.0)
+    assert default.drift_floored is False
+    np.testing.assert_array_equal(default.u, command("non-autonomous", obj, p, 1.0, None, 1e-12).u)
+    auto = command("autonomous", obj, p, gain=1.0)
+    assert auto.drift_floored is False
+    for cmd in (default, auto):
+        assert cmd.saturated.dtype == bool and not cmd.saturated.any()
+    speed, limited = limit_speed(np.array([1.0, -2.0]), None)
+    assert limited.dtype == bool and limited.tolist() == [False, False]
+
+
 def test_unknown_law():
     with pytest.raises(ValueError, match="law must be one of"):
         command("lloyd", fake_objective(np.zeros((2, 2)), np.zeros((2, 2))), np.zeros((2, 2)), 1.0)

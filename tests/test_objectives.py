@@ -224,15 +224,22 @@ def _kl(mu_p, s_p, mu_d, s_d):
     return 0.5 * (np.trace(inv @ s_p) + e @ inv @ e + np.log(np.linalg.det(s_d) / np.linalg.det(s_p)) - 2)
 
 
-@pytest.mark.parametrize("alpha, beta", [(10.0, 2e4), (10.0, 0.0), (0.0, 5e3)])
-def test_evaluate_against_written_out_formulas(alpha, beta):
+@pytest.mark.parametrize("alpha, beta, tall", [(10.0, 2e4, False), (10.0, 0.0, False), (0.0, 5e3, False),
+                                               (10.0, 0.5, False), (0.0, 5e3, True), (1.0, 1e3, True)])
+def test_evaluate_against_written_out_formulas(alpha, beta, tall):
     """Every field of the Objective from fabricated cell integrals, each recomputed from the thesis's
-    equations (4.3, 4.8, 4.9, 4.13, 4.23–4.27, 4.33, 4.36–4.37) with plain NumPy."""
+    equations (4.3, 4.8, 4.9, 4.13, 4.23–4.27, 4.33, 4.36–4.37) with plain NumPy; for a wide and a tall
+    target (so that either diagonal entry of W_i is its largest) and for β below 1."""
     rng = np.random.default_rng(int(alpha + beta))
     n = 7
     p = rng.uniform(20, 120, (n, 2))
     cells = _cells(n, rng)
-    sched = LinearSchedule(GaussianPose((50.0, 60.0), 15.0, 11.0, 0.3), GaussianPose((90.0, 70.0), 20.0, 9.0, -0.2), 50.0)
+    if tall:
+        sched = LinearSchedule(GaussianPose((50.0, 60.0), 9.0, 15.0, 0.3), GaussianPose((90.0, 70.0), 8.0, 20.0, -0.2),
+                               50.0)
+    else:
+        sched = LinearSchedule(GaussianPose((50.0, 60.0), 15.0, 11.0, 0.3), GaussianPose((90.0, 70.0), 20.0, 9.0, -0.2),
+                               50.0)
     target = sched.at(12.0)
     obj = evaluate(p, cells, target, alpha, beta)
     mu_p = p.mean(axis=0)
@@ -267,7 +274,52 @@ def test_evaluate_against_written_out_formulas(alpha, beta):
                                    rtol=1e-8, atol=1e-10)
     ct = np.array([p[i] + np.linalg.solve(W[i], grad[i]) for i in range(n)]) if (alpha > 0 or beta > 0) else p
     np.testing.assert_allclose(obj.combined_point, ct, rtol=1e-10)
-    assert not obj.stalled.any() and not obj.sigma_p_regularised
+    assert obj.stalled.dtype == bool and not obj.stalled.any()
+    assert obj.sigma_p_regularised is False
+
+
+def _moving_target():
+    return LinearSchedule(GaussianPose((50.0, 60.0), 15.0, 11.0, 0.3), GaussianPose((90.0, 70.0), 20.0, 9.0, -0.2),
+                          50.0).at(12.0)
+
+
+def test_coverage_only_with_collinear_agents_reports_D_infinite_and_no_rate():
+    """β = 0 and Σ_P exactly singular (collinear agents): D = ∞ is reported, ∂D/∂t = 0, J = αH and J̇ = αḢ
+    stay finite, and no floating-point warning is raised (D's formula is not evaluated at det Σ_P = 0)."""
+    import warnings
+
+    rng = np.random.default_rng(5)
+    p = np.array([[10.0, 40.0], [30.0, 40.0], [50.0, 40.0]])
+    cells = _cells(3, rng)
+    with warnings.catch_warnings(), np.errstate(all="raise"):
+        warnings.simplefilter("error")
+        obj = evaluate(p, cells, _moving_target(), 10.0, 0.0)
+    assert obj.D == float("inf") and obj.dD_dt == 0.0
+    assert obj.J == pytest.approx(10.0 * cells.coverage.sum(), rel=1e-14)
+    assert obj.dJ_dt == pytest.approx(10.0 * cells.coverage_rate.sum(), rel=1e-14)
+
+
+def test_coverage_only_reports_D_for_a_small_but_regular_formation():
+    """β = 0 with det Σ_P < 1 (agents within a unit of each other): D is still its finite value (4.9)."""
+    rng = np.random.default_rng(6)
+    p = np.array([[50.0, 60.0], [50.4, 60.1], [50.1, 60.5], [49.8, 60.2]])
+    assert 0 < np.linalg.det(np.cov(p.T)) < 1
+    target = _moving_target()
+    obj = evaluate(p, _cells(4, rng), target, 10.0, 0.0)
+    mu_p, s_p = p.mean(axis=0), np.cov(p.T)
+    assert obj.D == pytest.approx(_kl(mu_p, s_p, target.mean, target.cov), rel=1e-12)
+    assert np.isfinite(obj.dD_dt) and obj.dD_dt != 0.0
+
+
+def test_stalled_is_a_bool_array_whatever_the_cells_give():
+    from dataclasses import replace
+
+    rng = np.random.default_rng(3)
+    p = rng.uniform(20, 120, (5, 2))
+    cells = _cells(5, rng, degenerate=(2,))
+    cells = replace(cells, degenerate=np.array([0, 0, 1, 0, 0]))
+    obj = evaluate(p, cells, _moving_target(), 10.0, 0.0)
+    assert obj.stalled.dtype == bool and obj.stalled.tolist() == [False, False, True, False, False]
 
 
 def test_coverage_only_stalls_exactly_the_massless_cells():
@@ -295,3 +347,19 @@ def test_regularisation_values():
     bad = np.diag([1.0, 1e-13])  # condition 1e13: regularised
     assert regularised_covariance(bad, s_d)[1] is True
     assert objectives.SINGULAR_CONDITION == 1e12
+    # "exceeds": a condition number of exactly 1e12 is kept, the next float above it is not
+    assert regularised_covariance(np.diag([1e12, 1.0]), s_d)[1] is False
+    assert regularised_covariance(np.diag([np.nextafter(1e12, np.inf), 1.0]), s_d)[1] is True
+
+
+def test_regularisation_of_zero_and_negative_eigenvalues():
+    """A zero or (by rounding) negative smallest eigenvalue is regularised, without a division warning."""
+    import warnings
+
+    s_d = np.array([[400.0, 30.0], [30.0, 100.0]])
+    with warnings.catch_warnings(), np.errstate(all="raise"):
+        warnings.simplefilter("error")
+        for sigma in (np.diag([1.0, 0.0]), np.diag([1.0, -1e-20]), np.diag([-1e-20, 3.0])):
+            out, flag = regularised_covariance(sigma, s_d)
+            assert flag
+            np.testing.assert_allclose(out, sigma + 0.5e-9 * 500.0 * np.eye(2), rtol=0, atol=1e-15)
