@@ -288,3 +288,185 @@ def test_robots_are_drawn_to_scale_with_their_heading():
         assert np.abs(tip.astype(int) - AGENT_EDGE).sum() < 30  # the heading line points along θ
         back = img[int(round(row + np.sin(th) * 0.6 * radius_px)), int(round(col - np.cos(th) * 0.6 * radius_px))]
         assert np.abs(back.astype(int) - AGENT).sum() < 30  # and not backwards
+
+
+def _trail_reference(shape, positions, times, k, trail_seconds, extent, nx, ny, frame_height):
+    """The trail overlay written out, sample by sample (docs of FrameRenderer._trails): each agent's segments
+    over the last ``trail_seconds`` sampled at ≤ ½ pixel, each sample's opacity 0.9(1 − age/trail_seconds)
+    splatted bilinearly from four points ±half a line width around it, the largest weight kept per pixel,
+    then ×1.8 (at most 1) as the blend of the trail colour over the image."""
+    import math
+
+    from kltaichi.render import TRAIL
+
+    xmin, xmax, ymin, ymax = extent
+    cover = np.zeros(shape[:2], np.float32)
+    lo = next(j for j in range(len(times)) if times[j] >= times[k] - trail_seconds)
+    if k - lo < 1:
+        return cover
+    half = 0.5 * max(1.0, round(frame_height / 720))
+    for i in range(positions.shape[1]):
+        for j in range(lo, k):
+            (x0, y0), (x1, y1) = positions[j, i], positions[j + 1, i]
+            r0, c0 = (ymax - y0) / (ymax - ymin) * ny, (x0 - xmin) / (xmax - xmin) * nx
+            r1, c1 = (ymax - y1) / (ymax - ymin) * ny, (x1 - xmin) / (xmax - xmin) * nx
+            a0, a1 = (times[k] - times[j]) / trail_seconds, (times[k] - times[j + 1]) / trail_seconds
+            m = max(1, math.ceil(2 * max(abs(r1 - r0), abs(c1 - c0))))
+            for q in range(m):
+                f = q / m
+                R, C = r0 + f * (r1 - r0) - 0.5, c0 + f * (c1 - c0) - 0.5
+                alpha = 0.9 * min(max(1.0 - (a0 + f * (a1 - a0)), 0.0), 1.0)
+                for orr in (-half, half):
+                    for occ in (-half, half):
+                        fr, fc = math.floor(R + orr), math.floor(C + occ)
+                        wr, wc = R + orr - fr, C + occ - fc
+                        for dr, dc, w in ((0, 0, (1 - wr) * (1 - wc)), (1, 0, wr * (1 - wc)), (0, 1, (1 - wr) * wc),
+                                          (1, 1, wr * wc)):
+                            rr, cc = fr + dr, fc + dc
+                            if 0 <= rr < shape[0] and 0 <= cc < shape[1]:
+                                cover[rr, cc] = max(cover[rr, cc], np.float32(w * alpha))
+    return np.minimum(cover * 1.8, 1.0)
+
+
+@pytest.mark.parametrize("size, trail_seconds, k", [((1280, 720), 1.0, 10), ((1280, 720), 5.0, 6),
+                                                    ((1920, 1080), 0.8, 9), ((1280, 720), 0.5, 0)])
+def test_trails_against_a_written_out_overlay(run8, size, trail_seconds, k):
+    """The trail pixels, blended over a uniform grey, equal the written-out overlay to within one grey level."""
+    from kltaichi.render import TRAIL
+
+    r = FrameRenderer(run8, size=size, trails=True, trail_seconds=trail_seconds)
+    grey = np.full((r.ny, r.nx, 3), 200, np.uint8)
+    img = grey.copy()
+    r._trails(img, k)
+    cover = _trail_reference(img.shape, np.asarray(run8.positions), np.asarray(run8.t_agents), k, trail_seconds,
+                             run8.scenario.workspace.extent, r.nx, r.ny, size[1])[..., None]
+    expected = (grey * (1 - cover) + np.asarray(TRAIL, np.float32) * cover).astype(np.uint8)
+    assert np.abs(img.astype(int) - expected.astype(int)).max() <= 1
+    if k > 0:
+        assert (cover > 0.5).sum() > 20  # a visible line, not an empty overlay compared with an empty one
+
+
+@pytest.mark.parametrize("radius", [2.0, 3.5, 6.2])
+def test_disc_offsets_are_the_disc_and_its_rim(radius):
+    """_disc_offsets: every offset within ``radius`` of the centre, split into the one-pixel rim
+    (radius − 1 < d ≤ radius) and the inside, each pixel once."""
+    from kltaichi.render import _disc_offsets
+
+    fill_r, fill_c, rim_r, rim_c = _disc_offsets(radius)
+    span = range(-int(radius) - 2, int(radius) + 3)
+    want_fill = {(a, b) for a in span for b in span if np.hypot(a, b) <= radius - 1.0}
+    want_rim = {(a, b) for a in span for b in span if radius - 1.0 < np.hypot(a, b) <= radius}
+    assert set(zip(fill_r.tolist(), fill_c.tolist())) == want_fill and len(fill_r) == len(want_fill)
+    assert set(zip(rim_r.tolist(), rim_c.tolist())) == want_rim and len(rim_r) == len(want_rim)
+
+
+def _decode(path):
+    import imageio.v2 as imageio
+
+    reader = imageio.get_reader(path, format="FFMPEG")
+    meta = reader.get_meta_data()
+    frames = np.stack([f for f in reader])
+    reader.close()
+    return frames, meta
+
+
+def test_render_video_defaults(run8, tmp_path, capsys):
+    """The documented defaults: 30 fps, every record row, 1280×720, H.264 in yuv420p, no trails, no tinted
+    cells, a progress line naming the file; the file lands in a directory created for it, and the frames are
+    the renderer's (to within the codec's error, away from where trails or tints would change them)."""
+    path = tmp_path / "nested" / "dir" / "anim.mp4"
+    stats = render_video(run8, path)
+    frames, meta = _decode(path)
+    n = len(run8.agent_steps)
+    assert frames.shape == (n, 720, 1280, 3)
+    assert meta["fps"] == pytest.approx(30.0) and meta["codec"] == "h264" and meta["pix_fmt"].startswith("yuv420p")
+    assert stats["frames"] == n and stats["size"] == "1280x720" and stats["fps"] == pytest.approx(n / stats["seconds"])
+    assert "rendering anim.mp4" in capsys.readouterr().err
+    k = n - 1
+    plain = FrameRenderer(run8).frame(k).astype(int)
+    for other in (FrameRenderer(run8, trails=True).frame(k), FrameRenderer(run8, tint_cells=True).frame(k)):
+        differs = np.abs(other.astype(int) - plain).sum(axis=-1) > 120
+        assert differs.sum() > 100
+        got = frames[k].astype(int)[differs]
+        assert np.abs(got - plain[differs]).mean() < np.abs(got - other.astype(int)[differs]).mean() / 3
+
+
+@pytest.mark.parametrize("size", [(1281, 720), (1280, 721), (7, 9)])
+def test_odd_frame_sizes_are_refused(run8, tmp_path, size):
+    with pytest.raises(ValueError, match=r"frame size must be even for yuv420p, got \(\d+, \d+\)"):
+        render_video(run8, tmp_path / "x.mp4", size=size, progress=False)
+    assert not (tmp_path / "x.mp4").exists()
+
+
+def test_render_video_options_reach_the_frames(tmp_path):
+    """A size that is even but not a multiple of 16 (nor of 3) is kept as it is; ``every`` thins the rows;
+    ``trails`` and ``trail_seconds`` (on a run longer than the default 8 s) reach the renderer; fps is
+    recorded."""
+    tr = tiny_run(t_end=12.0, resolution=64)
+    path = tmp_path / "opts.mp4"
+    stats = render_video(tr, path, fps=12, every=3, size=(320, 182), trails=True, trail_seconds=10.0, progress=False)
+    frames, meta = _decode(path)
+    rows = list(range(0, len(tr.agent_steps), 3))
+    assert frames.shape == (len(rows), 182, 320, 3) and stats["frames"] == len(rows)
+    assert meta["fps"] == pytest.approx(12.0)
+    k = rows[-1]
+    want = FrameRenderer(tr, size=(320, 182), trails=True, trail_seconds=10.0, every=3).frame(k).astype(int)
+    short = FrameRenderer(tr, size=(320, 182), trails=True, trail_seconds=8.0, every=3).frame(k).astype(int)
+    differs = np.abs(want - short).sum(axis=-1) > 60
+    assert differs.sum() > 5
+    got = frames[-1].astype(int)[differs]
+    assert np.abs(got - want[differs]).mean() < np.abs(got - short[differs]).mean()
+
+
+@pytest.fixture(scope="module")
+def robots3():
+    with open(SCENARIOS / "robots_50_unicycle.toml", "rb") as f:
+        d = tomllib.load(f)
+    d["workspace"]["resolution"] = 100
+    d["time"]["t_end"] = 0.2
+    d["agents"] = {"positions": [[30.0, 40.0], [100.0, 110.0], [120.0, 30.0]]}
+    d["law"]["beta"] = 0.0
+    d["robots"].update(radius=3.0, heading=[0.3, 2.0, -2.6])
+    d["safety"] = {"filter": "none"}
+    return simulate(scenario_from_dict(d))
+
+
+@pytest.mark.parametrize("size", [(1280, 720), (1920, 1080)])
+def test_robot_discs_and_heading_lines_written_out(robots3, size):
+    """Each robot's pixels, stamped on a blank image, equal the written-out drawing: the disc (offsets within
+    R px of the centre's nearest pixel; its one-pixel rim in the edge colour), then the heading line, max(3,
+    ⌈R⌉ + 1) evenly spaced points from the centre to the rim along θ (y up), each a square of side
+    max(1, round(R/4)) pixels."""
+    import math
+
+    from kltaichi.render import AGENT_EDGE
+
+    r = FrameRenderer(robots3, size=size)
+    R = r.robot_px
+    x0, x1, y0, y1 = robots3.scenario.workspace.extent
+    p = np.asarray(robots3.positions[0])
+    theta = np.asarray(robots3.headings[0])
+    rows, cols = (y1 - p[:, 1]) / (y1 - y0) * r.ny, (p[:, 0] - x0) / (x1 - x0) * r.nx
+    got = np.zeros((r.ny, r.nx, 3), np.uint8)
+    r._robots(got, 0, rows, cols)
+    want = np.zeros_like(got)
+    span = range(-math.ceil(R) - 1, math.ceil(R) + 2)
+    for row, col, th in zip(rows, cols, theta):
+        cr, cc = int(np.round(row)), int(np.round(col))
+        for a in span:
+            for b in span:
+                d = math.hypot(a, b)
+                if d <= R:
+                    want[cr + a, cc + b] = AGENT if d <= R - 1 else AGENT_EDGE
+    width = max(1, round(R / 4))
+    offs = [o - (width - 1) // 2 for o in range(width)]
+    for row, col, th in zip(rows, cols, theta):
+        m = max(3, math.ceil(R) + 1)
+        for q in range(m):
+            s = q / (m - 1)
+            pr, pc = int(np.round(row - math.sin(th) * R * s)), int(np.round(col + math.cos(th) * R * s))
+            for a in offs:
+                for b in offs:
+                    want[pr + a, pc + b] = AGENT_EDGE
+    assert R > 6  # a heading line wider than one pixel is exercised
+    np.testing.assert_array_equal(got, want)
