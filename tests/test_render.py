@@ -470,3 +470,50 @@ def test_robot_discs_and_heading_lines_written_out(robots3, size):
                     want[pr + a, pc + b] = AGENT_EDGE
     assert R > 6  # a heading line wider than one pixel is exercised
     np.testing.assert_array_equal(got, want)
+
+
+def test_glyphs_blend_each_character_into_its_cell():
+    """_Glyphs.draw: character k's mask m blends the colour over the frame (f(1 − m) + c·m) in the cell at
+    column col + k·width; characters without a glyph are skipped and keep their cell empty."""
+    from kltaichi.render import _Glyphs
+
+    g = _Glyphs(20)
+    frame = np.full((60, 400, 3), 200, np.uint8)
+    text, row, col, colour = "t = 1.5Qe", 7, 11, (10, 40, 90)
+    g.draw(frame, text, row, col, colour)
+    want = np.full_like(frame, 200)
+    for k, ch in enumerate(text):
+        if ch not in g.masks:
+            continue
+        m = g.masks[ch][..., None]
+        c0 = col + k * g.width
+        want[row:row + g.height, c0:c0 + g.width] = (200 * (1 - m) + np.asarray(colour, np.float32) * m).astype(np.uint8)
+    np.testing.assert_array_equal(frame, want)
+    assert "Q" not in g.masks and (frame != 200).any()
+
+
+@pytest.mark.parametrize("size", [(1280, 720), (960, 540)])
+def test_frame_composition_written_out(run8, size):
+    """FrameRenderer.frame(k): the background, the plot image in the layout's rectangle, the four caption lines
+    (t, H, D, J) one glyph height apart from (0.255 H, col0 + width + 0.035 W), and in each live panel a
+    cursor max(1, round(H/480)) px wide at the column of t between the record's first and last times."""
+    from kltaichi.render import CURSOR
+
+    r = FrameRenderer(run8, size=size)
+    W, H = size
+    L = r.layout
+    for k in (0, 4, len(run8.t) - 1):
+        got = r.frame(k)
+        want = r.background.copy()
+        h, w = min(r.ny, L.height), min(r.nx, L.width)
+        want[L.row0:L.row0 + h, L.col0:L.col0 + w] = r.plot_image(k)[:h, :w]
+        s = r.steps[k]
+        lines = [f"t = {run8.t[s]:.2f} s", f"H = {run8.H[s]:.5g}", f"D = {run8.D[s]:.4e}", f"J = {run8.J[s]:.5g}"]
+        for i, line in enumerate(lines):
+            r.glyphs.draw(want, line, int(0.255 * H) + i * r.glyphs.height, L.col0 + L.width + int(0.035 * W))
+        t0, t1 = float(run8.t[0]), float(run8.t[-1])
+        for c0, c1, r0, r1 in r.panels:
+            c = min(max(int(round(c0 + (float(run8.t[s]) - t0) / (t1 - t0) * (c1 - c0))), c0), c1 - 1)
+            want[r0:r1, c:c + max(1, round(H / 480))] = CURSOR
+        np.testing.assert_array_equal(got, want, err_msg=f"row {k}")
+    assert len(r.panels) >= 1
