@@ -1,4 +1,5 @@
-"""Benchmarks: ``kltaichi bench cells``, ``accuracy``, ``record``, ``sweep`` and ``robots`` (also ``python -m kltaichi.bench``).
+"""Benchmarks: ``kltaichi bench cells``, ``accuracy``, ``record``, ``sweep``, ``robots`` and ``thesis`` (also
+``python -m kltaichi.bench``).
 
 ``cells``: speed of the grid engine against the NumPy/SciPy reference.
 
@@ -24,6 +25,12 @@ speed-up of running members side by side, each worker with cores / workers Taich
 ``simulate()`` does. Time: ``thesis_5_2_1_multi`` run in this process kept in memory, streamed with the
 default checkpoints (every ~10 s), and streamed with a checkpoint every 50 steps; median of ``--repeats``
 runs each, interleaved, after a warm-up run, as ratios to the in-memory run.
+
+``thesis``: what a user waits for. Each of ``--scenarios`` (default thesis_5_2_1_multi) is run end to end as
+``kltaichi run SCENARIO --no-video --no-figures`` in a fresh process, with the sub-pixel and with the midpoint
+rule, alternately, ``--repeats`` times after one warm-up run of each (which fills Taichi's kernel cache): the
+process's wall time (start-up, kernel builds and the run), the run loop's time and ms per step from its
+summary, and the sub-pixel / midpoint ratios.
 """
 
 from __future__ import annotations
@@ -58,6 +65,9 @@ HELP = """Benchmarks. Every figure is a median over repeated calls or runs after
             over 2r, and H and D at the end against the same run from the same start without a radius.
   sweep     --members runs of thesis_5_2_1_multi (--member-size pixels,steps) as a sweep on 1 and on 2
             workers of a local Dask cluster: wall times and the speed-up.
+  thesis    `kltaichi run` end to end in a fresh process for each of --scenarios, sub-pixel and midpoint rule
+            alternately: wall seconds (start-up, kernel builds, the run), the run loop's seconds and ms per
+            step, H and D at the end, and the sub-pixel / midpoint ratio; median of --repeats after a warm-up.
 """
 
 DEFAULT_SIZES = ((8, 600), (100, 1024), (1000, 2048), (10000, 4096))
@@ -399,6 +409,55 @@ def bench_robots(repeats: int, filter_steps: int | None, t_end: float | None, ou
               f"{100 * share:>12.1f}%", file=out)
 
 
+DEFAULT_THESIS = ("thesis_5_2_1_multi",)
+
+
+def bench_thesis(names, repeats: int, out=sys.stdout):
+    """End-to-end ``kltaichi run`` of each scenario with both quadrature rules, alternately, in fresh processes."""
+    import json
+    import subprocess
+    import tempfile
+    from pathlib import Path
+
+    from kltaichi import backend
+
+    paths = [Path(name) if name.endswith(".toml") else _scenario_path(name) for name in names]
+    for name, path in zip(names, paths):
+        if not path.is_file():
+            raise FileNotFoundError(f"--scenarios: no scenario {name!r} (looked for {path})")
+    used = backend.current()
+    print(f"kltaichi bench thesis: `kltaichi run SCENARIO --no-video --no-figures` in a fresh process, arch="
+          f"{used.arch}; median of {repeats} runs after a warm-up", file=out)
+    print(f"{'scenario':<24} {'rule':<9} {'wall s':>7} {'loop s':>7} {'ms/step':>8} {'H_end':>10} {'D_end':>11}",
+          file=out)
+    rules = ("subpixel", "midpoint")
+    with tempfile.TemporaryDirectory() as tmp:
+        for name, path in zip(names, paths):
+            runs = {rule: [] for rule in rules}
+            for rep in range(repeats + 1):
+                for rule in rules:
+                    target = Path(tmp) / f"{Path(path).stem}_{rule}_{rep}"
+                    t0 = time.perf_counter()
+                    done = subprocess.run([sys.executable, "-m", "kltaichi.cli", "run", str(path), "--out", str(target),
+                                           "--no-video", "--no-figures", "--quadrature", rule, "--arch", used.arch],
+                                          capture_output=True, text=True)
+                    wall = time.perf_counter() - t0
+                    if done.returncode != 0:
+                        raise RuntimeError(f"kltaichi run {name} failed: {done.stderr.strip()[-400:]}")
+                    summary = json.loads((target / "summary.json").read_text())
+                    if rep > 0:  # the first run of each rule is the warm-up
+                        runs[rule].append((wall, summary["wall_s"], summary["ms_per_step"], summary["H"], summary["D"]))
+            medians = {}
+            for rule in rules:
+                wall, loop, ms = (statistics.median(r[i] for r in runs[rule]) for i in range(3))
+                medians[rule] = wall, loop
+                H, D = runs[rule][-1][3:]
+                print(f"{Path(path).stem:<24} {rule:<9} {wall:>7.2f} {loop:>7.2f} {ms:>8.2f} {H:>10.5g} {D:>11.5g}",
+                      file=out)
+            (ws, ls), (wm, lm) = medians["subpixel"], medians["midpoint"]
+            print(f"{Path(path).stem:<24} sub-pixel / midpoint: wall {ws / wm:.3f}×, loop {ls / lm:.3f}×", file=out)
+
+
 def _size(text: str):
     try:
         (n, res), = parse_sizes(text)
@@ -408,12 +467,16 @@ def _size(text: str):
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("what", choices=["cells", "accuracy", "record", "sweep", "robots"],
+    parser.add_argument("what", choices=["cells", "accuracy", "record", "sweep", "robots", "thesis"],
                         help="what to benchmark: 'cells' = the grid engine's speed against the NumPy/SciPy "
                              "reference; 'accuracy' = the midpoint and sub-pixel rules against exact polygons; "
                              "'record' = the streamed record's peak memory and time; 'sweep' = a 4-member sweep "
                              "on 2 workers against 1; 'robots' = the safety filter's cost and the robot scenarios' "
-                             "collisions and outcomes")
+                             "collisions and outcomes; 'thesis' = end-to-end runs, sub-pixel against midpoint")
+    parser.add_argument("--scenarios", type=lambda t: tuple(v.strip() for v in t.split(",") if v.strip()),
+                        default=DEFAULT_THESIS, metavar="NAME,NAME,...",
+                        help="thesis: scenarios under scenarios/ (or paths to .toml files) to run end to end "
+                             "(default thesis_5_2_1_multi)")
     parser.add_argument("--members", type=int, default=4, metavar="M",
                         help="sweep: members of the benchmark sweep (default 4)")
     parser.add_argument("--member-size", type=_int_list, default=(600, 500), metavar="RES,STEPS",
@@ -437,8 +500,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="comma-separated NxRES pairs: N agents on a RES-pixel-wide grid over [0,150]² "
                              "(default: 8x600,100x1024,1000x2048,10000x4096)")
     parser.add_argument("--repeats", type=int, default=None,
-                        help="timed calls per figure, median reported (default 5; record: timed runs per mode, "
-                             "default 3)")
+                        help="timed calls per figure, median reported (default 5; record, robots, thesis: timed runs "
+                             "per mode, default 3)")
     parser.add_argument("--no-reference", dest="reference", action="store_false",
                         help="skip the NumPy/SciPy reference (which needs SciPy)")
     parser.add_argument("--reference-limit", type=int, default=4096,
@@ -460,7 +523,7 @@ def run(args) -> int:
                   "(pip install 'kltaichi[test]') or pass --no-reference", file=sys.stderr)
             return 2
     if args.repeats is None:
-        args.repeats = 3 if args.what in ("record", "robots") else 5
+        args.repeats = 3 if args.what in ("record", "robots", "thesis") else 5
     try:
         kltaichi.init(args.arch)
     except kltaichi.BackendError as exc:
@@ -481,6 +544,13 @@ def run(args) -> int:
     if args.what == "robots":
         bench_robots(max(1, args.repeats), None if args.filter_steps is None else max(1, args.filter_steps),
                      args.t_end)
+        return 0
+    if args.what == "thesis":
+        try:
+            bench_thesis(args.scenarios, max(1, args.repeats))
+        except FileNotFoundError as exc:
+            print(f"kltaichi bench: error: {exc}", file=sys.stderr)
+            return 2
         return 0
     if args.what == "record":
         bench_record(args.record_size, args.steps, max(1, args.repeats), args.t_end)

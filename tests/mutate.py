@@ -1,6 +1,6 @@
 """Mutation testing in groups, and the score per module (``make mutate``; docs/mutation.md).
 
-    python tests/mutate.py [--jobs N] [--group core|host] [--survivors]
+    python tests/mutate.py [--jobs N] [--group core|frames|loop] [--sample K] [--survivors] [--report-only]
 
 Each group mutates some modules against the tests that check them: ``core`` (laws, objectives, targets,
 geometry; pure-NumPy unit tests, fast), ``frames`` (figures, render) and ``loop`` (simulate), the last two with
@@ -50,7 +50,8 @@ def _config(modules, tests, extra) -> str:
             "timeout_constant = 10.0\n")
 
 
-def run_group(name: str, jobs: int) -> Path:
+def run_group(name: str, jobs: int, sample: int = 1) -> Path:
+    """Run group ``name`` in its own copy; with ``sample`` = K > 1 only every K-th mutant (in name order)."""
     modules, tests, extra = GROUPS[name]
     work = WORK / name
     shutil.rmtree(work, ignore_errors=True)
@@ -61,8 +62,14 @@ def run_group(name: str, jobs: int) -> Path:
     head = text.split("[tool.mutmut]")[0]
     (work / "pyproject.toml").write_text(head + _config(modules, tests, extra))
     env = dict(os.environ, KLTAICHI_MUTATE="1", KLTAICHI_ARCH="cpu")
-    subprocess.run([sys.executable, "-m", "mutmut", "run", "--max-children", str(jobs)], cwd=work, env=env,
-                   check=False, stdout=subprocess.DEVNULL)
+    names = []
+    if sample > 1:
+        # generate the mutants (and the test statistics) without running any, then pick every K-th
+        subprocess.run([sys.executable, "-m", "mutmut", "run", "--max-children", str(jobs), "no-such-mutant"],
+                       cwd=work, env=env, check=False, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        names = sorted(results(work))[::sample]
+    subprocess.run([sys.executable, "-m", "mutmut", "run", "--max-children", str(jobs), *names], cwd=work,
+                   env=env, check=False, stdout=subprocess.DEVNULL)
     return work
 
 
@@ -114,10 +121,13 @@ def main(argv=None) -> int:
                         help="run only this group (repeatable; default: all)")
     parser.add_argument("--report-only", action="store_true", help="score the last runs without running again")
     parser.add_argument("--survivors", action="store_true", help="list every survivor")
+    parser.add_argument("--sample", type=int, default=1, metavar="K",
+                        help="run only every K-th mutant of each group, in name order (default 1: all); the "
+                             "others are shown as unrun and the score is over the mutants that ran")
     args = parser.parse_args(argv)
     status = {}
     for name in args.group or sorted(GROUPS):
-        work = WORK / name if args.report_only else run_group(name, args.jobs)
+        work = WORK / name if args.report_only else run_group(name, args.jobs, args.sample)
         status.update(results(work))
     report(status, args.survivors)
     return 0

@@ -73,3 +73,31 @@ def test_bench_robots_runs():
             ("robots_50_unicycle", "thesis_5_2_2_tunnel_robots", "scale_500_robots") and "%" in line]
     full = [r for r in rows if r[1] == "0.4"]
     assert len(full) == 3 and all(r[2] == "0" and r[3] == "0" for r in full)  # collisions, boundary violations
+
+
+def test_bench_thesis_runs(tmp_path):
+    """`bench thesis` on a small copy of a thesis scenario: one row per rule with the run's H and D, and the
+    sub-pixel / midpoint ratios; an unknown scenario is refused with one line."""
+    import tomllib
+    from pathlib import Path
+
+    from kltaichi.scenario import dumps_toml
+
+    src = Path(__file__).resolve().parents[1] / "scenarios" / "thesis_5_2_1_multi.toml"
+    d = tomllib.loads(src.read_text())
+    d["workspace"]["resolution"] = 64
+    d["time"]["t_end"] = 1.0
+    small = tmp_path / "small_multi.toml"
+    small.write_text(dumps_toml(d) + "\n")
+    res = subprocess.run([sys.executable, "-m", "kltaichi.bench", "thesis", "--scenarios", str(small), "--repeats", "1"],
+                         capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr
+    rows = [line.split() for line in res.stdout.splitlines() if line.startswith("small_multi")]
+    assert [r[1] for r in rows[:2]] == ["subpixel", "midpoint"]
+    for r in rows[:2]:
+        wall, loop, ms = map(float, r[2:5])
+        assert wall > loop > 0 and ms > 0
+    assert "sub-pixel / midpoint: wall" in " ".join(rows[2])
+    bad = subprocess.run([sys.executable, "-m", "kltaichi.bench", "thesis", "--scenarios", "no_such_scenario"],
+                         capture_output=True, text=True, timeout=600)
+    assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1 and "no_such_scenario" in bad.stderr
