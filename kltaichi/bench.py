@@ -65,6 +65,10 @@ HELP = """Benchmarks. Every figure is a median over repeated calls or runs after
             over 2r, and H and D at the end against the same run from the same start without a radius.
   sweep     --members runs of thesis_5_2_1_multi (--member-size pixels,steps) as a sweep on 1 and on 2
             workers of a local Dask cluster: wall times and the speed-up.
+  run       SCENARIO replayed as `kltaichi run` streams it (--steps, --set): ms per step split into
+            labelling, reduction, the law, the closest-pair distance and the rest (ellipse test, row, record),
+            the labelling method of each step, and the k-d tree + bincount reference timed on
+            --reference-states states of the same run, with the ratio.
   thesis    `kltaichi run` end to end in a fresh process for each of --scenarios, sub-pixel and midpoint rule
             alternately: wall seconds (start-up, kernel builds, the run), the run loop's seconds and ms per
             step, H and D at the end, and the sub-pixel / midpoint ratio; median of --repeats after a warm-up.
@@ -458,6 +462,107 @@ def bench_thesis(names, repeats: int, out=sys.stdout):
             print(f"{Path(path).stem:<24} sub-pixel / midpoint: wall {ws / wm:.3f}×, loop {ls / lm:.3f}×", file=out)
 
 
+def _runs_of(methods) -> str:
+    """'0–12 brute, 13–749 jfa-warm-2': the labelling method of each step, as runs of steps."""
+    parts, start = [], 0
+    for k in range(1, len(methods) + 1):
+        if k == len(methods) or methods[k] != methods[start]:
+            parts.append(f"{start}–{k - 1} {methods[start]}" if k - 1 > start else f"{start} {methods[start]}")
+            start = k
+    return ", ".join(parts)
+
+
+def bench_run(scenario_path, overrides, steps: int | None, reference_states: int, workers: int, out=sys.stdout):
+    """Replay a real run (``kltaichi bench run SCENARIO``): streamed as ``kltaichi run`` does, every part of a
+    step timed, the labelling method of each step, and the k-d tree + bincount reference on states of the same
+    run, in this process."""
+    import tempfile
+    from pathlib import Path
+
+    import importlib
+
+    from kltaichi import backend, load_scenario
+    from kltaichi.cells import VoronoiGrid
+    from kltaichi.reference import reference_integrals
+    from kltaichi.scenario import parse_assignment
+
+    scenario = load_scenario(scenario_path).with_overrides(dict(parse_assignment(a) for a in overrides or ()))
+    if steps is not None:
+        scenario = scenario.with_overrides(t_end=steps * scenario.time.dt)
+    ws = scenario.workspace
+    grid = VoronoiGrid(ws.extent, ws.resolution, quadrature=ws.quadrature)
+    spent = {"integrate": 0.0, "law": 0.0, "closest pair": 0.0}
+    methods, states, integrate_ms = [], [], []
+    inner = grid.integrate
+
+    def integrate(p, mean, cov, mean_rate=None, cov_rate=None, **kw):
+        t0 = time.perf_counter()
+        cells = inner(p, mean, cov, mean_rate, cov_rate, **kw)
+        dt = time.perf_counter() - t0
+        spent["integrate"] += dt
+        integrate_ms.append(1e3 * dt)
+        methods.append(cells.labelling)
+        states.append((np.array(p), mean, cov, mean_rate, cov_rate))
+        return cells
+
+    def timed(name, fn):
+        def wrapper(*a, **k):
+            t0 = time.perf_counter()
+            try:
+                return fn(*a, **k)
+            finally:
+                spent[name] += time.perf_counter() - t0
+        return wrapper
+
+    grid.integrate = integrate
+    sim = importlib.import_module("kltaichi.simulate")  # the module (the package re-exports a function of that name)
+    saved = sim.evaluate, sim.command, sim.closest_pair_distance
+    sim.evaluate, sim.command = timed("law", sim.evaluate), timed("law", sim.command)
+    sim.closest_pair_distance = timed("closest pair", sim.closest_pair_distance)
+    used = backend.current()
+    n = len(scenario.initial_positions())
+    print(f"kltaichi bench run {Path(scenario_path).stem}: {n} agents, {ws.resolution}², {ws.quadrature} rule, "
+          f"arch={used.arch}, precision={used.precision}", file=out)
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            # one warm-up step builds the kernels, outside the timing
+            sim.simulate(scenario.with_overrides(t_end=scenario.time.dt), grid=grid)
+            for v in spent:
+                spent[v] = 0.0
+            methods.clear(), states.clear(), integrate_ms.clear()
+            lab0, red0 = grid.timings["labelling"], grid.timings["reduction"]
+            t0 = time.perf_counter()
+            tr = sim.run(scenario, Path(tmp) / "run", grid=grid)
+            wall = time.perf_counter() - t0
+    finally:
+        sim.evaluate, sim.command, sim.closest_pair_distance = saved
+    calls = len(methods)
+    k = len(tr.t) if hasattr(tr, "t") else calls
+    labelling = grid.timings["labelling"] - lab0
+    reduction = grid.timings["reduction"] - red0
+    parts = {"labelling": labelling, "reduction": reduction, "law (objectives + command)": spent["law"],
+             "closest pair": spent["closest pair"],
+             "the rest (ellipse test, row, record, checkpoints)": wall - spent["integrate"] - spent["law"]
+             - spent["closest pair"]}
+    print(f"{k} steps ({calls} integrate calls) in {wall:.2f} s: {1e3 * wall / k:.2f} ms/step", file=out)
+    for name, secs in parts.items():
+        print(f"  {name:<50} {1e3 * secs / k:9.3f} ms/step  {100 * secs / wall:5.1f}%", file=out)
+    print(f"  labelling method per step: {_runs_of(methods)}", file=out)
+    if reference_states > 0:
+        picks = sorted({int(round(v)) for v in np.linspace(0, calls - 1, min(reference_states, calls))})
+        ref_ms = []
+        for i in picks:
+            p, mean, cov, mean_rate, cov_rate = states[i]
+            t1 = time.perf_counter()
+            reference_integrals(p, ws.extent, ws.resolution, mean, cov, mean_rate, cov_rate, workers=workers)
+            ref_ms.append(1e3 * (time.perf_counter() - t1))
+        engine = statistics.median(integrate_ms[i] for i in picks)
+        ref = statistics.median(ref_ms)
+        print(f"  reference (k-d tree labels + bincount sums) on {len(picks)} states of this run: {ref:.1f} ms; the "
+              f"engine's integrate() on the same states {engine:.2f} ms → {ref / engine:.1f}× "
+              f"(all steps: median {statistics.median(integrate_ms):.2f} ms)", file=out)
+
+
 def _size(text: str):
     try:
         (n, res), = parse_sizes(text)
@@ -467,12 +572,21 @@ def _size(text: str):
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("what", choices=["cells", "accuracy", "record", "sweep", "robots", "thesis"],
+    parser.add_argument("what", choices=["cells", "accuracy", "record", "sweep", "robots", "thesis", "run"],
                         help="what to benchmark: 'cells' = the grid engine's speed against the NumPy/SciPy "
                              "reference; 'accuracy' = the midpoint and sub-pixel rules against exact polygons; "
                              "'record' = the streamed record's peak memory and time; 'sweep' = a 4-member sweep "
                              "on 2 workers against 1; 'robots' = the safety filter's cost and the robot scenarios' "
-                             "collisions and outcomes; 'thesis' = end-to-end runs, sub-pixel against midpoint")
+                             "collisions and outcomes; 'thesis' = end-to-end runs, sub-pixel against midpoint; "
+                             "'run' = a real run of SCENARIO replayed, each part of a step timed")
+    parser.add_argument("scenario", nargs="?", default=None, metavar="SCENARIO",
+                        help="run: the scenario file (or name under scenarios/) to replay")
+    parser.add_argument("--set", action="append", metavar="KEY=VALUE", default=None,
+                        help="run: change a scenario value, as for `kltaichi run` (repeatable), e.g. "
+                             "--set agents.count=2000 --set workspace.resolution=2048")
+    parser.add_argument("--reference-states", type=int, default=5, metavar="K",
+                        help="run: states of the run (evenly spread) on which the reference is timed (default 5; "
+                             "0 skips it)")
     parser.add_argument("--scenarios", type=lambda t: tuple(v.strip() for v in t.split(",") if v.strip()),
                         default=DEFAULT_THESIS, metavar="NAME,NAME,...",
                         help="thesis: scenarios under scenarios/ (or paths to .toml files) to run end to end "
@@ -481,8 +595,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="sweep: members of the benchmark sweep (default 4)")
     parser.add_argument("--member-size", type=_int_list, default=(600, 500), metavar="RES,STEPS",
                         help="sweep: grid pixels along x and steps of each member (default 600,500)")
-    parser.add_argument("--steps", type=_int_list, default=(300, 3000), metavar="S,S,...",
-                        help="record: run lengths in steps for the peak-memory comparison (default 300,3000)")
+    parser.add_argument("--steps", type=_int_list, default=None, metavar="S,S,...",
+                        help="record: run lengths in steps for the peak-memory comparison (default 300,3000); "
+                             "run: steps to replay (default: the scenario's whole run)")
     parser.add_argument("--record-size", type=_size, default=(1000, 300), metavar="NxRES",
                         help="record: agents and grid pixels along x of the memory runs (default 1000x300)")
     parser.add_argument("--t-end", type=float, default=None, metavar="T",
@@ -515,7 +630,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args) -> int:
     import kltaichi
 
-    if (args.reference and args.what == "cells") or args.what == "accuracy":
+    if (args.reference and args.what in ("cells", "run")) or args.what == "accuracy":
         try:
             import scipy.spatial  # noqa: F401
         except ImportError:
@@ -552,8 +667,28 @@ def run(args) -> int:
             print(f"kltaichi bench: error: {exc}", file=sys.stderr)
             return 2
         return 0
+    if args.what == "run":
+        from kltaichi.scenario import ScenarioError
+
+        path = args.scenario
+        if path is None:
+            print("kltaichi bench: error: run needs a SCENARIO (a .toml file or a name under scenarios/)",
+                  file=sys.stderr)
+            return 2
+        if not path.endswith(".toml"):
+            path = str(_scenario_path(path))
+        steps = None if args.steps is None else args.steps[0]
+        if steps is not None and steps < 1:
+            print("kltaichi bench: error: --steps must be ≥ 1", file=sys.stderr)
+            return 2
+        try:
+            bench_run(path, args.set, steps, max(0, args.reference_states), args.workers)
+        except (ScenarioError, FileNotFoundError) as exc:
+            print(f"kltaichi bench: error: {exc}", file=sys.stderr)
+            return 2
+        return 0
     if args.what == "record":
-        bench_record(args.record_size, args.steps, max(1, args.repeats), args.t_end)
+        bench_record(args.record_size, args.steps or (300, 3000), max(1, args.repeats), args.t_end)
         return 0
     bench_cells(args.sizes, args.repeats, args.reference, args.reference_limit, args.workers)
     return 0

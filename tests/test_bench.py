@@ -101,3 +101,23 @@ def test_bench_thesis_runs(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "kltaichi.bench", "thesis", "--scenarios", "no_such_scenario"],
                          capture_output=True, text=True, timeout=600)
     assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1 and "no_such_scenario" in bad.stderr
+
+
+def test_bench_run_replays_a_real_run():
+    """`bench run` on a small scale run: the per-part split sums to the step, every step's labelling method is
+    listed, the reference ratio is printed; a missing scenario or a bad --set is refused with one line."""
+    cmd = [sys.executable, "-m", "kltaichi.bench", "run", "scale_500", "--steps", "6", "--set", "agents.count=60",
+           "--set", "workspace.resolution=128", "--reference-states", "2"]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr
+    lines = res.stdout.splitlines()
+    assert "60 agents, 128²" in lines[0] and lines[1].startswith("7 steps (7 integrate calls)")
+    total = float(lines[1].split(": ")[1].split()[0])
+    parts = [float(line.split("ms/step")[0].split()[-1]) for line in lines[2:7]]
+    assert abs(sum(parts) - total) < 0.02 * total + 0.01
+    assert lines[7].strip().startswith("labelling method per step: 0–6 ")
+    assert "on 2 states of this run" in lines[8] and "×" in lines[8]
+    for bad in (["no_such_scenario"], ["scale_500", "--set", "law.gain=-1"]):
+        res = subprocess.run([sys.executable, "-m", "kltaichi.bench", "run", *bad], capture_output=True, text=True,
+                             timeout=600)
+        assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1, res.stderr
