@@ -31,6 +31,8 @@ bench: $(VENV)/.installed-test
 	$(BIN)/kltaichi bench record
 	$(BIN)/kltaichi bench sweep
 	$(BIN)/kltaichi bench robots
+	$(BIN)/kltaichi bench thesis
+	$(BIN)/kltaichi bench run scale_500
 
 # Mutation testing (docs/mutation.md; not part of `make test`): about an hour on 2 cores.
 mutate: $(VENV)/.installed-test
