@@ -529,9 +529,11 @@ def test_projection_onto_the_first_of_several_pieces():
     the last piece or a continuation."""
     corridor = Corridor.from_points([0.0, 0.0], [{"kind": "line", "to": [50.0, 0.0]},
                                                  {"kind": "line", "to": [50.0, 40.0]}], 10.0)
-    s, off = corridor.project(np.array([[10.0, 2.0], [25.0, -3.0], [50.0, 30.0], [60.0, 45.0]]))
-    np.testing.assert_allclose(s, [10.0, 25.0, 80.0, 95.0])
-    np.testing.assert_allclose(off, [2.0, -3.0, 0.0, -10.0])
+    s, off = corridor.project(np.array([[10.0, 2.0], [25.0, -3.0], [50.0, 30.0], [60.0, 45.0], [-30.0, 79.0]]))
+    # the last point lies beyond both ends: the start's continuation (79 away) is nearer than the end's (80),
+    # which is nearer than any piece (√(30² + 79²) ≈ 84.5)
+    np.testing.assert_allclose(s, [10.0, 25.0, 80.0, 95.0, -30.0])
+    np.testing.assert_allclose(off, [2.0, -3.0, 0.0, -10.0, 79.0])
 
 
 def test_ellipse_too_wide_across_a_straight_corridor_is_refused():
