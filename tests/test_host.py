@@ -269,3 +269,54 @@ def test_safety_figure_plots_the_robot_record(radius):
         np.testing.assert_allclose(steps[label].get_ydata(), np.asarray(tr.arrays[key]))
         assert steps[label].get_drawstyle() == "steps-post"
     assert bottom.get_xlabel() == "t (s)"
+    _check_safety_style(safety(tr), radius, tr.scenario.safety_filter)
+
+
+def _okabe(name):
+    from kltaichi.render import OKABE_ITO
+
+    return tuple(c / 255.0 for c in OKABE_ITO[name])
+
+
+def _line_style(line):
+    return (line.get_label(), tuple(np.round(matplotlib_rgb(line.get_color()), 6)), line.get_linewidth(),
+            line.get_linestyle())
+
+
+def matplotlib_rgb(colour):
+    from matplotlib.colors import to_rgb
+
+    return to_rgb(colour)
+
+
+def _legend_style(ax):
+    lg = ax.get_legend()
+    return lg.get_frame_on(), lg.get_texts()[0].get_fontsize()
+
+
+def _check_safety_style(fig, radius, filter_name):
+    """The robots' figure's house style, written out: a 3.5 × 5 in column figure of three panels sharing t,
+    Okabe–Ito colours (blue the closest pair and the mean, vermillion contact and the largest intervention,
+    then vermillion / orange / green for the counts), frameless 7 pt legends, grids at α = 0.25."""
+    top, middle, bottom = fig.axes
+    np.testing.assert_allclose(fig.get_size_inches(), [3.5, 5.0])
+    assert top.get_shared_x_axes().joined(top, middle) and top.get_shared_x_axes().joined(top, bottom)
+    r6 = lambda name: tuple(np.round(_okabe(name), 6))  # noqa: E731
+    if radius > 0:
+        assert [_line_style(ln) for ln in top.lines] == [("closest pair / 2r", r6("blue"), 1.0, "-"),
+                                                          ("contact (2r)", r6("vermillion"), 1.0, "--")]
+    else:
+        assert [_line_style(ln) for ln in top.lines] == [("closest pair", r6("blue"), 1.0, "-")]
+    assert [_line_style(ln) for ln in middle.lines] == [("largest", r6("vermillion"), 0.8, "-"),
+                                                         ("mean", r6("blue"), 1.0, "-")]
+    assert [_line_style(ln) for ln in bottom.lines] == [("collisions (pairs)", r6("vermillion"), 1.0, "-"),
+                                                         ("boundary violations", r6("orange"), 1.0, "-"),
+                                                         ("actuator saturations", r6("green"), 1.0, "-")]
+    assert middle.get_ylabel() == r"$\|u_i - u_i^0\|$ (length/s)" and middle.yaxis.label.get_fontsize() == 8
+    assert bottom.get_ylabel() == "per step"
+    for ax in (top, middle, bottom):
+        assert _legend_style(ax) == (False, 7.0)
+        grid = ax.xaxis.get_gridlines()[0]
+        assert grid.get_visible() and grid.get_alpha() == 0.25
+    title = middle.get_legend().get_title()
+    assert title.get_text() == f"filter: {filter_name}" and title.get_fontsize() == 7.0
