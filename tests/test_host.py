@@ -320,3 +320,175 @@ def _check_safety_style(fig, radius, filter_name):
         assert grid.get_visible() and grid.get_alpha() == 0.25
     title = middle.get_legend().get_title()
     assert title.get_text() == f"filter: {filter_name}" and title.get_fontsize() == 7.0
+
+
+# ---------------------------------------------------------------------------------------------- house style
+_PALETTE = {"orange": (230, 159, 0), "sky": (86, 180, 233), "green": (0, 158, 115), "yellow": (240, 228, 66),
+            "blue": (0, 114, 178), "vermillion": (213, 94, 0), "purple": (204, 121, 167), "black": (0, 0, 0)}
+
+
+def _c(name):
+    """An Okabe–Ito colour (written out here, not read from the package) as matplotlib RGB, rounded."""
+    return tuple(np.round(np.asarray(_PALETTE[name]) / 255.0, 6))
+
+
+def _grid_alpha(ax):
+    grid = ax.xaxis.get_gridlines()[0]
+    return grid.get_alpha() if grid.get_visible() else None
+
+
+@pytest.fixture(scope="module")
+def coverage_only():
+    return simulate(scenario("thesis_5_2_1_coverage", t_end=1.0))
+
+
+@pytest.fixture(scope="module")
+def kl_only():
+    return simulate(scenario("thesis_5_2_1_kl", t_end=1.0))
+
+
+def test_indices_figure_style(multi, coverage_only, kl_only):
+    """3.5 × 2.6 in; αH green, βD vermillion (each only when its weight is positive), J black dashed 1.2 pt;
+    t (s) against 'index value' on a log axis; a frameless 8 pt legend; grids at α = 0.25."""
+    from kltaichi.figures import indices
+
+    for tr, labels in ((multi, [r"$\alpha H$", r"$\beta D$"]), (coverage_only, [r"$\alpha H$"]),
+                       (kl_only, [r"$\beta D$"])):
+        assert (tr.scenario.law.alpha > 0, tr.scenario.law.beta > 0) == (r"$\alpha H$" in labels,
+                                                                          r"$\beta D$" in labels)
+        fig = indices(tr)
+        np.testing.assert_allclose(fig.get_size_inches(), [3.5, 2.6])
+        ax, = fig.axes
+        colours = {r"$\alpha H$": _c("green"), r"$\beta D$": _c("vermillion")}
+        assert [_line_style(ln) for ln in ax.lines] == [(lab, colours[lab], 1.5, "-") for lab in labels] + [
+            (r"$J = \alpha H + \beta D$", _c("black"), 1.2, "--")]
+        assert (ax.get_xlabel(), ax.get_ylabel(), ax.get_yscale()) == ("t (s)", "index value", "log")
+        assert _legend_style(ax) == (False, 8.0) and _grid_alpha(ax) == 0.25
+
+
+def test_moment_figures_style(multi):
+    """moments: 3.5 × 4.2 in, two panels sharing t; x/xx blue, y/xy vermillion, yy green, the agents' moments
+    solid and the target's dashed; frameless 7 pt legends in 2 and 3 columns. moment_errors: 3.5 × 2.6 in,
+    the mean error blue and the covariance error vermillion on a log axis, a frameless 8 pt legend, grids."""
+    from kltaichi.figures import moment_errors, moments
+
+    fig = moments(multi)
+    np.testing.assert_allclose(fig.get_size_inches(), [3.5, 4.2])
+    top, bottom = fig.axes
+    assert top.get_shared_x_axes().joined(top, bottom)
+    want_top = []
+    for name, colour in (("x", "blue"), ("y", "vermillion")):
+        want_top += [(rf"$\mu_{{P,{name}}}$", _c(colour), 1.5, "-"), (rf"$\mu_{{d,{name}}}$", _c(colour), 1.5, "--")]
+    want_bottom = []
+    for name, colour in (("xx", "blue"), ("xy", "vermillion"), ("yy", "green")):
+        want_bottom += [(rf"$\Sigma_{{P,{name}}}$", _c(colour), 1.5, "-"),
+                        (rf"$\Sigma_{{d,{name}}}$", _c(colour), 1.5, "--")]
+    assert [_line_style(ln) for ln in top.lines] == want_top
+    assert [_line_style(ln) for ln in bottom.lines] == want_bottom
+    assert top.get_ylabel() == "mean (length units)" and bottom.get_ylabel() == "covariance (length units²)"
+    assert bottom.get_xlabel() == "t (s)"
+    assert _legend_style(top) == (False, 7.0) and top.get_legend()._ncols == 2
+    assert _legend_style(bottom) == (False, 7.0) and bottom.get_legend()._ncols == 3
+    fig = moment_errors(multi)
+    np.testing.assert_allclose(fig.get_size_inches(), [3.5, 2.6])
+    ax, = fig.axes
+    assert [_line_style(ln) for ln in ax.lines] == [(r"$\|\mu_d - \mu_P\|$ (length)", _c("blue"), 1.5, "-"),
+                                                     (r"$\|\Sigma_d - \Sigma_P\|_F$ (length²)", _c("vermillion"),
+                                                      1.5, "-")]
+    np.testing.assert_allclose(ax.lines[0].get_xdata(), multi.t)
+    assert (ax.get_xlabel(), ax.get_ylabel(), ax.get_yscale()) == ("t (s)", "error", "log")
+    assert _legend_style(ax) == (False, 8.0) and _grid_alpha(ax) == 0.25
+
+
+def test_distance_figure_style(multi, coverage_only):
+    """3.5 × (1.7 per panel + 0.4) in, panels sharing t, c̃'s panel last with the t axis label; one 0.8 pt line
+    per agent cycling through the palette in its order; 8 pt panel labels with units; grids. With β = 0 the
+    c_iᴰ panel is left out."""
+    from kltaichi.figures import distances
+
+    order = ["orange", "sky", "green", "yellow", "blue", "vermillion", "purple", "black"]
+    for tr, ylabels in ((multi, [r"$\|p_i - c_i^H\|$", r"$\|p_i - c_i^D\|$", r"$\|p_i - \tilde c_i\|$"]),
+                        (coverage_only, [r"$\|p_i - c_i^H\|$", r"$\|p_i - \tilde c_i\|$"])):
+        fig = distances(tr)
+        np.testing.assert_allclose(fig.get_size_inches(), [3.5, 1.7 * len(ylabels) + 0.4])
+        axes = fig.axes
+        assert [ax.get_ylabel() for ax in axes] == [y + " (length)" for y in ylabels]
+        assert all(ax.yaxis.label.get_fontsize() == 8 for ax in axes)
+        assert all(axes[0].get_shared_x_axes().joined(axes[0], ax) for ax in axes)
+        assert axes[-1].get_xlabel() == "t (s)"
+        n = tr.positions.shape[1]
+        for ax in axes:
+            assert [(tuple(np.round(matplotlib_rgb(ln.get_color()), 6)), ln.get_linewidth()) for ln in ax.lines] == \
+                [(_c(order[i % len(order)]), 0.8) for i in range(n)]
+            np.testing.assert_allclose(ax.lines[0].get_xdata(), tr.t_agents)
+            assert _grid_alpha(ax) == 0.25
+
+
+def test_distance_figure_style_for_many_agents():
+    """Above 20 agents: a sky 5–95% band (α = 0.5, no edge) and a blue 1.2 pt median, in a frameless 7 pt legend."""
+    from kltaichi.figures import MANY_AGENTS, distances
+
+    assert MANY_AGENTS == 20
+    tr = simulate(scenario("scale_500", t_end=0.4, agents__count=21))
+    for ax in distances(tr).axes:
+        band, = ax.collections
+        assert band.get_label() == "5–95% of agents" and band.get_alpha() == 0.5
+        np.testing.assert_allclose(band.get_facecolor()[0][:3], _c("sky"), atol=1e-6)
+        assert np.all(band.get_linewidth() == 0)
+        assert [_line_style(ln) for ln in ax.lines] == [("median", _c("blue"), 1.2, "-")]
+        assert _legend_style(ax) == (False, 7.0) and ax.get_yscale() == "log"
+    at_threshold = simulate(scenario("scale_500", t_end=0.2, agents__count=20))  # per-agent lines
+    assert all(len(ax.collections) == 0 and len(ax.lines) == 20 for ax in distances(at_threshold).axes)
+
+
+def test_snapshot_figure_style(tunnel):
+    """Two columns wide (7 in, the workspace's aspect + 0.3 in for the legend), 2 × 2 panels sharing both axes;
+    each: 9 pt title, the workspace's limits, equal aspect, 7 pt ticks; the cell boundaries as a grey masked
+    image; the target's 25/50/75 % contours (0.6 pt, α = 0.7) and 95 % ellipse (1.6 pt) in the target blue,
+    the agents' 95 % ellipse dashed vermillion (1.4 pt), the walls (2 pt, one legend entry), hollow black start
+    rings and vermillion triangles for the agents; 8 pt axis labels on the outer panels; one frameless 7 pt
+    legend in 4 columns below."""
+    from kltaichi.figures import snapshots
+    from kltaichi.geometry import confidence_radius2
+
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    fig = snapshots(tunnel, resolution=64)
+    FigureCanvasAgg(fig).draw()  # lays out the tick labels
+    x0, x1, y0, y1 = tunnel.scenario.workspace.extent
+    np.testing.assert_allclose(fig.get_size_inches(), [7.0, 7.0 * (y1 - y0) / (x1 - x0) + 0.3])
+    axes = fig.axes
+    assert len(axes) == 4
+    for i, ax in enumerate(axes):
+        assert ax.get_shared_x_axes().joined(axes[0], ax) and ax.get_shared_y_axes().joined(axes[0], ax)
+        assert ax.title.get_fontsize() == 9 and ax.get_xlim() == (x0, x1) and ax.get_ylim() == (y0, y1)
+        assert ax.get_aspect() == 1.0
+        ticks = ax.xaxis.get_major_ticks() + ax.yaxis.get_major_ticks()
+        assert ticks and {t.label1.get_fontsize() for t in ticks} == {7.0}
+        image, = ax.images
+        assert image.get_cmap().name == "gray_r" and image.get_alpha() == 0.9 and image.norm.vmax == 1.6
+        assert image.get_interpolation() == "nearest" and tuple(image.get_extent()) == (x0, x1, y0, y1)
+        contour = [c for c in ax.collections if hasattr(c, "levels")][0]
+        np.testing.assert_allclose(contour.levels, [confidence_radius2(c) for c in (0.25, 0.5, 0.75)])
+        assert contour.get_alpha() == 0.7 and np.allclose(contour.get_linewidths(), 0.6)
+        lines = [_line_style(ln) for ln in ax.lines]
+        walls = [ln for ln in lines if ln[2] == 2.0]
+        assert len(walls) == 2 and walls[0][0] == "walls" and walls[1][0].startswith("_")
+        assert all(w[1] == tuple(np.round(np.asarray((40, 40, 40)) / 255, 6)) for w in walls)
+        assert ("target 95% ellipse", _c("blue"), 1.6, "-") in lines
+        assert ("agents' 95% ellipse", _c("vermillion"), 1.4, "--") in lines
+        start, agents = [c for c in ax.collections if not hasattr(c, "levels")]
+        assert start.get_label() == "start points" and len(start.get_facecolor()) == 0
+        np.testing.assert_allclose(start.get_edgecolor()[0][:3], 0.0)
+        assert np.allclose(start.get_linewidths(), 0.6)
+        assert agents.get_label() == "agents" and agents.get_zorder() == 3
+        np.testing.assert_allclose(agents.get_facecolor()[0][:3], _c("vermillion"), atol=1e-6)
+        assert np.allclose(agents.get_linewidths(), 0.4)
+        np.testing.assert_allclose(agents.get_sizes(), 1.4 * start.get_sizes())
+        assert start.get_sizes()[0] == (28 if tunnel.positions.shape[1] <= 20 else max(2.0, 600.0 / tunnel.positions.shape[1]))
+        assert (ax.get_xlabel() == "x (length units)") == (i >= 2) and (ax.get_ylabel() == "y (length units)") == (i % 2 == 0)
+        if ax.get_xlabel():
+            assert ax.xaxis.label.get_fontsize() == 8
+    legend, = fig.legends
+    assert not legend.get_frame_on() and legend._ncols == 4 and legend.get_texts()[0].get_fontsize() == 7
+    assert [t.get_text() for t in legend.get_texts()][:2] == ["walls", "target 95% ellipse"]
