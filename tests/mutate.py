@@ -1,6 +1,7 @@
 """Mutation testing in groups, and the score per module (``make mutate``; docs/mutation.md).
 
-    python tests/mutate.py [--jobs N] [--group core|frames|loop] [--sample K] [--survivors] [--report-only]
+    python tests/mutate.py [--jobs N] [--group core|frames|loop] [--sample K] [--survivors]
+                           [--report-only | --rerun-survivors]
 
 Each group mutates some modules against the tests that check them: ``core`` (laws, objectives, targets,
 geometry; pure-NumPy unit tests, fast), ``frames`` (figures, render) and ``loop`` (simulate), the last two with
@@ -73,6 +74,23 @@ def run_group(name: str, jobs: int, sample: int = 1) -> Path:
     return work
 
 
+def rerun_survivors(name: str, jobs: int) -> Path:
+    """Run again, with the current tests, only the mutants of group ``name`` that survived its last run (and are
+    not listed as equivalent); the other results stand."""
+    work = WORK / name
+    if not (work / "mutants").is_dir():
+        raise SystemExit(f"mutate: no earlier run of group {name!r} under {work}; run it first")
+    shutil.rmtree(work / "tests")
+    shutil.copytree(ROOT / "tests", work / "tests", ignore=shutil.ignore_patterns("__pycache__"))
+    listed = tomllib.loads((ROOT / "tests" / "equivalent_mutants.toml").read_text())["equivalent"]
+    names = sorted(m for m, state in results(work).items() if state == "survived" and m not in listed)
+    if names:
+        env = dict(os.environ, KLTAICHI_MUTATE="1", KLTAICHI_ARCH="cpu")
+        subprocess.run([sys.executable, "-m", "mutmut", "run", "--max-children", str(jobs), *names], cwd=work,
+                       env=env, check=False, stdout=subprocess.DEVNULL)
+    return work
+
+
 def results(work: Path) -> dict[str, str]:
     out = subprocess.run([sys.executable, "-m", "mutmut", "results", "--all", "true"], cwd=work,
                          capture_output=True, text=True, check=True,
@@ -120,6 +138,8 @@ def main(argv=None) -> int:
     parser.add_argument("--group", choices=sorted(GROUPS), action="append",
                         help="run only this group (repeatable; default: all)")
     parser.add_argument("--report-only", action="store_true", help="score the last runs without running again")
+    parser.add_argument("--rerun-survivors", action="store_true",
+                        help="run only the last run's survivors again, with the current tests (after adding tests)")
     parser.add_argument("--survivors", action="store_true", help="list every survivor")
     parser.add_argument("--sample", type=int, default=1, metavar="K",
                         help="run only every K-th mutant of each group, in name order (default 1: all); the "
@@ -127,7 +147,12 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     status = {}
     for name in args.group or sorted(GROUPS):
-        work = WORK / name if args.report_only else run_group(name, args.jobs, args.sample)
+        if args.report_only:
+            work = WORK / name
+        elif args.rerun_survivors:
+            work = rerun_survivors(name, args.jobs)
+        else:
+            work = run_group(name, args.jobs, args.sample)
         status.update(results(work))
     report(status, args.survivors)
     return 0
