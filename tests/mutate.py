@@ -76,10 +76,17 @@ def run_group(name: str, jobs: int, sample: int = 1) -> Path:
 
 def rerun_survivors(name: str, jobs: int) -> Path:
     """Run again, with the current tests, only the mutants of group ``name`` that survived its last run (and are
-    not listed as equivalent); the other results stand."""
+    not listed as equivalent). The other verdicts stand: mutmut forgets every verdict of a function whose tests
+    sit in an edited test file, and they are put back as they were. That is sound when tests were only added or
+    made stricter since the full run (a stricter suite kills at least what it killed); after weakening a test,
+    run the group again in full."""
+    import json
+
     work = WORK / name
     if not (work / "mutants").is_dir():
         raise SystemExit(f"mutate: no earlier run of group {name!r} under {work}; run it first")
+    metas = sorted((work / "mutants").rglob("*.meta"))
+    before = {m: json.loads(m.read_text())["exit_code_by_key"] for m in metas}
     shutil.rmtree(work / "tests")
     shutil.copytree(ROOT / "tests", work / "tests", ignore=shutil.ignore_patterns("__pycache__"))
     listed = tomllib.loads((ROOT / "tests" / "equivalent_mutants.toml").read_text())["equivalent"]
@@ -88,6 +95,14 @@ def rerun_survivors(name: str, jobs: int) -> Path:
         env = dict(os.environ, KLTAICHI_MUTATE="1", KLTAICHI_ARCH="cpu")
         subprocess.run([sys.executable, "-m", "mutmut", "run", "--max-children", str(jobs), *names], cwd=work,
                        env=env, check=False, stdout=subprocess.DEVNULL)
+    rerun = set(names)
+    for meta in metas:
+        data = json.loads(meta.read_text())
+        codes = data["exit_code_by_key"]
+        for key, old in before[meta].items():
+            if key not in rerun and codes.get(key) is None and old is not None:
+                codes[key] = old
+        meta.write_text(json.dumps(data))
     return work
 
 
