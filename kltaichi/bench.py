@@ -28,9 +28,9 @@ runs each, interleaved, after a warm-up run, as ratios to the in-memory run.
 
 ``thesis``: what a user waits for. Each of ``--scenarios`` (default thesis_5_2_1_multi) is run end to end as
 ``kltaichi run SCENARIO --no-video --no-figures`` in a fresh process, with the sub-pixel and with the midpoint
-rule, alternately, ``--repeats`` times after one warm-up run of each (which fills Taichi's kernel cache): the
-process's wall time (start-up, kernel builds and the run), the run loop's time and ms per step from its
-summary, and the sub-pixel / midpoint ratios.
+rule, alternately (in ABBA order), ``--repeats`` times after one warm-up run of each (which fills Taichi's
+kernel cache): the process's wall time (start-up, the kernels' front end and cache loads, and the run), the run
+loop's time and ms per step from its summary, and the sub-pixel / midpoint ratios.
 """
 
 from __future__ import annotations
@@ -66,11 +66,12 @@ HELP = """Benchmarks. Every figure is a median over repeated calls or runs after
   sweep     --members runs of thesis_5_2_1_multi (--member-size pixels,steps) as a sweep on 1 and on 2
             workers of a local Dask cluster: wall times and the speed-up.
   run       SCENARIO replayed as `kltaichi run` streams it (--steps, --set): ms per step split into
-            labelling, reduction, the law, the closest-pair distance and the rest (ellipse test, row, record),
-            the labelling method of each step, and the k-d tree + bincount reference timed on
-            --reference-states states of the same run, with the ratio.
+            labelling, reduction, the rest of integrate(), the law, the closest-pair distance and the rest
+            (ellipse test, row, record), the labelling method of each step, and the k-d tree + bincount
+            reference timed on --reference-states states of the same run against the engine's midpoint rule
+            on the same states and its rule in the run, as ratios.
   thesis    `kltaichi run` end to end in a fresh process for each of --scenarios, sub-pixel and midpoint rule
-            alternately: wall seconds (start-up, kernel builds, the run), the run loop's seconds and ms per
+            alternately: wall seconds (start-up, kernel front end and cache loads, the run), the run loop's seconds and ms per
             step, H and D at the end, and the sub-pixel / midpoint ratio; median of --repeats after a warm-up.
 """
 
@@ -439,7 +440,7 @@ def bench_thesis(names, repeats: int, out=sys.stdout):
         for name, path in zip(names, paths):
             runs = {rule: [] for rule in rules}
             for rep in range(repeats + 1):
-                for rule in rules:
+                for rule in (rules if rep % 2 == 0 else rules[::-1]):  # alternate the order: drift cancels
                     target = Path(tmp) / f"{Path(path).stem}_{rule}_{rep}"
                     t0 = time.perf_counter()
                     done = subprocess.run([sys.executable, "-m", "kltaichi.cli", "run", str(path), "--out", str(target),
@@ -475,21 +476,30 @@ def _runs_of(methods) -> str:
 def bench_run(scenario_path, overrides, steps: int | None, reference_states: int, workers: int, out=sys.stdout):
     """Replay a real run (``kltaichi bench run SCENARIO``): streamed as ``kltaichi run`` does, every part of a
     step timed, the labelling method of each step, and the k-d tree + bincount reference on states of the same
-    run, in this process."""
+    run, in this process, against the engine's midpoint rule on the same states (like for like) and its rule
+    in the run."""
+    import importlib
     import tempfile
     from pathlib import Path
 
-    import importlib
-
     from kltaichi import backend, load_scenario
     from kltaichi.cells import VoronoiGrid
-    from kltaichi.reference import reference_integrals
     from kltaichi.scenario import parse_assignment
 
     scenario = load_scenario(scenario_path).with_overrides(dict(parse_assignment(a) for a in overrides or ()))
     if steps is not None:
         scenario = scenario.with_overrides(t_end=steps * scenario.time.dt)
     ws = scenario.workspace
+    n = len(scenario.initial_positions())
+    # warm-up on a grid of its own (kernels are shared; this run's grid starts cold, as in `kltaichi run`):
+    # every labelling method and both rules, so that no kernel is built inside the timing
+    warm = VoronoiGrid(ws.extent, ws.resolution, quadrature=ws.quadrature)
+    p0 = scenario.initial_positions()
+    target0 = scenario.schedule().at(0.0)
+    for method in ("brute", "jfa-full", "jfa-warm-1"):
+        for rule in ("subpixel", "midpoint"):
+            warm.integrate(p0, target0.mean, target0.cov, method=method, quadrature=rule, with_labels=False)
+    del warm
     grid = VoronoiGrid(ws.extent, ws.resolution, quadrature=ws.quadrature)
     spent = {"integrate": 0.0, "law": 0.0, "closest pair": 0.0}
     methods, states, integrate_ms = [], [], []
@@ -517,51 +527,47 @@ def bench_run(scenario_path, overrides, steps: int | None, reference_states: int
     grid.integrate = integrate
     sim = importlib.import_module("kltaichi.simulate")  # the module (the package re-exports a function of that name)
     saved = sim.evaluate, sim.command, sim.closest_pair_distance
-    sim.evaluate, sim.command = timed("law", sim.evaluate), timed("law", sim.command)
-    sim.closest_pair_distance = timed("closest pair", sim.closest_pair_distance)
     used = backend.current()
-    n = len(scenario.initial_positions())
     print(f"kltaichi bench run {Path(scenario_path).stem}: {n} agents, {ws.resolution}², {ws.quadrature} rule, "
           f"arch={used.arch}, precision={used.precision}", file=out)
     try:
+        sim.evaluate, sim.command = timed("law", sim.evaluate), timed("law", sim.command)
+        sim.closest_pair_distance = timed("closest pair", sim.closest_pair_distance)
         with tempfile.TemporaryDirectory() as tmp:
-            # one warm-up step builds the kernels, outside the timing
-            sim.simulate(scenario.with_overrides(t_end=scenario.time.dt), grid=grid)
-            for v in spent:
-                spent[v] = 0.0
-            methods.clear(), states.clear(), integrate_ms.clear()
-            lab0, red0 = grid.timings["labelling"], grid.timings["reduction"]
             t0 = time.perf_counter()
-            tr = sim.run(scenario, Path(tmp) / "run", grid=grid)
+            sim.run(scenario, Path(tmp) / "run", grid=grid)
             wall = time.perf_counter() - t0
     finally:
         sim.evaluate, sim.command, sim.closest_pair_distance = saved
-    calls = len(methods)
-    k = len(tr.t) if hasattr(tr, "t") else calls
-    labelling = grid.timings["labelling"] - lab0
-    reduction = grid.timings["reduction"] - red0
-    parts = {"labelling": labelling, "reduction": reduction, "law (objectives + command)": spent["law"],
-             "closest pair": spent["closest pair"],
-             "the rest (ellipse test, row, record, checkpoints)": wall - spent["integrate"] - spent["law"]
+    k = len(methods)  # steps evaluated (0 … k − 1; one integrate() each without sub-steps)
+    labelling, reduction = grid.timings["labelling"], grid.timings["reduction"]
+    parts = {"labelling": labelling, "reduction": reduction,
+             "integrate(), the rest (checks, method choice, read-back)": spent["integrate"] - labelling - reduction,
+             "law (objectives + command)": spent["law"], "closest pair": spent["closest pair"],
+             "the rest (ellipse test, row, filter, record, output files)": wall - spent["integrate"] - spent["law"]
              - spent["closest pair"]}
-    print(f"{k} steps ({calls} integrate calls) in {wall:.2f} s: {1e3 * wall / k:.2f} ms/step", file=out)
+    print(f"{k} integrate() calls in {wall:.2f} s: {1e3 * wall / k:.2f} ms per call", file=out)
     for name, secs in parts.items():
-        print(f"  {name:<50} {1e3 * secs / k:9.3f} ms/step  {100 * secs / wall:5.1f}%", file=out)
+        print(f"  {name:<58} {1e3 * secs / k:9.3f} ms  {100 * secs / wall:5.1f}%", file=out)
     print(f"  labelling method per step: {_runs_of(methods)}", file=out)
     if reference_states > 0:
-        picks = sorted({int(round(v)) for v in np.linspace(0, calls - 1, min(reference_states, calls))})
-        ref_ms = []
+        from kltaichi.reference import reference_integrals
+
+        picks = sorted({int(round(v)) for v in np.linspace(0, k - 1, min(reference_states, k))})
+        ref_ms, mid_ms = [], []
         for i in picks:
             p, mean, cov, mean_rate, cov_rate = states[i]
             t1 = time.perf_counter()
             reference_integrals(p, ws.extent, ws.resolution, mean, cov, mean_rate, cov_rate, workers=workers)
             ref_ms.append(1e3 * (time.perf_counter() - t1))
+            t1 = time.perf_counter()
+            inner(p, mean, cov, mean_rate, cov_rate, quadrature="midpoint", with_labels=False)
+            mid_ms.append(1e3 * (time.perf_counter() - t1))
         engine = statistics.median(integrate_ms[i] for i in picks)
-        ref = statistics.median(ref_ms)
-        print(f"  reference (k-d tree labels + bincount sums) on {len(picks)} states of this run: {ref:.1f} ms; the "
-              f"engine's integrate() on the same states {engine:.2f} ms → {ref / engine:.1f}× "
-              f"(all steps: median {statistics.median(integrate_ms):.2f} ms)", file=out)
-
+        ref, mid = statistics.median(ref_ms), statistics.median(mid_ms)
+        print(f"  reference (k-d tree labels + bincount midpoint sums) on {len(picks)} states of this run: "
+              f"{ref:.1f} ms; the engine's midpoint rule on the same states {mid:.2f} ms → {ref / mid:.1f}×; "
+              f"its {ws.quadrature} rule in the run {engine:.2f} ms → {ref / engine:.1f}×", file=out)
 
 def _size(text: str):
     try:
@@ -637,6 +643,10 @@ def run(args) -> int:
             print("kltaichi bench: error: the reference needs SciPy; install the test extra "
                   "(pip install 'kltaichi[test]') or pass --no-reference", file=sys.stderr)
             return 2
+    if args.what != "run" and (args.scenario is not None or args.set):
+        print(f"kltaichi bench: error: a SCENARIO and --set are for `bench run` only, not `bench {args.what}`",
+              file=sys.stderr)
+        return 2
     if args.repeats is None:
         args.repeats = 3 if args.what in ("record", "robots", "thesis") else 5
     try:
@@ -663,7 +673,7 @@ def run(args) -> int:
     if args.what == "thesis":
         try:
             bench_thesis(args.scenarios, max(1, args.repeats))
-        except FileNotFoundError as exc:
+        except (FileNotFoundError, RuntimeError) as exc:
             print(f"kltaichi bench: error: {exc}", file=sys.stderr)
             return 2
         return 0
@@ -677,12 +687,13 @@ def run(args) -> int:
             return 2
         if not path.endswith(".toml"):
             path = str(_scenario_path(path))
-        steps = None if args.steps is None else args.steps[0]
-        if steps is not None and steps < 1:
-            print("kltaichi bench: error: --steps must be ≥ 1", file=sys.stderr)
+        if args.steps is not None and (len(args.steps) != 1 or args.steps[0] < 1):
+            print("kltaichi bench: error: --steps for run takes one number of steps ≥ 1", file=sys.stderr)
             return 2
+        steps = None if args.steps is None else args.steps[0]
+        states = max(0, args.reference_states) if args.reference else 0
         try:
-            bench_run(path, args.set, steps, max(0, args.reference_states), args.workers)
+            bench_run(path, args.set, steps, states, args.workers)
         except (ScenarioError, FileNotFoundError) as exc:
             print(f"kltaichi bench: error: {exc}", file=sys.stderr)
             return 2

@@ -69,6 +69,8 @@ def run_group(name: str, jobs: int, sample: int = 1) -> Path:
         subprocess.run([sys.executable, "-m", "mutmut", "run", "--max-children", str(jobs), "no-such-mutant"],
                        cwd=work, env=env, check=False, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         names = sorted(results(work))[::sample]
+        if not names:
+            raise SystemExit(f"mutate: group {name!r}: mutmut generated no mutants to sample (see mutmut run in {work})")
     subprocess.run([sys.executable, "-m", "mutmut", "run", "--max-children", str(jobs), *names], cwd=work,
                    env=env, check=False, stdout=subprocess.DEVNULL)
     return work

@@ -111,13 +111,22 @@ def test_bench_run_replays_a_real_run():
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stderr
     lines = res.stdout.splitlines()
-    assert "60 agents, 128²" in lines[0] and lines[1].startswith("7 steps (7 integrate calls)")
+    assert "60 agents, 128²" in lines[0] and lines[1].startswith("7 integrate() calls")
     total = float(lines[1].split(": ")[1].split()[0])
-    parts = [float(line.split("ms/step")[0].split()[-1]) for line in lines[2:7]]
-    assert abs(sum(parts) - total) < 0.02 * total + 0.01
-    assert lines[7].strip().startswith("labelling method per step: 0–6 ")
-    assert "on 2 states of this run" in lines[8] and "×" in lines[8]
-    for bad in (["no_such_scenario"], ["scale_500", "--set", "law.gain=-1"]):
+    parts = [float(line.split(" ms ")[0].split()[-1]) for line in lines[2:8]]
+    # every part is a measured time or a non-negative remainder (nothing counted twice), and they add up to
+    # the step to the printed rounding
+    assert all(v >= 0 for v in parts) and parts[0] > 0 and parts[1] > 0
+    assert abs(sum(parts) - total) <= 0.005 + 6 * 0.0005
+    assert lines[8].strip().startswith("labelling method per step: 0–6 ")
+    assert "on 2 states of this run" in lines[9] and lines[9].count("×") == 2
+    for bad in (["no_such_scenario"], ["scale_500", "--set", "law.gain=-1"], ["scale_500", "--steps", "3,4"]):
         res = subprocess.run([sys.executable, "-m", "kltaichi.bench", "run", *bad], capture_output=True, text=True,
                              timeout=600)
         assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1, res.stderr
+
+
+def test_bench_scenario_is_only_for_run():
+    res = subprocess.run([sys.executable, "-m", "kltaichi.bench", "cells", "scale_500"], capture_output=True, text=True,
+                         timeout=600)
+    assert res.returncode == 2 and "for `bench run` only" in res.stderr

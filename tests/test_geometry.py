@@ -507,6 +507,25 @@ def test_ellipse_angle_is_in_the_documented_range_for_every_orientation():
         np.testing.assert_allclose(axes, (9.0, 3.0), rtol=1e-12)
 
 
+def test_ellipse_angle_does_not_depend_on_the_eigenvectors_sign(monkeypatch):
+    """An eigenvector is defined up to its sign: with every eigenvector of eigh negated, gaussian_to_ellipse
+    returns the same axes and angle (in (−π/2, π/2]) for every orientation."""
+    expected = {}
+    for deg in range(-175, 180, 5):
+        _, cov = ellipse_to_gaussian((0.0, 0.0), (9.0, 3.0), math.radians(deg), 0.95)
+        expected[deg] = gaussian_to_ellipse((0.0, 0.0), cov, 0.95)
+    eigh = np.linalg.eigh
+    monkeypatch.setattr(np.linalg, "eigh", lambda a: (lambda w, v: (w, -v))(*eigh(a)))
+    for deg, (_, axes, angle) in expected.items():
+        _, cov = ellipse_to_gaussian((0.0, 0.0), (9.0, 3.0), math.radians(deg), 0.95)
+        _, axes2, angle2 = gaussian_to_ellipse((0.0, 0.0), cov, 0.95)
+        assert -math.pi / 2 < angle2 <= math.pi / 2 + 1e-12, deg
+        np.testing.assert_allclose(axes2, axes, rtol=1e-12)
+        assert abs(math.sin(angle2 - angle)) < 1e-9, deg  # the same axis (±π/2 are the same at the range's end)
+        if abs(abs(angle) - math.pi / 2) > 1e-6:
+            assert angle2 == pytest.approx(angle, abs=1e-9), deg
+
+
 def test_arc_after_a_kink_turns_the_way_of_the_incoming_direction():
     """A line at 35° then an arc whose start radius points at 30°: the start tangent of the counter-clockwise
     sweep, (−sin 30°, cos 30°), has a positive product with the incoming direction, the clockwise one a
@@ -547,6 +566,11 @@ def test_ellipse_too_wide_across_a_straight_corridor_is_refused():
     vertical = Corridor.from_points([50.0, 0.0], [{"kind": "line", "to": [50.0, 100.0]}], 10.0)
     with pytest.raises(ValueError, match="crosses a wall"):
         PathSchedule(vertical, (20.0, 5.5), 0.95, 30.0, 70.0, 0.0, 10.0).check_inside()
+    # and along a diagonal, where the normal is neither axis
+    diagonal = Corridor.from_points([0.0, 0.0], [{"kind": "line", "to": [100.0, 100.0]}], 10.0)
+    PathSchedule(diagonal, (20.0, 4.5), 0.95, 40.0, 100.0, 0.0, 10.0).check_inside()
+    with pytest.raises(ValueError, match="crosses a wall"):
+        PathSchedule(diagonal, (20.0, 5.5), 0.95, 40.0, 100.0, 0.0, 10.0).check_inside()
 
 
 def test_walls_are_sampled_at_the_requested_density():

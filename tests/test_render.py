@@ -399,7 +399,7 @@ def test_odd_frame_sizes_are_refused(run8, tmp_path, size):
 
 
 def test_render_video_options_reach_the_frames(tmp_path):
-    """A size that is even but not a multiple of 16 (nor of 3) is kept as it is; ``every`` thins the rows;
+    """A size whose height (182) is even but not a multiple of 16 (nor of 3) is kept as it is; ``every`` thins the rows;
     ``trails`` and ``trail_seconds`` (on a run longer than the default 8 s) reach the renderer; fps is
     recorded."""
     tr = tiny_run(t_end=12.0, resolution=64)
