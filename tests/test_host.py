@@ -269,7 +269,16 @@ def test_safety_figure_plots_the_robot_record(radius):
         np.testing.assert_allclose(steps[label].get_ydata(), np.asarray(tr.arrays[key]))
         assert steps[label].get_drawstyle() == "steps-post"
     assert bottom.get_xlabel() == "t (s)"
-    _check_safety_style(safety(tr), radius, tr.scenario.safety_filter)
+    _check_safety_style(_quiet(safety, tr), radius, tr.scenario.safety_filter)
+
+
+def _quiet(fn, *args, **kwargs):
+    """fn(*args) with every warning an error (a figure that warns, e.g. a grid call matplotlib corrects, fails)."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        return fn(*args, **kwargs)
 
 
 def _okabe(name):
@@ -309,6 +318,11 @@ def _check_safety_style(fig, radius, filter_name):
         assert [_line_style(ln) for ln in top.lines] == [("closest pair", r6("blue"), 1.0, "-")]
     assert [_line_style(ln) for ln in middle.lines] == [("largest", r6("vermillion"), 0.8, "-"),
                                                          ("mean", r6("blue"), 1.0, "-")]
+    t = top.lines[0].get_xdata()
+    for ax in (top, middle, bottom):  # every series against the record's times
+        for ln in ax.lines:
+            if ln.get_label() != "contact (2r)":
+                np.testing.assert_allclose(ln.get_xdata(), t)
     assert [_line_style(ln) for ln in bottom.lines] == [("collisions (pairs)", r6("vermillion"), 1.0, "-"),
                                                          ("boundary violations", r6("orange"), 1.0, "-"),
                                                          ("actuator saturations", r6("green"), 1.0, "-")]
@@ -356,7 +370,7 @@ def test_indices_figure_style(multi, coverage_only, kl_only):
                        (kl_only, [r"$\beta D$"])):
         assert (tr.scenario.law.alpha > 0, tr.scenario.law.beta > 0) == (r"$\alpha H$" in labels,
                                                                           r"$\beta D$" in labels)
-        fig = indices(tr)
+        fig = _quiet(indices, tr)
         np.testing.assert_allclose(fig.get_size_inches(), [3.5, 2.6])
         ax, = fig.axes
         colours = {r"$\alpha H$": _c("green"), r"$\beta D$": _c("vermillion")}
@@ -372,7 +386,7 @@ def test_moment_figures_style(multi):
     the mean error blue and the covariance error vermillion on a log axis, a frameless 8 pt legend, grids."""
     from kltaichi.figures import moment_errors, moments
 
-    fig = moments(multi)
+    fig = _quiet(moments, multi)
     np.testing.assert_allclose(fig.get_size_inches(), [3.5, 4.2])
     top, bottom = fig.axes
     assert top.get_shared_x_axes().joined(top, bottom)
@@ -389,7 +403,7 @@ def test_moment_figures_style(multi):
     assert bottom.get_xlabel() == "t (s)"
     assert _legend_style(top) == (False, 7.0) and top.get_legend()._ncols == 2
     assert _legend_style(bottom) == (False, 7.0) and bottom.get_legend()._ncols == 3
-    fig = moment_errors(multi)
+    fig = _quiet(moment_errors, multi)
     np.testing.assert_allclose(fig.get_size_inches(), [3.5, 2.6])
     ax, = fig.axes
     assert [_line_style(ln) for ln in ax.lines] == [(r"$\|\mu_d - \mu_P\|$ (length)", _c("blue"), 1.5, "-"),
@@ -409,7 +423,7 @@ def test_distance_figure_style(multi, coverage_only):
     order = ["orange", "sky", "green", "yellow", "blue", "vermillion", "purple", "black"]
     for tr, ylabels in ((multi, [r"$\|p_i - c_i^H\|$", r"$\|p_i - c_i^D\|$", r"$\|p_i - \tilde c_i\|$"]),
                         (coverage_only, [r"$\|p_i - c_i^H\|$", r"$\|p_i - \tilde c_i\|$"])):
-        fig = distances(tr)
+        fig = _quiet(distances, tr)
         np.testing.assert_allclose(fig.get_size_inches(), [3.5, 1.7 * len(ylabels) + 0.4])
         axes = fig.axes
         assert [ax.get_ylabel() for ax in axes] == [y + " (length)" for y in ylabels]
@@ -430,7 +444,7 @@ def test_distance_figure_style_for_many_agents():
 
     assert MANY_AGENTS == 20
     tr = simulate(scenario("scale_500", t_end=0.4, agents__count=21))
-    for ax in distances(tr).axes:
+    for ax in _quiet(distances, tr).axes:
         band, = ax.collections
         assert band.get_label() == "5–95% of agents" and band.get_alpha() == 0.5
         np.testing.assert_allclose(band.get_facecolor()[0][:3], _c("sky"), atol=1e-6)
@@ -453,7 +467,7 @@ def test_snapshot_figure_style(tunnel):
 
     from matplotlib.backends.backend_agg import FigureCanvasAgg
 
-    fig = snapshots(tunnel, resolution=64)
+    fig = _quiet(snapshots, tunnel, resolution=64)
     FigureCanvasAgg(fig).draw()  # lays out the tick labels
     x0, x1, y0, y1 = tunnel.scenario.workspace.extent
     np.testing.assert_allclose(fig.get_size_inches(), [7.0, 7.0 * (y1 - y0) / (x1 - x0) + 0.3])

@@ -382,6 +382,9 @@ def test_render_video_defaults(run8, tmp_path, capsys):
     assert meta["fps"] == pytest.approx(30.0) and meta["codec"] == "h264" and meta["pix_fmt"].startswith("yuv420p")
     assert stats["frames"] == n and stats["size"] == "1280x720" and stats["fps"] == pytest.approx(n / stats["seconds"])
     assert "rendering anim.mp4" in capsys.readouterr().err
+    # the encoder's settings, as x264 records them in the stream: constant quality 20, the veryfast preset
+    settings = path.read_bytes().split(b"x264 - core", 1)[1][:2000]
+    assert b" crf=20.0 " in settings and b" subme=2 " in settings and b" ref=1 " in settings
     k = n - 1
     plain = FrameRenderer(run8).frame(k).astype(int)
     for other in (FrameRenderer(run8, trails=True).frame(k), FrameRenderer(run8, tint_cells=True).frame(k)):
@@ -418,21 +421,81 @@ def test_render_video_options_reach_the_frames(tmp_path):
     assert np.abs(got - want[differs]).mean() < np.abs(got - short[differs]).mean()
 
 
-@pytest.fixture(scope="module")
-def robots3():
+def test_render_video_trail_default_tint_and_quiet(capsys, tmp_path):
+    """With trails on, the default trail is 8 s long; tint_cells reaches the renderer; progress=False prints
+    nothing."""
+    tr = tiny_run(t_end=12.0, resolution=64)
+    size = (320, 182)
+    path = tmp_path / "trails.mp4"
+    render_video(tr, path, every=6, size=size, trails=True, progress=False)
+    frames, _ = _decode(path)
+    assert capsys.readouterr().err == ""
+    k = list(range(0, len(tr.agent_steps), 6))[-1]
+    eight = FrameRenderer(tr, size=size, trails=True, trail_seconds=8.0, every=6).frame(k).astype(int)
+    nine = FrameRenderer(tr, size=size, trails=True, trail_seconds=9.0, every=6).frame(k).astype(int)
+    differs = np.abs(eight - nine).sum(axis=-1) > 20  # the faded tail: opacity 0.9(1 − age/8) vs 0.9(1 − age/9)
+    assert differs.sum() > 5
+    got = frames[-1].astype(int)[differs]
+    assert np.abs(got - eight[differs]).mean() < np.abs(got - nine[differs]).mean()
+    tinted = tmp_path / "tint.mp4"
+    render_video(tr, tinted, every=6, size=size, tint_cells=True, progress=False)
+    frames, _ = _decode(tinted)
+    plain = FrameRenderer(tr, size=size, every=6).frame(k).astype(int)
+    tint = FrameRenderer(tr, size=size, tint_cells=True, every=6).frame(k).astype(int)
+    differs = np.abs(plain - tint).sum(axis=-1) > 60
+    assert differs.sum() > 100
+    got = frames[-1].astype(int)[differs]
+    assert np.abs(got - tint[differs]).mean() < np.abs(got - plain[differs]).mean() / 3
+
+
+def test_a_failing_encoder_raises_its_error_and_leaves_no_file(run8, tmp_path, monkeypatch):
+    """An error in the encoder thread is raised in the caller as it was (not swallowed, not a hang), and no
+    partial file is left behind."""
+    import imageio.v2 as imageio
+
+    real = imageio.get_writer
+
+    class Broken:
+        def __init__(self, *a, **k):
+            self.inner = real(*a, **k)
+
+        def append_data(self, frame):
+            raise OSError("disk full (simulated)")
+
+        def close(self):
+            self.inner.close()
+
+    monkeypatch.setattr(imageio, "get_writer", Broken)
+    with pytest.raises(OSError, match="disk full"):
+        render_video(run8, tmp_path / "broken.mp4", size=(320, 182), progress=False)
+    assert list(tmp_path.iterdir()) == []
+
+
+def _three_robots(radius):
     with open(SCENARIOS / "robots_50_unicycle.toml", "rb") as f:
         d = tomllib.load(f)
     d["workspace"]["resolution"] = 100
     d["time"]["t_end"] = 0.2
     d["agents"] = {"positions": [[30.0, 40.0], [100.0, 110.0], [120.0, 30.0]]}
     d["law"]["beta"] = 0.0
-    d["robots"].update(radius=3.0, heading=[0.3, 2.0, -2.6])
+    d["robots"].update(radius=radius, lookahead=min(1.0, radius), heading=[0.3, 2.0, -2.6])
     d["safety"] = {"filter": "none"}
     return simulate(scenario_from_dict(d))
 
 
-@pytest.mark.parametrize("size", [(1280, 720), (1920, 1080)])
-def test_robot_discs_and_heading_lines_written_out(robots3, size):
+@pytest.fixture(scope="module")
+def robots3():
+    return _three_robots(3.0)
+
+
+@pytest.fixture(scope="module")
+def robots_tiny():
+    return _three_robots(0.3)  # under 2 px at 1280 × 720: drawn at the 2 px minimum
+
+
+@pytest.mark.parametrize("fixture, size", [("robots3", (1280, 720)), ("robots3", (1920, 1080)),
+                                           ("robots3", (640, 360)), ("robots_tiny", (1280, 720))])
+def test_robot_discs_and_heading_lines_written_out(request, fixture, size):
     """Each robot's pixels, stamped on a blank image, equal the written-out drawing: the disc (offsets within
     R px of the centre's nearest pixel; its one-pixel rim in the edge colour), then the heading line, max(3,
     ⌈R⌉ + 1) evenly spaced points from the centre to the rim along θ (y up), each a square of side
@@ -441,6 +504,7 @@ def test_robot_discs_and_heading_lines_written_out(robots3, size):
 
     from kltaichi.render import AGENT_EDGE
 
+    robots3 = request.getfixturevalue(fixture)
     r = FrameRenderer(robots3, size=size)
     R = r.robot_px
     x0, x1, y0, y1 = robots3.scenario.workspace.extent
@@ -468,7 +532,8 @@ def test_robot_discs_and_heading_lines_written_out(robots3, size):
             for a in offs:
                 for b in offs:
                     want[pr + a, pc + b] = AGENT_EDGE
-    assert R > 6  # a heading line wider than one pixel is exercised
+    # lines wider than one pixel, one pixel wide, and the smallest robots (2 px) are all exercised
+    assert (R > 6) == (fixture == "robots3" and size[0] >= 1280) and (R == 2.0) == (fixture == "robots_tiny")
     np.testing.assert_array_equal(got, want)
 
 
