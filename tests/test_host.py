@@ -506,3 +506,80 @@ def test_snapshot_figure_style(tunnel):
     legend, = fig.legends
     assert not legend.get_frame_on() and legend._ncols == 4 and legend.get_texts()[0].get_fontsize() == 7
     assert [t.get_text() for t in legend.get_texts()][:2] == ["walls", "target 95% ellipse"]
+
+
+def test_snapshot_layers_against_independent_labels_and_contours(multi):
+    """Each snapshot panel's boundary image is the label-change mask of the nearest-agent labels (computed here
+    with a k-d tree on the pixel centres, 300 px across by default), drawn with y up; its contour lines lie on
+    the target's Mahalanobis² levels of the 25/50/75 % regions."""
+    from scipy.spatial import cKDTree
+
+    from kltaichi.figures import snapshot_rows, snapshots
+
+    fig = _quiet(snapshots, multi)
+    x0, x1, y0, y1 = multi.scenario.workspace.extent
+    nx = 300
+    h = (x1 - x0) / nx
+    ny = int(round((y1 - y0) / h))
+    xs, ys = x0 + (np.arange(nx) + 0.5) * h, y0 + (np.arange(ny) + 0.5) * h
+    X, Y = np.meshgrid(xs, ys)
+    panels = [ax for ax in fig.axes if ax.get_title()]
+    for ax, k in zip(panels, snapshot_rows(multi)):
+        _, lab = cKDTree(multi.positions[k]).query(np.column_stack([X.ravel(), Y.ravel()]))
+        lab = lab.reshape(ny, nx)
+        edges = np.zeros((ny, nx), bool)
+        edges[:, :-1] |= lab[:, :-1] != lab[:, 1:]
+        edges[:-1, :] |= lab[:-1, :] != lab[1:, :]
+        image, = ax.images
+        data = image.get_array()
+        assert data.shape == (ny, nx) and image.origin == "lower" and image.norm.vmin == 0
+        shown = ~np.ma.getmaskarray(data) & (np.ma.getdata(data) > 0)
+        # ties between two agents at a pixel centre may go either way: allow a few pixels
+        assert np.sum(shown != edges) <= 0.002 * edges.size and shown.sum() > 50
+        s = multi.agent_steps[k]
+        inv = np.linalg.inv(multi.Sigma_d[s])
+        contour = [c for c in ax.collections if hasattr(c, "levels")][0]
+        for level, path in zip(contour.levels, contour.get_paths()):
+            v = path.vertices - multi.mu_d[s]
+            m2 = np.einsum("ki,ij,kj->k", v, inv, v)
+            assert len(v) > 20 and np.max(np.abs(m2 - level)) < 0.02 * level
+        np.testing.assert_allclose(np.asarray(contour.get_edgecolor())[0][:3], _c("blue"), atol=1e-6)
+
+
+def test_snapshot_figure_size_for_a_workspace_off_the_origin():
+    from kltaichi.figures import snapshots
+
+    tr = simulate(scenario(t_end=0.4, workspace__extent=[5.0, 155.0, 5.0, 125.0]))
+    fig = _quiet(snapshots, tr, resolution=48)
+    np.testing.assert_allclose(fig.get_size_inches(), [7.0, 7.0 * 120.0 / 150.0 + 0.3])
+    assert fig.axes[0].get_xlim() == (5.0, 155.0) and fig.axes[0].get_ylim() == (5.0, 125.0)
+
+
+@pytest.mark.parametrize("n, size", [(20, 28.0), (21, 600.0 / 21), (400, 2.0)])
+def test_snapshot_marker_size_by_agent_count(n, size):
+    """Start rings of 28 pt² up to 20 agents, then 600/n pt², at least 2; the agents' triangles 1.4 times that."""
+    from kltaichi.figures import snapshots
+
+    tr = simulate(scenario("scale_500", resolution=48, t_end=0.2, agents__count=n))
+    ax = _quiet(snapshots, tr, resolution=32).axes[0]
+    start, agents = [c for c in ax.collections if not hasattr(c, "levels")]
+    assert len(start.get_offsets()) == n
+    np.testing.assert_allclose(start.get_sizes(), size)
+    np.testing.assert_allclose(agents.get_sizes(), 1.4 * size)
+
+
+def test_write_figures_formats_directories_and_the_robot_figure(multi, tmp_path):
+    """write_figures: every figure as DIR/<name>.png (or .pdf) in a directory it creates, the robots' figure only
+    for a robot run, and any other format refused by name."""
+    from kltaichi.figures import FIGURES, write_figures
+
+    out = tmp_path / "a" / "b"
+    paths = write_figures(multi, out)
+    assert [p.name for p in paths] == [f"{name}.png" for name in FIGURES]
+    assert all(p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for p in paths)
+    robots = simulate(scenario("robots_50_unicycle", resolution=48, t_end=0.4, agents__count=6))
+    paths = write_figures(robots, tmp_path / "r", fmt="pdf")
+    assert [p.name for p in paths] == [f"{name}.pdf" for name in FIGURES] + ["safety.pdf"]
+    assert all(p.read_bytes()[:5] == b"%PDF-" for p in paths)
+    with pytest.raises(ValueError, match="figure format must be png or pdf, got 'svg'"):
+        write_figures(multi, tmp_path / "s", fmt="svg")

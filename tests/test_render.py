@@ -582,3 +582,42 @@ def test_frame_composition_written_out(run8, size):
             want[r0:r1, c:c + max(1, round(H / 480))] = CURSOR
         np.testing.assert_array_equal(got, want, err_msg=f"row {k}")
     assert len(r.panels) >= 1
+
+
+@pytest.mark.parametrize("case", ["slow", "one_segment", "borders"])
+def test_trails_against_a_written_out_overlay_synthetic(run8, case):
+    """Trails of made-up paths against the written-out overlay: agents creeping by less than half a pixel per
+    row (one sample per segment), a window holding a single segment, and paths along and just outside the
+    image's borders (the splat clipped to the image, never wrapped)."""
+    from types import SimpleNamespace
+
+    from kltaichi.render import TRAIL
+
+    r = FrameRenderer(run8, size=(1280, 720), trails=True)
+    x0, x1, y0, y1 = run8.scenario.workspace.extent
+    T = 12
+    times = np.arange(T) * 0.5
+    steps = np.arange(T)[:, None]
+    if case == "slow":
+        px = (x1 - x0) / r.nx
+        pos = np.stack([np.column_stack([50.0 + 0.3 * px * steps[:, 0], 60.0 + 0.1 * px * steps[:, 0]]),
+                        np.column_stack([90.0 - 0.45 * px * steps[:, 0], 80.0 + 0.0 * steps[:, 0]])], axis=1)
+        trail_seconds, k = 8.0, T - 1
+    elif case == "one_segment":
+        pos = np.stack([np.column_stack([40.0 + 3.0 * steps[:, 0], 50.0 + 2.0 * steps[:, 0]])], axis=1)
+        trail_seconds, k = 0.7, 7  # times ≥ 3.5 − 0.7: rows 6 and 7 only
+    else:
+        along = np.linspace(x0, x1, T)
+        pos = np.stack([np.column_stack([along, np.full(T, y1)]),  # the top edge
+                        np.column_stack([np.full(T, x0), np.linspace(y1, y0, T)]),  # the left edge
+                        np.column_stack([along[::-1], np.full(T, y0 - 0.1)])], axis=1)  # just below the bottom
+        trail_seconds, k = 10.0, T - 1
+    r.tr = SimpleNamespace(t_agents=times, positions=pos)
+    r.trail_seconds = trail_seconds
+    grey = np.full((r.ny, r.nx, 3), 200, np.uint8)
+    img = grey.copy()
+    r._trails(img, k)
+    cover = _trail_reference(img.shape, pos, times, k, trail_seconds, (x0, x1, y0, y1), r.nx, r.ny, 720)[..., None]
+    expected = (grey * (1 - cover) + np.asarray(TRAIL, np.float32) * cover).astype(np.uint8)
+    assert np.abs(img.astype(int) - expected.astype(int)).max() <= 1
+    assert (cover > 0.1).sum() > 3
