@@ -308,7 +308,7 @@ def _check_safety_style(fig, radius, filter_name):
     Okabe–Ito colours (blue the closest pair and the mean, vermillion contact and the largest intervention,
     then vermillion / orange / green for the counts), frameless 7 pt legends, grids at α = 0.25."""
     top, middle, bottom = fig.axes
-    np.testing.assert_allclose(fig.get_size_inches(), [3.5, 5.0])
+    _check_figure_basics(fig, 3.5, 5.0)
     assert top.get_shared_x_axes().joined(top, middle) and top.get_shared_x_axes().joined(top, bottom)
     r6 = lambda name: tuple(np.round(_okabe(name), 6))  # noqa: E731
     if radius > 0:
@@ -361,18 +361,40 @@ def kl_only():
     return simulate(scenario("thesis_5_2_1_kl", t_end=1.0))
 
 
+def _check_figure_basics(fig, width, height):
+    """A paper figure: the size in inches, 150 dpi, matplotlib's constrained layout."""
+    from matplotlib.layout_engine import ConstrainedLayoutEngine
+
+    np.testing.assert_allclose(fig.get_size_inches(), [width, height])
+    assert fig.dpi == 150 and isinstance(fig.get_layout_engine(), ConstrainedLayoutEngine)
+
+
+def _minor_grid_on(ax):
+    """Whether the log axis shows its minor grid too (``which="both"``), after a draw."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    FigureCanvasAgg(ax.figure).draw()
+    ticks = ax.yaxis.get_minor_ticks()
+    return bool(ticks) and all(t.gridline.get_visible() for t in ticks)
+
+
 def test_indices_figure_style(multi, coverage_only, kl_only):
-    """3.5 × 2.6 in; αH green, βD vermillion (each only when its weight is positive), J black dashed 1.2 pt;
-    t (s) against 'index value' on a log axis; a frameless 8 pt legend; grids at α = 0.25."""
+    """3.5 × 2.6 in; αH green, βD vermillion (each only when its weight is positive, also below 1), J black
+    dashed 1.2 pt, all against the record's t; t (s) against 'index value' on a log axis; a frameless 8 pt
+    legend; major and minor grids at α = 0.25."""
     from kltaichi.figures import indices
 
+    small = simulate(scenario(t_end=0.4, law__alpha=0.5, law__beta=0.5))
     for tr, labels in ((multi, [r"$\alpha H$", r"$\beta D$"]), (coverage_only, [r"$\alpha H$"]),
-                       (kl_only, [r"$\beta D$"])):
+                       (kl_only, [r"$\beta D$"]), (small, [r"$\alpha H$", r"$\beta D$"])):
         assert (tr.scenario.law.alpha > 0, tr.scenario.law.beta > 0) == (r"$\alpha H$" in labels,
                                                                           r"$\beta D$" in labels)
         fig = _quiet(indices, tr)
-        np.testing.assert_allclose(fig.get_size_inches(), [3.5, 2.6])
+        _check_figure_basics(fig, 3.5, 2.6)
         ax, = fig.axes
+        for ln in ax.lines:
+            np.testing.assert_allclose(ln.get_xdata(), tr.t)
+        assert _minor_grid_on(ax)
         colours = {r"$\alpha H$": _c("green"), r"$\beta D$": _c("vermillion")}
         assert [_line_style(ln) for ln in ax.lines] == [(lab, colours[lab], 1.5, "-") for lab in labels] + [
             (r"$J = \alpha H + \beta D$", _c("black"), 1.2, "--")]
@@ -387,8 +409,10 @@ def test_moment_figures_style(multi):
     from kltaichi.figures import moment_errors, moments
 
     fig = _quiet(moments, multi)
-    np.testing.assert_allclose(fig.get_size_inches(), [3.5, 4.2])
+    _check_figure_basics(fig, 3.5, 4.2)
     top, bottom = fig.axes
+    for ln in top.lines + bottom.lines:
+        np.testing.assert_allclose(ln.get_xdata(), multi.t)
     assert top.get_shared_x_axes().joined(top, bottom)
     want_top = []
     for name, colour in (("x", "blue"), ("y", "vermillion")):
@@ -404,8 +428,11 @@ def test_moment_figures_style(multi):
     assert _legend_style(top) == (False, 7.0) and top.get_legend()._ncols == 2
     assert _legend_style(bottom) == (False, 7.0) and bottom.get_legend()._ncols == 3
     fig = _quiet(moment_errors, multi)
-    np.testing.assert_allclose(fig.get_size_inches(), [3.5, 2.6])
+    _check_figure_basics(fig, 3.5, 2.6)
     ax, = fig.axes
+    for ln in ax.lines:
+        np.testing.assert_allclose(ln.get_xdata(), multi.t)
+    assert _minor_grid_on(ax)
     assert [_line_style(ln) for ln in ax.lines] == [(r"$\|\mu_d - \mu_P\|$ (length)", _c("blue"), 1.5, "-"),
                                                      (r"$\|\Sigma_d - \Sigma_P\|_F$ (length²)", _c("vermillion"),
                                                       1.5, "-")]
@@ -424,8 +451,9 @@ def test_distance_figure_style(multi, coverage_only):
     for tr, ylabels in ((multi, [r"$\|p_i - c_i^H\|$", r"$\|p_i - c_i^D\|$", r"$\|p_i - \tilde c_i\|$"]),
                         (coverage_only, [r"$\|p_i - c_i^H\|$", r"$\|p_i - \tilde c_i\|$"])):
         fig = _quiet(distances, tr)
-        np.testing.assert_allclose(fig.get_size_inches(), [3.5, 1.7 * len(ylabels) + 0.4])
+        _check_figure_basics(fig, 3.5, 1.7 * len(ylabels) + 0.4)
         axes = fig.axes
+        assert all(_minor_grid_on(ax) for ax in axes)
         assert [ax.get_ylabel() for ax in axes] == [y + " (length)" for y in ylabels]
         assert all(ax.yaxis.label.get_fontsize() == 8 for ax in axes)
         assert all(axes[0].get_shared_x_axes().joined(axes[0], ax) for ax in axes)
@@ -444,8 +472,18 @@ def test_distance_figure_style_for_many_agents():
 
     assert MANY_AGENTS == 20
     tr = simulate(scenario("scale_500", t_end=0.4, agents__count=21))
-    for ax in _quiet(distances, tr).axes:
+    keys = ("dist_cH", "dist_cD", "dist_ct")
+    for key, ax in zip(keys, _quiet(distances, tr).axes):
         band, = ax.collections
+        d = np.maximum(np.asarray(tr.arrays[key]), 1e-12)
+        lo, med, hi = np.percentile(d, [5, 50, 95], axis=1)
+        v = band.get_paths()[0].vertices
+        t = np.asarray(tr.t_agents)
+        for i, ti in enumerate(t):  # the band's outline passes through (t, 5th) and (t, 95th percentile)
+            at = v[np.isclose(v[:, 0], ti)][:, 1]
+            assert np.any(np.isclose(at, lo[i])) and np.any(np.isclose(at, hi[i])), (key, i)
+        np.testing.assert_allclose(ax.lines[0].get_xdata(), t)
+        np.testing.assert_allclose(ax.lines[0].get_ydata(), med)
         assert band.get_label() == "5–95% of agents" and band.get_alpha() == 0.5
         np.testing.assert_allclose(band.get_facecolor()[0][:3], _c("sky"), atol=1e-6)
         assert np.all(band.get_linewidth() == 0)
@@ -470,7 +508,7 @@ def test_snapshot_figure_style(tunnel):
     fig = _quiet(snapshots, tunnel, resolution=64)
     FigureCanvasAgg(fig).draw()  # lays out the tick labels
     x0, x1, y0, y1 = tunnel.scenario.workspace.extent
-    np.testing.assert_allclose(fig.get_size_inches(), [7.0, 7.0 * (y1 - y0) / (x1 - x0) + 0.3])
+    _check_figure_basics(fig, 7.0, 7.0 * (y1 - y0) / (x1 - x0) + 0.3)
     axes = fig.axes
     assert len(axes) == 4
     for i, ax in enumerate(axes):
@@ -577,6 +615,8 @@ def test_write_figures_formats_directories_and_the_robot_figure(multi, tmp_path)
     paths = write_figures(multi, out)
     assert [p.name for p in paths] == [f"{name}.png" for name in FIGURES]
     assert all(p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for p in paths)
+    header = paths[FIGURES.index("indices")].read_bytes()[16:24]  # the PNG's width and height: 3.5 × 2.6 in at 150 dpi
+    assert (int.from_bytes(header[:4], "big"), int.from_bytes(header[4:], "big")) == (525, 390)
     robots = simulate(scenario("robots_50_unicycle", resolution=48, t_end=0.4, agents__count=6))
     paths = write_figures(robots, tmp_path / "r", fmt="pdf")
     assert [p.name for p in paths] == [f"{name}.pdf" for name in FIGURES] + ["safety.pdf"]
