@@ -543,7 +543,7 @@ def test_glyphs_blend_each_character_into_its_cell():
     from kltaichi.render import _Glyphs
 
     g = _Glyphs(20)
-    frame = np.full((60, 400, 3), 200, np.uint8)
+    frame = np.full((100, 400, 3), 200, np.uint8)  # taller than row + 2 glyphs: a wrong row span shows
     text, row, col, colour = "t = 1.5Qe", 7, 11, (10, 40, 90)
     g.draw(frame, text, row, col, colour)
     want = np.full_like(frame, 200)
@@ -621,3 +621,109 @@ def test_trails_against_a_written_out_overlay_synthetic(run8, case):
     expected = (grey * (1 - cover) + np.asarray(TRAIL, np.float32) * cover).astype(np.uint8)
     assert np.abs(img.astype(int) - expected.astype(int)).max() <= 1
     assert (cover > 0.1).sum() > 3
+
+
+def _bare_plot_image(r, k, tint=False):
+    """plot_image(k) with the overlays (ellipses, walls, rings, markers) switched off and the labels computed
+    independently (k-d tree on the pixel centres, y up): what is left is the density shading, the contour
+    lines, the cell boundaries and the tint."""
+    from scipy.spatial import cKDTree
+
+    x0, x1, y0, y1 = r.extent
+    h = (x1 - x0) / r.nx
+    xs = x0 + (np.arange(r.nx) + 0.5) * h
+    ys = y1 - (np.arange(r.ny) + 0.5) * h  # image rows from the top
+    X, Y = np.meshgrid(xs, ys)
+    p = np.asarray(r.tr.positions[k])
+    _, lab = cKDTree(p).query(np.column_stack([X.ravel(), Y.ravel()]))
+    lab = lab.reshape(r.ny, r.nx)
+    r._curve = lambda *a, **kw: None
+    r._stamp = lambda *a, **kw: None
+    if not tint:
+        r.labels = lambda k: lab
+    return r.plot_image(k), X, Y, lab
+
+
+def test_plot_image_layers_written_out(run8):
+    """The frame's background: each pixel shaded by its quantised Mahalanobis² (4096 bins over [0, 40), the
+    'Blues' map at 0.04 + 0.56 exp(−m²/2) of the bin's centre), contour pixels where the 25/50/75 % band changes
+    to the right or below, cell boundaries where the label changes to the right or below."""
+    import matplotlib
+
+    from kltaichi.geometry import confidence_radius2
+    from kltaichi.render import BOUNDARY, TARGET
+
+    r = FrameRenderer(run8, size=(960, 540))
+    k = len(run8.t) // 2
+    img, X, Y, lab = _bare_plot_image(r, k)
+    s = r.steps[k]
+    e = np.stack([X - run8.mu_d[s][0], Y - run8.mu_d[s][1]], axis=-1)
+    m2 = np.einsum("...i,ij,...j->...", e, np.linalg.inv(run8.Sigma_d[s]), e)
+    idx = np.minimum(np.floor(m2 * 4096 / 40.0), 4095).astype(int)
+    centre = (idx + 0.5) * 40.0 / 4096
+    shade = (255.0 * matplotlib.colormaps["Blues"](0.04 + 0.56 * np.exp(-0.5 * centre))[..., :3]).astype(np.uint8)
+    band = np.searchsorted([confidence_radius2(c) for c in (0.25, 0.5, 0.75)], centre)
+    contour = np.zeros(band.shape, bool)
+    contour[:, :-1] |= band[:, :-1] != band[:, 1:]
+    contour[:-1, :] |= band[:-1, :] != band[1:, :]
+    edge = np.zeros(lab.shape, bool)
+    edge[:, :-1] |= lab[:, :-1] != lab[:, 1:]
+    edge[:-1, :] |= lab[:-1, :] != lab[1:, :]
+    drawn_edge = np.all(img == np.asarray(BOUNDARY, np.uint8), axis=-1)
+    assert edge.sum() > 100 and np.sum(drawn_edge != edge) <= 0.01 * edge.sum()
+    contour_colour = (np.asarray(TARGET) * 0.5 + 255 * 0.5).astype(np.uint8)
+    drawn_contour = np.all(img == contour_colour, axis=-1) & ~edge
+    want_contour = contour & ~edge
+    assert want_contour.sum() > 100 and np.sum(drawn_contour != want_contour) <= 0.03 * want_contour.sum()
+    rest = ~edge & ~contour & ~drawn_contour
+    diff = np.abs(img.astype(int) - shade.astype(int)).max(axis=-1)[rest]
+    assert np.mean(diff <= 1) > 0.998 and diff.max() <= 3  # bin edges rounded in float32 by the renderer
+
+
+def test_tinted_cells_written_out(run8):
+    """With tint_cells each cell is blended towards yellow by 0.35 m_i / max_j m_j (the engine's masses, here the
+    reference's), its boundary pixels untinted."""
+    from kltaichi.reference import reference_integrals
+    from kltaichi.render import OKABE_ITO
+
+    k = len(run8.t) - 1
+    plain, *_ = _bare_plot_image(FrameRenderer(run8, size=(640, 360)), k)
+    r = FrameRenderer(run8, size=(640, 360), tint_cells=True)
+    tinted, X, Y, lab = _bare_plot_image(r, k, tint=True)
+    s = r.steps[k]
+    mass = reference_integrals(run8.positions[k], r.extent, r.nx, run8.mu_d[s], run8.Sigma_d[s])["mass"]
+    t = (mass / mass.max())[lab][..., None]
+    edge = np.zeros(lab.shape, bool)
+    edge[:, :-1] |= lab[:, :-1] != lab[:, 1:]
+    edge[:-1, :] |= lab[:-1, :] != lab[1:, :]
+    t = t * ~edge[..., None]
+    want = plain * (1 - 0.35 * t) + np.asarray(OKABE_ITO["yellow"], float) * 0.35 * t
+    inside = ~edge
+    for dy in (-1, 0, 1):  # away from boundaries (where label ties may differ)
+        for dx in (-1, 0, 1):
+            inside &= ~np.roll(np.roll(edge, dy, 0), dx, 1)
+    diff = np.abs(tinted.astype(float) - want)[inside]
+    assert np.mean(diff <= 1.01) > 0.999 and diff.max() <= 2.01
+    assert np.abs(tinted.astype(int) - plain.astype(int))[inside].max() > 30  # the tint is visible
+
+
+def test_curve_pixels_written_out(run8):
+    """_curve: each point's nearest pixel, a thickness × thickness square around it (default 2: offsets 0, 1),
+    every other run of ``dash`` points when dashed."""
+    r = FrameRenderer(run8, size=(640, 360))
+    x0, x1, y0, y1 = r.extent
+    pts = np.column_stack([np.linspace(20.0, 120.0, 60), np.linspace(30.0, 100.0, 60)])
+    rows = (y1 - pts[:, 1]) / (y1 - y0) * r.ny
+    cols = (pts[:, 0] - x0) / (x1 - x0) * r.nx
+    for kwargs, thickness, dash in (({}, 2, 0), ({"thickness": 3}, 3, 0), ({"thickness": 4, "dash": 7}, 4, 7)):
+        got = np.zeros((r.ny, r.nx, 3), np.uint8)
+        r._curve(got, pts, (9, 99, 199), **kwargs)
+        want = np.zeros_like(got)
+        offs = [o - (thickness - 1) // 2 for o in range(thickness)]
+        for q, (row, col) in enumerate(zip(rows, cols)):
+            if dash and (q // dash) % 2:
+                continue
+            for a in offs:
+                for b in offs:
+                    want[int(np.round(row)) + a, int(np.round(col)) + b] = (9, 99, 199)
+        np.testing.assert_array_equal(got, want, err_msg=str(kwargs))
