@@ -727,3 +727,116 @@ def test_curve_pixels_written_out(run8):
                 for b in offs:
                     want[int(np.round(row)) + a, int(np.round(col)) + b] = (9, 99, 199)
         np.testing.assert_array_equal(got, want, err_msg=str(kwargs))
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 17, 400])
+def test_nearest_neighbour_distances_against_a_kd_tree(n):
+    """Each point's distance to its nearest other point, against scipy's k-d tree (inf for a lone point), for
+    clustered points, duplicates and points spread more in y than in x."""
+    from scipy.spatial import cKDTree
+
+    from kltaichi.render import nearest_neighbour_distances
+
+    rng = np.random.default_rng(n)
+    pts = np.column_stack([rng.normal(0.0, 1.0, n), rng.normal(0.0, 30.0, n)])
+    if n > 3:
+        pts[3] = pts[1]  # a duplicate: distance 0 for both
+    got = nearest_neighbour_distances(pts)
+    assert got.dtype == np.float64 and got.shape == (n,)
+    if n == 1:
+        assert got.tolist() == [np.inf]
+        return
+    want = cKDTree(pts).query(pts, k=2)[0][:, 1]
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=0)
+
+
+def test_stamp_clips_at_the_image_borders(run8):
+    """_stamp writes each offset pixel of each point that falls inside the image and nothing else (no wrap-around
+    of negative indices), at all four borders."""
+    r = FrameRenderer(run8, size=(640, 360))
+    img = np.zeros((40, 50, 3), np.uint8)
+    rows = np.array([0.2, 39.4, 20.0, -0.6, 10.0])
+    cols = np.array([0.4, 49.2, -1.0, 25.0, 50.4])
+    dr, dc = np.meshgrid(np.arange(-2, 3), np.arange(-2, 3))
+    r._stamp(img, rows, cols, dr.ravel(), dc.ravel(), (1, 2, 3))
+    want = np.zeros_like(img)
+    for row, col in zip(rows, cols):
+        for a in range(-2, 3):
+            for b in range(-2, 3):
+                rr, cc = int(np.round(row)) + a, int(np.round(col)) + b
+                if 0 <= rr < 40 and 0 <= cc < 50:
+                    want[rr, cc] = (1, 2, 3)
+    np.testing.assert_array_equal(img, want)
+
+
+def _away_from_markers(r, tr, k, shape):
+    """Pixels farther than the largest marker (+3 px) from every agent at row k and every start point."""
+    x0, x1, y0, y1 = r.extent
+    pts = np.vstack([np.asarray(tr.positions[k]), np.asarray(tr.positions[0])])
+    rows = (y1 - pts[:, 1]) / (y1 - y0) * r.ny
+    cols = (pts[:, 0] - x0) / (x1 - x0) * r.nx
+    R, C = np.mgrid[0:shape[0], 0:shape[1]]
+    free = np.ones(shape, bool)
+    for row, col in zip(rows, cols):
+        free &= np.hypot(R - row, C - col) > r.max_marker + 3
+    return free
+
+
+def _ellipse_mask(shape, extent, mean, cov, width_px):
+    """Pixels within ``width_px`` of the 95 % ellipse of (mean, cov), y up, from the Mahalanobis radius along
+    each pixel's direction (an independent parametrisation: x = mean + ρ(θ)(cos θ, sin θ))."""
+    ny, nx = shape
+    x0, x1, y0, y1 = extent
+    h = (x1 - x0) / nx
+    X, Y = np.meshgrid(x0 + (np.arange(nx) + 0.5) * h, y1 - (np.arange(ny) + 0.5) * h)
+    e = np.stack([X - mean[0], Y - mean[1]], axis=-1)
+    dist = np.hypot(e[..., 0], e[..., 1])
+    u = e / np.maximum(dist, 1e-300)[..., None]
+    rho = np.sqrt(-2 * np.log(0.05) / np.einsum("...i,ij,...j->...", u, np.linalg.inv(cov), u))
+    return np.abs(dist - rho) <= width_px * h
+
+
+def test_ellipse_overlays_written_out(run8):
+    """The target's 95 % ellipse drawn solid, max(2, round(H/300)) px thick (4 px at 1080 rows), along its whole
+    length; the agents' 95 % ellipse dashed (on for 24 points, off for 24): about half of it."""
+    from kltaichi.render import AGENTS_ELLIPSE, TARGET
+
+    r = FrameRenderer(run8, size=(1920, 1080))
+    k = len(run8.t) - 1
+    s = r.steps[k]
+    img = r.plot_image(k)
+    free = _away_from_markers(r, run8, k, img.shape[:2])
+    target = np.all(img == np.asarray(TARGET, np.uint8), axis=-1) & free
+    near = _ellipse_mask(target.shape, r.extent, run8.mu_d[s], run8.Sigma_d[s], 2.5)
+    core = _ellipse_mask(target.shape, r.extent, run8.mu_d[s], run8.Sigma_d[s], 0.5) & free
+    assert target.sum() > 500 and target[~near].sum() <= 0.02 * target.sum()  # on the ellipse
+    assert target[core].mean() > 0.97  # the whole ellipse, without gaps
+    # 4 px thick: across the line about 4 pixels are drawn (a 1 or 2 px line would give ~1–2 or fewer)
+    assert 3.3 < target.sum() / core.sum() < 5.0
+    agents = np.all(img == np.asarray(AGENTS_ELLIPSE, np.uint8), axis=-1) & free
+    core_p = _ellipse_mask(agents.shape, r.extent, run8.mu_P[s], run8.Sigma_P[s], 0.5) & free
+    assert agents.sum() > 200 and 0.3 < agents[core_p].mean() < 0.7  # dashed
+
+
+def test_no_agents_ellipse_for_a_singular_formation(run8):
+    """Σ_P singular (or not finite): no agents' ellipse is drawn; a small but regular Σ_P (det < 1) is drawn."""
+    from types import SimpleNamespace
+
+    from kltaichi.render import AGENTS_ELLIPSE
+
+    r = FrameRenderer(run8, size=(640, 360))
+    k = 2
+    s = r.steps[k]
+    free = None
+    for sigma, drawn in ((np.array([[4.0, 2.0], [2.0, 1.0]]), False), (np.full((2, 2), np.nan), False),
+                         (np.array([[0.6, 0.0], [0.0, 0.5]]), True)):
+        arrays = {key: np.asarray(getattr(run8, key)) for key in ("mu_d", "Sigma_d", "mu_P", "positions")}
+        sp = np.array(run8.Sigma_P, float)
+        sp[s] = sigma
+        r.tr = SimpleNamespace(**arrays, Sigma_P=sp, agent_steps=run8.agent_steps, arrays=run8.arrays,
+                               law_positions=None)
+        r.tr.arrays = {key: v for key, v in run8.arrays.items() if key != "law_positions"}
+        img = r.plot_image(k)
+        free = _away_from_markers(r, run8, k, img.shape[:2]) if free is None else free
+        count = (np.all(img == np.asarray(AGENTS_ELLIPSE, np.uint8), axis=-1) & free).sum()
+        assert (count > 10) == drawn, (sigma.tolist(), count)
