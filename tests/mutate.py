@@ -77,7 +77,7 @@ def run_group(name: str, jobs: int, sample: int = 1) -> Path:
     return work
 
 
-def rerun_survivors(name: str, jobs: int) -> Path:
+def rerun_survivors(name: str, jobs: int, sample: int = 0) -> Path:
     """Run again, with the current tests, only the mutants of group ``name`` that survived its last run (and are
     not listed as equivalent). The other verdicts stand: mutmut forgets every verdict of a function whose tests
     sit in an edited test file, and they are put back as they were. That is sound when tests were only added or
@@ -93,7 +93,10 @@ def rerun_survivors(name: str, jobs: int) -> Path:
     shutil.rmtree(work / "tests")
     shutil.copytree(ROOT / "tests", work / "tests", ignore=shutil.ignore_patterns("__pycache__"))
     listed = tomllib.loads((ROOT / "tests" / "equivalent_mutants.toml").read_text())["equivalent"]
-    names = sorted(m for m, state in results(work).items() if state == "survived" and m not in listed)
+    status = results(work)
+    names = sorted(m for m, state in status.items() if state == "survived" and m not in listed)
+    if sample:  # and every K-th of the mutants a stopped run did not reach
+        names += sorted(m for m, state in status.items() if state == "not checked")[::sample]
     if names:
         env = dict(os.environ, KLTAICHI_MUTATE="1", KLTAICHI_ARCH="cpu")
         subprocess.run([sys.executable, "-m", "mutmut", "run", "--max-children", str(jobs), *names], cwd=work,
@@ -157,7 +160,8 @@ def main(argv=None) -> int:
                         help="run only this group (repeatable; default: all)")
     parser.add_argument("--report-only", action="store_true", help="score the last runs without running again")
     parser.add_argument("--rerun-survivors", action="store_true",
-                        help="run only the last run's survivors again, with the current tests (after adding tests)")
+                        help="run only the last run's survivors again, with the current tests (after adding tests); "
+                             "with --sample K also every K-th mutant the last run did not reach")
     parser.add_argument("--survivors", action="store_true", help="list every survivor")
     parser.add_argument("--sample", type=int, default=1, metavar="K",
                         help="run only every K-th mutant of each group, in name order (default 1: all); the "
@@ -168,7 +172,7 @@ def main(argv=None) -> int:
         if args.report_only:
             work = WORK / name
         elif args.rerun_survivors:
-            work = rerun_survivors(name, args.jobs)
+            work = rerun_survivors(name, args.jobs, args.sample if args.sample > 1 else 0)
         else:
             work = run_group(name, args.jobs, args.sample)
         status.update(results(work))
