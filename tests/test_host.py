@@ -500,10 +500,10 @@ def test_snapshot_figure_style(tunnel):
     the agents' 95 % ellipse dashed vermillion (1.4 pt), the walls (2 pt, one legend entry), hollow black start
     rings and vermillion triangles for the agents; 8 pt axis labels on the outer panels; one frameless 7 pt
     legend in 4 columns below."""
-    from kltaichi.figures import snapshots
-    from kltaichi.geometry import confidence_radius2
-
     from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    from kltaichi.figures import snapshot_rows, snapshots
+    from kltaichi.geometry import confidence_radius2
 
     fig = _quiet(snapshots, tunnel, resolution=64)
     FigureCanvasAgg(fig).draw()  # lays out the tick labels
@@ -541,9 +541,28 @@ def test_snapshot_figure_style(tunnel):
         assert (ax.get_xlabel() == "x (length units)") == (i >= 2) and (ax.get_ylabel() == "y (length units)") == (i % 2 == 0)
         if ax.get_xlabel():
             assert ax.xaxis.label.get_fontsize() == 8
+        if ax.get_ylabel():
+            assert ax.yaxis.label.get_fontsize() == 8
+        # the layers' data: ellipses on their 95 % contours, start rings at the start, black-edged triangles
+        row = snapshot_rows(tunnel)[i]
+        s = tunnel.agent_steps[row]
+        by_label = {ln.get_label(): ln for ln in ax.lines}
+        for label, mean, cov in (("target 95% ellipse", tunnel.mu_d[s], tunnel.Sigma_d[s]),
+                                 ("agents' 95% ellipse", tunnel.mu_P[s], tunnel.Sigma_P[s])):
+            v = np.asarray(by_label[label].get_xydata()) - mean
+            m2 = np.einsum("ki,ij,kj->k", v, np.linalg.inv(cov), v)
+            np.testing.assert_allclose(m2, confidence_radius2(0.95), rtol=1e-9, err_msg=label)
+        np.testing.assert_allclose(start.get_offsets(), tunnel.positions[0])
+        np.testing.assert_allclose(agents.get_offsets(), tunnel.positions[row])
+        assert len(agents.get_paths()[0].vertices) <= 5  # a triangle, not the default circle
+        np.testing.assert_allclose(agents.get_edgecolor()[0][:3], 0.0)
     legend, = fig.legends
     assert not legend.get_frame_on() and legend._ncols == 4 and legend.get_texts()[0].get_fontsize() == 7
-    assert [t.get_text() for t in legend.get_texts()][:2] == ["walls", "target 95% ellipse"]
+    assert [t.get_text() for t in legend.get_texts()] == ["walls", "target 95% ellipse", "agents' 95% ellipse",
+                                                          "start points", "agents"]
+    box = legend.get_window_extent()
+    assert all(box.y1 <= ax.get_window_extent().y0 + 1 for ax in axes)  # below the panels, centred
+    assert abs((box.x0 + box.x1) / 2 - fig.bbox.width / 2) < 0.05 * fig.bbox.width
 
 
 def test_snapshot_layers_against_independent_labels_and_contours(multi):
@@ -572,6 +591,7 @@ def test_snapshot_layers_against_independent_labels_and_contours(multi):
         data = image.get_array()
         assert data.shape == (ny, nx) and image.origin == "lower" and image.norm.vmin == 0
         shown = ~np.ma.getmaskarray(data) & (np.ma.getdata(data) > 0)
+        assert np.array_equal(np.ma.getmaskarray(data), ~np.ma.getdata(data).astype(bool))  # only edges shown
         # ties between two agents at a pixel centre may go either way: allow a few pixels
         assert np.sum(shown != edges) <= 0.002 * edges.size and shown.sum() > 50
         s = multi.agent_steps[k]
