@@ -644,7 +644,20 @@ def _bare_plot_image(r, k, tint=False):
     return r.plot_image(k), X, Y, lab
 
 
-def test_plot_image_layers_written_out(run8):
+@pytest.fixture(scope="module")
+def tilted():
+    """A short run towards a correlated target (ρ = 0.6), so that the Mahalanobis cross term matters."""
+    with open(SCENARIOS / "thesis_5_2_1_multi.toml", "rb") as f:
+        d = tomllib.load(f)
+    d["workspace"]["resolution"] = 100
+    d["time"]["t_end"] = 1.0
+    d["target"]["start"]["rho"] = 0.6
+    d["target"]["end"]["rho"] = 0.5
+    return simulate(scenario_from_dict(d))
+
+
+@pytest.mark.parametrize("fixture", ["run8", "tilted"])
+def test_plot_image_layers_written_out(request, fixture):
     """The frame's background: each pixel shaded by its quantised Mahalanobis² (4096 bins over [0, 40), the
     'Blues' map at 0.04 + 0.56 exp(−m²/2) of the bin's centre), contour pixels where the 25/50/75 % band changes
     to the right or below, cell boundaries where the label changes to the right or below."""
@@ -653,6 +666,7 @@ def test_plot_image_layers_written_out(run8):
     from kltaichi.geometry import confidence_radius2
     from kltaichi.render import BOUNDARY, TARGET
 
+    run8 = request.getfixturevalue(fixture)
     r = FrameRenderer(run8, size=(960, 540))
     k = len(run8.t) // 2
     img, X, Y, lab = _bare_plot_image(r, k)
@@ -704,6 +718,10 @@ def test_tinted_cells_written_out(run8):
             inside &= ~np.roll(np.roll(edge, dy, 0), dx, 1)
     diff = np.abs(tinted.astype(float) - want)[inside]
     assert np.mean(diff <= 1.01) > 0.999 and diff.max() <= 2.01
+    from kltaichi.render import BOUNDARY
+
+    on_edges = np.all(tinted == np.asarray(BOUNDARY, np.uint8), axis=-1)
+    assert on_edges.sum() > 0.9 * np.all(plain == np.asarray(BOUNDARY, np.uint8), axis=-1).sum() > 50
     assert np.abs(tinted.astype(int) - plain.astype(int))[inside].max() > 30  # the tint is visible
 
 
@@ -816,6 +834,13 @@ def test_ellipse_overlays_written_out(run8):
     agents = np.all(img == np.asarray(AGENTS_ELLIPSE, np.uint8), axis=-1) & free
     core_p = _ellipse_mask(agents.shape, r.extent, run8.mu_P[s], run8.Sigma_P[s], 0.5) & free
     assert agents.sum() > 200 and 0.3 < agents[core_p].mean() < 0.7  # dashed
+    assert 3.3 < agents.sum() / agents[core_p].sum() < 5.0  # as thick as the target's
+    small = FrameRenderer(run8, size=(640, 360))  # max(2, round(H/300)) = 2 px below 450 rows
+    img = small.plot_image(k)
+    free = _away_from_markers(small, run8, k, img.shape[:2])
+    target = np.all(img == np.asarray(TARGET, np.uint8), axis=-1) & free
+    core = _ellipse_mask(target.shape, small.extent, run8.mu_d[s], run8.Sigma_d[s], 0.5) & free
+    assert 1.5 < target.sum() / core.sum() < 2.8
 
 
 def test_no_agents_ellipse_for_a_singular_formation(run8):
@@ -840,3 +865,44 @@ def test_no_agents_ellipse_for_a_singular_formation(run8):
         free = _away_from_markers(r, run8, k, img.shape[:2]) if free is None else free
         count = (np.all(img == np.asarray(AGENTS_ELLIPSE, np.uint8), axis=-1) & free).sum()
         assert (count > 10) == drawn, (sigma.tolist(), count)
+
+
+def test_trails_from_the_second_row_and_walls_and_law_points():
+    """Trails are drawn from the second record row on; a corridor's walls are drawn (thick + 1 px, WALL colour)
+    along the corridor's walls; for unicycles the cells drawn are those of the points the law steered."""
+    from kltaichi.render import WALL
+
+    fast = tiny_run(t_end=0.6)
+    with_trails = FrameRenderer(fast, size=(640, 360), trails=True).plot_image(1)
+    without = FrameRenderer(fast, size=(640, 360)).plot_image(1)
+    assert (np.abs(with_trails.astype(int) - without.astype(int)).sum(axis=-1) > 30).sum() > 3
+    tunnel_run = tiny_run("thesis_5_2_2_tunnel", t_end=0.4)
+    r = FrameRenderer(tunnel_run, size=(640, 360))
+    img = r.plot_image(0)
+    drawn = np.all(img == np.asarray(WALL, np.uint8), axis=-1)
+    x0, x1, y0, y1 = r.extent
+    walls = np.vstack(tunnel_run.scenario.geometry.corridor().walls(samples_per_unit=8.0))
+    rows = (y1 - walls[:, 1]) / (y1 - y0) * r.ny
+    cols = (walls[:, 0] - x0) / (x1 - x0) * r.nx
+    inside = (rows >= 0) & (rows < r.ny) & (cols >= 0) & (cols < r.nx)
+    hit = drawn[np.clip(np.round(rows).astype(int), 0, r.ny - 1), np.clip(np.round(cols).astype(int), 0, r.nx - 1)]
+    assert inside.sum() > 100 and hit[inside].mean() > 0.9
+    R, C = np.nonzero(drawn)
+    d = np.min(np.hypot(R[:, None] - rows[None, inside], C[:, None] - cols[None, inside]), axis=1)
+    thick = max(2, round(r.layout.height / 300)) + 1
+    assert d.max() <= thick  # on the walls
+    per_unit = drawn.sum() / (inside.sum() / 8.0 * r.px_per_unit)  # pixels per pixel of wall length
+    assert thick - 0.8 < per_unit < thick + 1.5
+
+
+def test_unicycle_cells_are_those_of_the_law_points(robots3):
+    from scipy.spatial import cKDTree
+
+    r = FrameRenderer(robots3, size=(640, 360))
+    law = np.asarray(robots3.law_positions[0])
+    assert np.abs(law - np.asarray(robots3.positions[0])).max() > 0.5
+    x0, x1, y0, y1 = r.extent
+    h = (x1 - x0) / r.nx
+    X, Y = np.meshgrid(x0 + (np.arange(r.nx) + 0.5) * h, y1 - (np.arange(r.ny) + 0.5) * h)
+    _, lab = cKDTree(law).query(np.column_stack([X.ravel(), Y.ravel()]))
+    assert np.mean(r.labels(0) == lab.reshape(r.ny, r.nx)) > 0.999
