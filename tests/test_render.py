@@ -261,15 +261,7 @@ def test_robots_are_drawn_to_scale_with_their_heading():
     (here independently: x right, y up), with a heading line from the centre towards θ."""
     from kltaichi.render import AGENT_EDGE
 
-    with open(SCENARIOS / "robots_50_unicycle.toml", "rb") as f:
-        d = tomllib.load(f)
-    d["workspace"]["resolution"] = 100
-    d["time"]["t_end"] = 0.2
-    d["agents"] = {"positions": [[30.0, 40.0], [100.0, 110.0], [120.0, 30.0]]}
-    d["law"]["beta"] = 0.0
-    d["robots"].update(radius=3.0, heading=[0.0, 1.5707963267948966, 3.141592653589793])
-    d["safety"] = {"filter": "none"}
-    tr = simulate(scenario_from_dict(d))
+    tr = _three_robots(3.0, heading=[0.0, 1.5707963267948966, 3.141592653589793], lookahead=1.0)
     r = FrameRenderer(tr, size=(1280, 720))
     img = r.plot_image(0)
     ny, nx = img.shape[:2]
@@ -471,14 +463,16 @@ def test_a_failing_encoder_raises_its_error_and_leaves_no_file(run8, tmp_path, m
     assert list(tmp_path.iterdir()) == []
 
 
-def _three_robots(radius):
+def _three_robots(radius, heading=(0.3, 2.0, -2.6), lookahead=None):
+    """Three unicycle robots of ``radius`` at fixed places and headings, a 0.2 s run without a filter."""
     with open(SCENARIOS / "robots_50_unicycle.toml", "rb") as f:
         d = tomllib.load(f)
     d["workspace"]["resolution"] = 100
     d["time"]["t_end"] = 0.2
     d["agents"] = {"positions": [[30.0, 40.0], [100.0, 110.0], [120.0, 30.0]]}
     d["law"]["beta"] = 0.0
-    d["robots"].update(radius=radius, lookahead=min(1.0, radius), heading=[0.3, 2.0, -2.6])
+    d["robots"].update(radius=radius, lookahead=min(1.0, radius) if lookahead is None else lookahead,
+                       heading=list(heading))
     d["safety"] = {"filter": "none"}
     return simulate(scenario_from_dict(d))
 
