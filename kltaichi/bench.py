@@ -344,9 +344,10 @@ ROBOT_SCENARIOS = ("robots_50_unicycle", "thesis_5_2_2_tunnel_robots", "scale_50
 
 
 def _scenario_path(name: str):
+    """A .toml path as given, or a scenario's name under scenarios/."""
     from pathlib import Path
 
-    return Path(__file__).resolve().parents[1] / "scenarios" / f"{name}.toml"
+    return Path(name) if name.endswith(".toml") else Path(__file__).resolve().parents[1] / "scenarios" / f"{name}.toml"
 
 
 def _without_radius(scenario):
@@ -426,7 +427,7 @@ def bench_thesis(names, repeats: int, out=sys.stdout):
 
     from kltaichi import backend
 
-    paths = [Path(name) if name.endswith(".toml") else _scenario_path(name) for name in names]
+    paths = [_scenario_path(name) for name in names]
     for name, path in zip(names, paths):
         if not path.is_file():
             raise FileNotFoundError(f"--scenarios: no scenario {name!r} (looked for {path})")
@@ -490,11 +491,11 @@ def bench_run(scenario_path, overrides, steps: int | None, reference_states: int
     if steps is not None:
         scenario = scenario.with_overrides(t_end=steps * scenario.time.dt)
     ws = scenario.workspace
-    n = len(scenario.initial_positions())
+    p0 = scenario.initial_positions()
+    n = len(p0)
     # warm-up on a grid of its own (kernels are shared; this run's grid starts cold, as in `kltaichi run`):
     # every labelling method and both rules, so that no kernel is built inside the timing
     warm = VoronoiGrid(ws.extent, ws.resolution, quadrature=ws.quadrature)
-    p0 = scenario.initial_positions()
     target0 = scenario.schedule().at(0.0)
     for method in ("brute", "jfa-full", "jfa-warm-1"):
         for rule in ("subpixel", "midpoint"):
@@ -568,6 +569,7 @@ def bench_run(scenario_path, overrides, steps: int | None, reference_states: int
         print(f"  reference (k-d tree labels + bincount midpoint sums) on {len(picks)} states of this run: "
               f"{ref:.1f} ms; the engine's midpoint rule on the same states {mid:.2f} ms → {ref / mid:.1f}×; "
               f"its {ws.quadrature} rule in the run {engine:.2f} ms → {ref / engine:.1f}×", file=out)
+
 
 def _size(text: str):
     try:
@@ -680,13 +682,11 @@ def run(args) -> int:
     if args.what == "run":
         from kltaichi.scenario import ScenarioError
 
-        path = args.scenario
-        if path is None:
+        if args.scenario is None:
             print("kltaichi bench: error: run needs a SCENARIO (a .toml file or a name under scenarios/)",
                   file=sys.stderr)
             return 2
-        if not path.endswith(".toml"):
-            path = str(_scenario_path(path))
+        path = str(_scenario_path(args.scenario))
         if args.steps is not None and (len(args.steps) != 1 or args.steps[0] < 1):
             print("kltaichi bench: error: --steps for run takes one number of steps ≥ 1", file=sys.stderr)
             return 2

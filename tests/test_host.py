@@ -281,12 +281,6 @@ def _quiet(fn, *args, **kwargs):
         return fn(*args, **kwargs)
 
 
-def _okabe(name):
-    from kltaichi.render import OKABE_ITO
-
-    return tuple(c / 255.0 for c in OKABE_ITO[name])
-
-
 def _line_style(line):
     return (line.get_label(), tuple(np.round(matplotlib_rgb(line.get_color()), 6)), line.get_linewidth(),
             line.get_linestyle())
@@ -310,22 +304,21 @@ def _check_safety_style(fig, radius, filter_name):
     top, middle, bottom = fig.axes
     _check_figure_basics(fig, 3.5, 5.0)
     assert top.get_shared_x_axes().joined(top, middle) and top.get_shared_x_axes().joined(top, bottom)
-    r6 = lambda name: tuple(np.round(_okabe(name), 6))  # noqa: E731
     if radius > 0:
-        assert [_line_style(ln) for ln in top.lines] == [("closest pair / 2r", r6("blue"), 1.0, "-"),
-                                                          ("contact (2r)", r6("vermillion"), 1.0, "--")]
+        assert [_line_style(ln) for ln in top.lines] == [("closest pair / 2r", _c("blue"), 1.0, "-"),
+                                                          ("contact (2r)", _c("vermillion"), 1.0, "--")]
     else:
-        assert [_line_style(ln) for ln in top.lines] == [("closest pair", r6("blue"), 1.0, "-")]
-    assert [_line_style(ln) for ln in middle.lines] == [("largest", r6("vermillion"), 0.8, "-"),
-                                                         ("mean", r6("blue"), 1.0, "-")]
+        assert [_line_style(ln) for ln in top.lines] == [("closest pair", _c("blue"), 1.0, "-")]
+    assert [_line_style(ln) for ln in middle.lines] == [("largest", _c("vermillion"), 0.8, "-"),
+                                                         ("mean", _c("blue"), 1.0, "-")]
     t = top.lines[0].get_xdata()
     for ax in (top, middle, bottom):  # every series against the record's times
         for ln in ax.lines:
             if ln.get_label() != "contact (2r)":
                 np.testing.assert_allclose(ln.get_xdata(), t)
-    assert [_line_style(ln) for ln in bottom.lines] == [("collisions (pairs)", r6("vermillion"), 1.0, "-"),
-                                                         ("boundary violations", r6("orange"), 1.0, "-"),
-                                                         ("actuator saturations", r6("green"), 1.0, "-")]
+    assert [_line_style(ln) for ln in bottom.lines] == [("collisions (pairs)", _c("vermillion"), 1.0, "-"),
+                                                         ("boundary violations", _c("orange"), 1.0, "-"),
+                                                         ("actuator saturations", _c("green"), 1.0, "-")]
     assert middle.get_ylabel() == r"$\|u_i - u_i^0\|$ (length/s)" and middle.yaxis.label.get_fontsize() == 8
     assert bottom.get_ylabel() == "per step"
     for ax in (top, middle, bottom):
@@ -378,6 +371,18 @@ def _minor_grid_on(ax):
     return bool(ticks) and all(t.gridline.get_visible() for t in ticks)
 
 
+def _log_figure_axes(fn, tr, width, height):
+    """The one axes of a time-series figure, after the checks all of them share: the size, 150 dpi, constrained
+    layout, every series against the record's times, major and minor grids on the log axis."""
+    fig = _quiet(fn, tr)
+    _check_figure_basics(fig, width, height)
+    ax, = fig.axes
+    for ln in ax.lines:
+        np.testing.assert_allclose(ln.get_xdata(), tr.t)
+    assert _minor_grid_on(ax)
+    return ax
+
+
 def test_indices_figure_style(multi, coverage_only, kl_only):
     """3.5 × 2.6 in; αH green, βD vermillion (each only when its weight is positive, also below 1), J black
     dashed 1.2 pt, all against the record's t; t (s) against 'index value' on a log axis; a frameless 8 pt
@@ -389,12 +394,7 @@ def test_indices_figure_style(multi, coverage_only, kl_only):
                        (kl_only, [r"$\beta D$"]), (small, [r"$\alpha H$", r"$\beta D$"])):
         assert (tr.scenario.law.alpha > 0, tr.scenario.law.beta > 0) == (r"$\alpha H$" in labels,
                                                                           r"$\beta D$" in labels)
-        fig = _quiet(indices, tr)
-        _check_figure_basics(fig, 3.5, 2.6)
-        ax, = fig.axes
-        for ln in ax.lines:
-            np.testing.assert_allclose(ln.get_xdata(), tr.t)
-        assert _minor_grid_on(ax)
+        ax = _log_figure_axes(indices, tr, 3.5, 2.6)
         colours = {r"$\alpha H$": _c("green"), r"$\beta D$": _c("vermillion")}
         assert [_line_style(ln) for ln in ax.lines] == [(lab, colours[lab], 1.5, "-") for lab in labels] + [
             (r"$J = \alpha H + \beta D$", _c("black"), 1.2, "--")]
@@ -427,16 +427,10 @@ def test_moment_figures_style(multi):
     assert bottom.get_xlabel() == "t (s)"
     assert _legend_style(top) == (False, 7.0) and top.get_legend()._ncols == 2
     assert _legend_style(bottom) == (False, 7.0) and bottom.get_legend()._ncols == 3
-    fig = _quiet(moment_errors, multi)
-    _check_figure_basics(fig, 3.5, 2.6)
-    ax, = fig.axes
-    for ln in ax.lines:
-        np.testing.assert_allclose(ln.get_xdata(), multi.t)
-    assert _minor_grid_on(ax)
+    ax = _log_figure_axes(moment_errors, multi, 3.5, 2.6)
     assert [_line_style(ln) for ln in ax.lines] == [(r"$\|\mu_d - \mu_P\|$ (length)", _c("blue"), 1.5, "-"),
                                                      (r"$\|\Sigma_d - \Sigma_P\|_F$ (length²)", _c("vermillion"),
                                                       1.5, "-")]
-    np.testing.assert_allclose(ax.lines[0].get_xdata(), multi.t)
     assert (ax.get_xlabel(), ax.get_ylabel(), ax.get_yscale()) == ("t (s)", "error", "log")
     assert _legend_style(ax) == (False, 8.0) and _grid_alpha(ax) == 0.25
 
