@@ -197,7 +197,8 @@ class VoronoiGrid(LabellingMixin, MethodChoiceMixin):
             raise GridInputError(f"method must be 'brute', 'jfa-full' or 'jfa-warm-<s>', got {method!r}")
         kpos = pos.astype(self._real_np, copy=False).reshape(-1)  # flat x0, y0, x1, y1, ...
         t0 = time.perf_counter()
-        self._label(kpos, n, mode, first)
+        buckets = self._buckets(pos) if mode == "brute" or quadrature == "subpixel" else None
+        self._label(kpos, n, mode, first, buckets)
         self._labelled_n = n
         self._labelled_positions = pos.copy()
         ti.sync()
@@ -212,7 +213,6 @@ class VoronoiGrid(LabellingMixin, MethodChoiceMixin):
         if quadrature == "midpoint":
             k["midpoint_integrals"](*shared, self._out, self._nblocks)
         else:
-            buckets = self._buckets(pos)
             if self._cuts is None:
                 self._cuts = ti.ndarray(ti.i32, self.nx * self.ny)
             k["subpixel_integrals"](*shared, self._cuts, self._cut_count, *buckets, self._overflow, self._out,

@@ -44,6 +44,8 @@ def labelling_kernels(real) -> dict:
     t = kernel_types(real)
     ti, ivec, rvec, kvec, key_t, key_empty = t.ti, t.ivec, t.rvec, t.kvec, t.key_t, t.key_empty
     big, dist2, seed_pixel = t.big, t.dist2, t.seed_pixel
+    # relative slack of the bucket searches' bounds: they only ever admit more buckets than needed
+    slack = 1e-9 if real == ti.f64 else 1e-4
 
     @ti.kernel
     def fill_ints(values: ivec, value: ti.i32, size: ti.i32):
@@ -257,31 +259,136 @@ def labelling_kernels(real) -> dict:
                     ti.atomic_add(changed[0], 1)
 
     @ti.func
-    def lower_bound(sx: ti.template(), n: ti.i32, x: real) -> ti.i32:
-        """First index k with sx[k] >= x in the sorted array sx[0:n]."""
-        lo, hi = 0, n
-        while lo < hi:
-            mid = (lo + hi) // 2
-            if sx[mid] < x:
-                lo = mid + 1
-            else:
-                hi = mid
-        return lo
+    def bucket_of(v: real, lo: real, side: real, count: ti.i32) -> ti.i32:
+        """The bucket index of coordinate v along one axis, clamped to [0, count)."""
+        return ti.cast(ti.max(0.0, ti.min(count - 1.0, ti.floor((v - lo) / side))), ti.i32)
+
+    @ti.func
+    def axis_gap(v: real, lo: real, hi: real) -> real:
+        """Distance from v to the interval [lo, hi] (0 inside it)."""
+        return ti.max(0.0, ti.max(lo - v, v - hi))
+
+    @ti.func
+    def ring_seed(pos: ti.template(), bstart: ti.template(), bids: ti.template(), x: real, y: real, nbx: ti.i32,
+                  nby: ti.i32, bx0: real, by0: real, bside: real):
+        """Some agent near (x, y) and its squared distance (an upper bound for the nearest one): the
+        nearest agent of the first non-empty ring of buckets around the bucket of (x, y), clamped."""
+        ci = bucket_of(x, bx0, bside, nbx)
+        cj = bucket_of(y, by0, bside, nby)
+        best = -1
+        bd = big
+        r = 0
+        while best < 0:
+            for dj in range(-r, r + 1):
+                bj = cj + dj
+                if 0 <= bj < nby:
+                    step = 1
+                    if dj != -r and dj != r:
+                        step = ti.max(2 * r, 1)  # inner rows of the ring: only its two side columns
+                    di = -r
+                    while di <= r:
+                        bi = ci + di
+                        if 0 <= bi < nbx:
+                            bk = bj * nbx + bi
+                            for s in range(bstart[bk], bstart[bk + 1]):
+                                a = bids[s]
+                                d = dist2(pos, a, x, y)
+                                if d < bd or (d == bd and a < best):
+                                    best = a
+                                    bd = d
+                        di += step
+            r += 1
+        return best, bd
+
+    @ti.func
+    def nearest_agent(pos: ti.template(), bstart: ti.template(), bids: ti.template(), x: real, y: real,
+                      best: ti.i32, bd: real, nbx: ti.i32, nby: ti.i32, bx0: real, by0: real, bside: real):
+        """The agent nearest (x, y), ties to the lowest index, given an agent ``best`` at squared distance
+        ``bd``: the bucket rows outward from y's, each over the columns within √(bd − gap_y²) of x, with
+        bd the best so far (so the disc shrinks as nearer agents are found)."""
+        cj = bucket_of(y, by0, bside, nby)
+        for side in range(2):  # rows cj, cj + 1, ... then cj − 1, cj − 2, ...
+            bj = cj if side == 0 else cj - 1
+            while 0 <= bj < nby:
+                gy = axis_gap(y, by0 + bj * bside, by0 + (bj + 1) * bside)
+                if gy * gy > bd * (1.0 + 2.0 * slack):
+                    break
+                half = ti.sqrt(ti.max(bd - gy * gy, 0.0) + 2.0 * slack * bd)
+                for bi in range(bucket_of(x - half, bx0, bside, nbx), bucket_of(x + half, bx0, bside, nbx) + 1):
+                    bk = bj * nbx + bi
+                    for s in range(bstart[bk], bstart[bk + 1]):
+                        a = bids[s]
+                        d = dist2(pos, a, x, y)
+                        if d < bd or (d == bd and a < best):
+                            best = a
+                            bd = d
+                bj += 1 if side == 0 else -1
+        return best, bd
+
+    @ti.func
+    def first_crossing(pos: ti.template(), bstart: ti.template(), bids: ti.template(), b: ti.i32, bd: real,
+                       x: real, y: real, xg: real, margin: real, nbx: ti.i32, nby: ti.i32, bx0: real, by0: real,
+                       bside: real) -> real:
+        """The first x' in [x, xg] where an agent becomes nearer than b (nearest at x, squared distance bd)
+        along the row, or ``big`` if none does. Only agents with p_ax > p_bx can (the difference of
+        squared distances has slope −2(p_ax − p_bx)), at x + (d_a − d_b)/(2(p_ax − p_bx)). One that is
+        nearer than b at a point z of [x, xe] lies within ‖z − p_b‖ ≤ ‖(xe, y) − p_b‖ of z (convex along
+        the row, largest at an end): the bucket rows are searched outward from y over that band, and xe
+        shrinks to each crossing found, which keeps the first one in the band."""
+        bx = pos[2 * b]
+        by = pos[2 * b + 1]
+        crossing = big
+        xe = xg
+        dg2 = ((xe - bx) * (xe - bx) + (y - by) * (y - by)) * (1.0 + 2.0 * slack) + margin * margin
+        cj = bucket_of(y, by0, bside, nby)
+        for side in range(2):
+            bj = cj if side == 0 else cj - 1
+            while 0 <= bj < nby:
+                gy = axis_gap(y, by0 + bj * bside, by0 + (bj + 1) * bside)
+                if gy * gy > dg2:
+                    break
+                half = ti.sqrt(dg2 - gy * gy)
+                bi = bucket_of(ti.max(bx, x - half), bx0, bside, nbx)
+                while bi < nbx and bx0 + bi * bside <= xe + half:
+                    bk = bj * nbx + bi
+                    for s in range(bstart[bk], bstart[bk + 1]):
+                        a = bids[s]
+                        gap = pos[2 * a] - bx
+                        if gap > 0.0:
+                            xa = x + (dist2(pos, a, x, y) - bd) / (2.0 * gap)
+                            if xa < crossing:
+                                crossing = xa
+                                if xa < xe:  # a shorter stretch: a narrower band from here on
+                                    xe = ti.max(xa, x)
+                                    dg2 = ((xe - bx) * (xe - bx) + (y - by) * (y - by)) * (1.0 + 2.0 * slack) \
+                                        + margin * margin
+                                    half = ti.sqrt(ti.max(dg2 - gy * gy, 0.0))
+                    bi += 1
+                bj += 1 if side == 0 else -1
+        return crossing
 
     @ti.kernel
-    def brute_labels(labels: ivec, sx: rvec, sy: rvec, sid: ivec, rank: ivec, n: ti.i32, nx: ti.i32, ny: ti.i32,
-                     x0: real, y0: real, h: real, margin: real):
-        """Exact nearest-agent labels by a sweep along each row, over the agents sorted by x.
+    def brute_labels(labels: ivec, pos: rvec, bstart: ivec, bids: ivec, nbx: ti.i32, nby: ti.i32, bx0: real,
+                     by0: real, bside: real, nx: ti.i32, ny: ti.i32, x0: real, y0: real, h: real, margin: real):
+        """Exact nearest-agent labels by a sweep along each row, over a uniform bucket grid of the agents.
 
-        At a rescan pixel q = (x, y) the nearest agent b is found exactly by scanning the x-sorted agents
-        outward from x until |p_ax − x|² exceeds the best squared distance (no farther agent can be
-        nearer; ties go to the lowest index). Along the row, ‖q − p_a‖² − ‖q − p_b‖² is linear in x
-        with slope −2(p_ax − p_bx), so b stays nearest until the first crossing
-        X = min over agents with p_ax > p_bx of x + (d_a − d_b)/(2(p_ax − p_bx)); the crossing with a
-        is at least p_bx + g/2 − (p_by − y)²/(2g), g = p_ax − p_bx, which grows with g, so the scan to
-        the right in x order stops once that bound passes X. The next exact scan is at the first pixel
-        with x ≥ X − margin. Cost per row: nx plus, per label change, the agents in a strip about as
-        wide as the cell, instead of n·nx for the plain brute force.
+        At a rescan pixel q = (x, y) the nearest agent b is found exactly: from the previous pixel's agent
+        (or, at a row's start, the nearest agent of the first non-empty ring of buckets), every bucket
+        within the current best distance is scanned (:func:`nearest_agent`; ties to the lowest index).
+        Along the row, ‖q − p_a‖² − ‖q − p_b‖² is linear in x with slope −2(p_ax − p_bx), so only agents
+        with p_ax > p_bx can take over, at X_a = x + (d_a − d_b)/(2(p_ax − p_bx)). The first crossing is
+        searched over a guessed stretch [x, X_g], X_g = max(x, p_bx) + √d_b + h (about the cell's far
+        side): an agent that is nearer than b at some point z of it lies within ‖z − p_b‖ ≤ D_g =
+        ‖(X_g, y) − p_b‖ of z (‖z − p_b‖ is convex along the row, largest at an end), so the buckets
+        within D_g of the stretch hold it. If the nearest crossing found is before X_g, it is exact;
+        otherwise b holds the whole stretch. The next exact scan is at the first pixel with x ≥ X − margin
+        (or ≥ X_g). Cost per row: nx plus, per label change, the agents of a dozen buckets about a cell
+        wide, whatever n and however clustered the agents are (the buckets hold about one agent each
+        over the agents' bounding box).
+
+        Parallel structure: one thread per row here (ny threads, enough for the CPU's cores). On CUDA,
+        one thread per row segment of ~64 pixels, each starting with a ring seed, gives the tens of
+        thousands of threads a GPU needs; the threads of a warp read neighbouring buckets.
         """
         for j in range(ny):
             y = y0 + (j + 0.5) * h
@@ -291,47 +398,18 @@ def labelling_kernels(real) -> dict:
             while i < nx:
                 x = x0 + (i + 0.5) * h
                 if x >= next_scan:
-                    # nearest agent: outward scan in x order from x
-                    k0 = lower_bound(sx, n, x)
                     bd = big
-                    if best >= 0:  # the previous nearest is a good first bound
-                        r = rank[best]
-                        bd = (sx[r] - x) * (sx[r] - x) + (sy[r] - y) * (sy[r] - y)
-                    left, right = k0 - 1, k0
-                    while left >= 0 or right < n:
-                        dl = big
-                        if left >= 0:
-                            dl = (x - sx[left]) * (x - sx[left])
-                        dr = big
-                        if right < n:
-                            dr = (sx[right] - x) * (sx[right] - x)
-                        if dl > bd and dr > bd:
-                            break
-                        m = right
-                        if dl < dr:
-                            m = left
-                            left -= 1
-                        else:
-                            right += 1
-                        d = (sx[m] - x) * (sx[m] - x) + (sy[m] - y) * (sy[m] - y)
-                        a = sid[m]
-                        if d < bd or (d == bd and (best < 0 or a < best)):
-                            best = a
-                            bd = d
-                    # next crossing: agents to the right of b in x order
-                    rb = rank[best]
-                    bx, by = sx[rb], sy[rb]
-                    crossing = big
-                    m = rb + 1
-                    while m < n:
-                        gap = sx[m] - bx
-                        if gap > 0.0:
-                            if bx + 0.5 * gap - (by - y) * (by - y) / (2.0 * gap) > crossing:
-                                break
-                            da = (sx[m] - x) * (sx[m] - x) + (sy[m] - y) * (sy[m] - y)
-                            crossing = ti.min(crossing, x + (da - bd) / (2.0 * gap))
-                        m += 1
+                    if best >= 0:
+                        bd = dist2(pos, best, x, y)
+                    else:
+                        best, bd = ring_seed(pos, bstart, bids, x, y, nbx, nby, bx0, by0, bside)
+                    best, bd = nearest_agent(pos, bstart, bids, x, y, best, bd, nbx, nby, bx0, by0, bside)
+                    xg = ti.max(x, pos[2 * best]) + ti.sqrt(bd) + h  # about the cell's far side
+                    crossing = first_crossing(pos, bstart, bids, best, bd, x, y, xg, margin, nbx, nby, bx0, by0,
+                                              bside)
                     next_scan = crossing - margin
+                    if crossing > xg:
+                        next_scan = xg
                 # b holds every pixel up to the next one with x ≥ next_scan: find it (estimated, then
                 # checked with the same x as above) and fill the run in one tight loop
                 stop = nx
@@ -409,17 +487,15 @@ class LabellingMixin:
         delta = float(np.sqrt(np.max(np.sum((positions - self._prev_positions) ** 2, axis=1))))
         return 2.0 * delta * self._prev_reach_factor / self.h + 1.0
 
-    def _label(self, pos: np.ndarray, n: int, mode: str, first: int) -> None:
+    def _label(self, pos: np.ndarray, n: int, mode: str, first: int, buckets=None) -> None:
+        """Label the grid for the flat positions ``pos`` by ``mode`` ("brute", "jfa-full" or "jfa-warm"
+        with first step ``first``); ``buckets``: the grid's bucket grid of these agents, if already built."""
         k = self._k
         x0, y0, h, nx, ny = self.extent[0], self.extent[2], self.h, self.nx, self.ny
         if mode == "brute":
-            xy = pos.reshape(-1, 2)
-            order = np.argsort(xy[:, 0], kind="stable")
-            rank = np.empty(n, dtype=np.int32)
-            rank[order] = np.arange(n, dtype=np.int32)
-            k["brute_labels"](self._labels[self._cur], np.ascontiguousarray(xy[order, 0]),
-                              np.ascontiguousarray(xy[order, 1]), order.astype(np.int32), rank, n, nx, ny, x0, y0, h,
-                              1e-9 * self.h)
+            if buckets is None:
+                buckets = self._buckets(pos.reshape(-1, 2))
+            k["brute_labels"](self._labels[self._cur], pos, *buckets, nx, ny, x0, y0, h, 1e-9 * self.h)
             return
         if mode == "jfa-full":
             k["fill_labels"](self._labels[self._cur], -1, nx, ny)
