@@ -253,13 +253,10 @@ def reduction_kernels(real) -> dict:
 
     @ti.func
     def square_raw(h: real):
-        """The raw moment sums of :func:`polygon_edge` for the whole pixel."""
-        hh = 0.5 * h
-        raw = ti.Vector([0.0] * RAW_MOMENTS, dt=real)
-        raw = polygon_edge(raw, -hh, -hh, hh, -hh)
-        raw = polygon_edge(raw, hh, -hh, hh, hh)
-        raw = polygon_edge(raw, hh, hh, -hh, hh)
-        return polygon_edge(raw, -hh, hh, -hh, -hh)
+        """The raw moment sums of :func:`polygon_edge` for the whole pixel [−h/2, h/2]²: 2A = 2h²,
+        12∫x² = 12∫y² = h⁴, the odd moments and ∫xy zero."""
+        h2 = h * h
+        return ti.Vector([2.0 * h2, 0.0, 0.0, h2 * h2, h2 * h2, 0.0, 0.0, 0.0, 0.0, 0.0], dt=real)
 
     @ti.func
     def add_polygon(g: ti.template(), pos: ti.template(), sums: ti.template(), stamps: ti.template(),
@@ -397,47 +394,49 @@ def reduction_kernels(real) -> dict:
                     raw_o = square_raw(h)
             else:
                 rhs = 0.5 * ((ox * ox + oy * oy) - (ax * ax + ay * ay))
-                # the two polygons' vertex streams: first and previous vertex of each, and whether started
-                fa_x, fa_y, pa_x, pa_y, sa = real(0.0), real(0.0), real(0.0), real(0.0), 0
-                fo_x, fo_y, po_x, po_y, so = real(0.0), real(0.0), real(0.0), real(0.0), 0
+                # one polygon streamed over the square's edges, the other the square's moments minus its
+                # (raw moments add over a partition): the side holding fewer corners is streamed, so the
+                # subtraction only ever gives the larger polygon and loses no relative accuracy
+                inside_a = 0
+                for k in ti.static(range(4)):
+                    if nxv * (hh if (k == 1 or k == 2) else -hh) + nyv * (hh if k >= 2 else -hh) - rhs <= 0.0:
+                        inside_a += 1
+                sgn = real(1.0)  # stream {sgn·f ≤ 0}: a's side (f ≤ 0) or o's (f ≥ 0)
+                if inside_a > 2:
+                    sgn = -1.0
+                fs_x, fs_y, ps_x, ps_y, started = real(0.0), real(0.0), real(0.0), real(0.0), 0
+                raw_s = ti.Vector([0.0] * RAW_MOMENTS, dt=real)
                 for k in range(4):  # corners (−,−), (+,−), (+,+), (−,+), counter-clockwise
                     k1 = (k + 1) % 4
                     px_ = hh * (1.0 if (k == 1 or k == 2) else -1.0)
                     py_ = hh * (1.0 if k >= 2 else -1.0)
                     qx_ = hh * (1.0 if (k1 == 1 or k1 == 2) else -1.0)
                     qy_ = hh * (1.0 if k1 >= 2 else -1.0)
-                    f0 = nxv * px_ + nyv * py_ - rhs
-                    f1 = nxv * qx_ + nyv * qy_ - rhs
+                    f0 = sgn * (nxv * px_ + nyv * py_ - rhs)
+                    f1 = sgn * (nxv * qx_ + nyv * qy_ - rhs)
                     if f0 <= 0.0:
-                        if sa == 1:
-                            raw_a = polygon_edge(raw_a, pa_x, pa_y, px_, py_)
+                        if started == 1:
+                            raw_s = polygon_edge(raw_s, ps_x, ps_y, px_, py_)
                         else:
-                            fa_x, fa_y, sa = px_, py_, 1
-                        pa_x, pa_y = px_, py_
-                    if f0 >= 0.0:
-                        if so == 1:
-                            raw_o = polygon_edge(raw_o, po_x, po_y, px_, py_)
-                        else:
-                            fo_x, fo_y, so = px_, py_, 1
-                        po_x, po_y = px_, py_
+                            fs_x, fs_y, started = px_, py_, 1
+                        ps_x, ps_y = px_, py_
                     if (f0 < 0.0 and f1 > 0.0) or (f0 > 0.0 and f1 < 0.0):
                         t = f0 / (f0 - f1)
                         cx_ = px_ + t * (qx_ - px_)
                         cy_ = py_ + t * (qy_ - py_)
-                        if sa == 1:
-                            raw_a = polygon_edge(raw_a, pa_x, pa_y, cx_, cy_)
+                        if started == 1:
+                            raw_s = polygon_edge(raw_s, ps_x, ps_y, cx_, cy_)
                         else:
-                            fa_x, fa_y, sa = cx_, cy_, 1
-                        pa_x, pa_y = cx_, cy_
-                        if so == 1:
-                            raw_o = polygon_edge(raw_o, po_x, po_y, cx_, cy_)
-                        else:
-                            fo_x, fo_y, so = cx_, cy_, 1
-                        po_x, po_y = cx_, cy_
-                if sa == 1:
-                    raw_a = polygon_edge(raw_a, pa_x, pa_y, fa_x, fa_y)
-                if so == 1:
-                    raw_o = polygon_edge(raw_o, po_x, po_y, fo_x, fo_y)
+                            fs_x, fs_y, started = cx_, cy_, 1
+                        ps_x, ps_y = cx_, cy_
+                if started == 1:
+                    raw_s = polygon_edge(raw_s, ps_x, ps_y, fs_x, fs_y)
+                if sgn > 0.0:
+                    raw_a = raw_s
+                    raw_o = square_raw(h) - raw_s
+                else:
+                    raw_o = raw_s
+                    raw_a = square_raw(h) - raw_s
             for side in range(2):  # one call site: each inlined copy costs compile time
                 raw = raw_a
                 agent = a
