@@ -2,8 +2,8 @@
 
 Two exact methods, chosen per call by :mod:`.choice`:
 
-* the **row sweep** (:func:`brute_labels`): per label change along a row it scans only a strip of the
-  x-sorted agents about a cell wide;
+* the **row sweep** (:func:`brute_labels`): per label change along a row it searches only the buckets
+  of a uniform bucket grid of the agents that can hold the nearest agent and the next one along the row;
 * the **jump-flooding algorithm** (JFA, Rong & Tan 2006) with window seeding, optional warm start
   (balanced-ternary steps from the previous labels) and the **repair sweep** over neighbour lists read
   off the labels, which makes its labels exact (see :func:`repair_labels`).
@@ -380,11 +380,13 @@ def labelling_kernels(real) -> dict:
         searched over a guessed stretch [x, X_g], X_g = max(x, p_bx) + √d_b + h (about the cell's far
         side): an agent that is nearer than b at some point z of it lies within ‖z − p_b‖ ≤ D_g =
         ‖(X_g, y) − p_b‖ of z (‖z − p_b‖ is convex along the row, largest at an end), so the buckets
-        within D_g of the stretch hold it. If the nearest crossing found is before X_g, it is exact;
-        otherwise b holds the whole stretch. The next exact scan is at the first pixel with x ≥ X − margin
-        (or ≥ X_g). Cost per row: nx plus, per label change, the agents of a dozen buckets about a cell
-        wide, whatever n and however clustered the agents are (the buckets hold about one agent each
-        over the agents' bounding box).
+        within D_g of the stretch hold it (:func:`first_crossing`, which narrows the band to each crossing
+        found). If the first crossing found is before X_g, it is exact; otherwise b holds the whole
+        stretch. The next exact scan is at the first pixel with x ≥ X − margin (or ≥ X_g). Cost per row:
+        nx plus, per label change, the agents of a dozen buckets about a cell wide, whatever n and however
+        clustered the agents are (the buckets hold one agent each on average over the agents' bounding
+        box; 2 to 3 per non-empty bucket in the clusters of a scale run). The x-sorted strip this replaces
+        scanned ~√n agents per change, 4.5× (2000 agents) to 15× (10⁴) slower on real runs.
 
         Parallel structure: one thread per row here (ny threads, enough for the CPU's cores). On CUDA,
         one thread per row segment of ~64 pixels, each starting with a ring seed, gives the tens of
