@@ -569,6 +569,48 @@ def bench_run(scenario_path, overrides, steps: int | None, reference_states: int
         print(f"  reference (k-d tree labels + bincount midpoint sums) on {len(picks)} states of this run: "
               f"{ref:.1f} ms; the engine's midpoint rule on the same states {mid:.2f} ms → {ref / mid:.1f}×; "
               f"its {ws.quadrature} rule in the run {engine:.2f} ms → {ref / engine:.1f}×", file=out)
+        _check_method_choice(grid, inner, states, picks, out)
+
+
+def _check_method_choice(grid, integrate, states, picks, out, repeats: int = 3) -> None:
+    """The labelling method the cost model picks on states of the run against every method timed on the
+    same state (the warm start from the run's previous state, when it is allowed): labelling ms (min of
+    ``repeats``) and what the choice costs against the best, in %. ``integrate`` is the grid's own
+    (untimed) integrate()."""
+    print("  labelling on the same states, ms (min of 3): step, each method, the cost model's choice, its cost "
+          "over the best", file=out)
+    worst = 0.0
+    for i in picks:
+        p = states[i][0]
+        target = states[i][1:]
+        n = len(p)
+
+        def labelling_ms(method, previous=None):
+            best = math.inf
+            for _ in range(repeats):
+                if previous is not None:
+                    integrate(previous, *target, with_labels=False, quadrature="midpoint")
+                before = grid.timings["labelling"]
+                integrate(p, *target, with_labels=False, quadrature="midpoint", method=method)
+                best = min(best, 1e3 * (grid.timings["labelling"] - before))
+            return best
+
+        times = {m: labelling_ms(m) for m in ("brute", "jfa-full")}
+        previous = states[i - 1][0] if i > 0 else None
+        if previous is not None:  # the grid as the run left it before this step
+            integrate(previous, *target, with_labels=False, quadrature="midpoint")
+        else:  # the run's first call: no warm start
+            grid._prev_positions = None
+        mode, first = grid._choose(n, p)
+        chosen = f"jfa-warm-{first}" if mode == "jfa-warm" else mode
+        warm = grid.warm_first_step(grid.warm_start_reach(p)) if previous is not None else 0
+        if warm:
+            times[f"jfa-warm-{warm}"] = labelling_ms(f"jfa-warm-{warm}", previous)
+        over = 100.0 * (times[chosen] / min(times.values()) - 1.0)
+        worst = max(worst, over)
+        listed = ", ".join(f"{m} {t:.1f}" for m, t in times.items())
+        print(f"    step {i:>4}: {listed}; chosen {chosen}: +{over:.0f}%", file=out)
+    print(f"  the choice costs at most {worst:.0f}% over the best method on these states", file=out)
 
 
 def _size(text: str):

@@ -3,6 +3,8 @@
 import subprocess
 import sys
 
+import pytest
+
 
 def test_bench_cells_runs():
     res = subprocess.run([sys.executable, "-m", "kltaichi.bench", "cells", "--sizes", "8x64,50x128", "--repeats", "1"],
@@ -120,6 +122,17 @@ def test_bench_run_replays_a_real_run():
     assert abs(sum(parts) - total) <= 0.005 + 6 * 0.0005
     assert lines[8].strip().startswith("labelling method per step: 0–6 ")
     assert "on 2 states of this run" in lines[9] and lines[9].count("×") == 2
+    # the method choice checked on the same states: every method's time, the choice and its cost over the best
+    checks = lines[11:13]
+    assert lines[10].strip().startswith("labelling on the same states") and len(checks) == 2
+    for line in checks:
+        times = dict(part.rsplit(" ", 1) for part in line.split(": ", 1)[1].split("; ")[0].split(", "))
+        assert {"brute", "jfa-full"} <= set(times) and all(float(v) > 0 for v in times.values())
+        chosen, over = line.split("; chosen ")[1].split(": +")
+        assert chosen in times
+        assert float(over.rstrip("%")) == pytest.approx(100 * (float(times[chosen]) / min(map(float, times.values()))
+                                                              - 1), abs=1.0)
+    assert lines[13].strip().startswith("the choice costs at most")
     for bad in (["no_such_scenario"], ["scale_500", "--set", "law.gain=-1"], ["scale_500", "--steps", "3,4"]):
         res = subprocess.run([sys.executable, "-m", "kltaichi.bench", "run", *bad], capture_output=True, text=True,
                              timeout=600)
