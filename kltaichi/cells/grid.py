@@ -46,7 +46,7 @@ from .. import backend
 from .choice import MethodChoiceMixin
 from .common import _BIG, PARTIAL_SLOTS, CellIntegrals, GridInputError, gaussian_parameters
 from .labelling import NEIGHBOUR_SLOTS, LabellingMixin, labelling_kernels
-from .reduce import reduction_kernels
+from .reduce import RIVALS_MAX, reduction_kernels
 
 _LABEL_MODES = ("auto", "jfa", "brute")
 #: Quadrature rules of the reduction (docs/model.md §2.1).
@@ -140,6 +140,11 @@ class VoronoiGrid(LabellingMixin, MethodChoiceMixin):
         self._labelled_positions = None  # and where they were
         self._nbr = ti.ndarray(ti.i32, NEIGHBOUR_SLOTS * n)  # per-agent neighbour lists for the repair sweep
         self._nbr_count = ti.ndarray(ti.i32, n)
+        # squared distance to the farthest labelled pixel centre, per agent (0 between calls)
+        self._cell_r2 = ti.ndarray(real, n)
+        self._cell_r2.from_numpy(np.zeros(n, dtype=self._real_np))
+        self._lids = ti.ndarray(ti.i32, RIVALS_MAX * n)  # the sub-pixel rule's rival lists, RIVALS_MAX slots each
+        self._rivals = ti.ndarray(ti.i32, n)
         self._changed = np.zeros(1, dtype=np.int32)
         self._n = n
         self._prev_positions = None
@@ -211,12 +216,15 @@ class VoronoiGrid(LabellingMixin, MethodChoiceMixin):
                   self.extent[2], self.h)
         overflow = 0
         if quadrature == "midpoint":
-            k["midpoint_integrals"](*shared, self._out, self._nblocks)
+            k["midpoint_integrals"](*shared, self._cell_r2, self._out, self._nblocks)
         else:
             if self._cuts is None:
                 self._cuts = ti.ndarray(ti.i32, self.nx * self.ny)
-            k["subpixel_integrals"](*shared, self._cuts, self._cut_count, *buckets, self._overflow, self._out,
-                                    self._nblocks)
+            if mode != "brute":  # the row sweep measured the cells' radii as it labelled
+                k["cell_radii"](self._labels[self._cur], kpos, self._cell_r2, self.nx, self.ny, self.extent[0],
+                                self.extent[2], self.h)
+            k["subpixel_integrals"](*shared, self._cuts, self._cut_count, self._cell_r2, self._lids, self._rivals,
+                                    *buckets, self._overflow, self._out, self._nblocks)
             overflow = int(self._overflow[0])
         ti.sync()
         self.timings["labelling"] += t1 - t0

@@ -53,6 +53,38 @@ def labelling_kernels(real) -> dict:
             values[k] = value
 
     @ti.kernel
+    def fill_reals(values: rvec, value: real, size: ti.i32):
+        for k in range(size):
+            values[k] = value
+
+    @ti.func
+    def note_radius(cell_r2: ti.template(), pos: ti.template(), lab: ti.i32, xa: real, xb: real, y: real):
+        """A run of pixel centres of one row from x = xa to xb labelled ``lab``: keep the largest squared
+        distance from p_lab to a centre of its cell (convex along the row: an end of the run). Float max
+        does not depend on the order of the updates."""
+        dy = y - pos[2 * lab + 1]
+        da = xa - pos[2 * lab]
+        db = xb - pos[2 * lab]
+        r2 = ti.max(da * da, db * db) + dy * dy
+        if r2 > cell_r2[lab]:  # a plain read first: the atomic (a CAS loop for floats) is rarely needed
+            ti.atomic_max(cell_r2[lab], r2)
+
+    @ti.kernel
+    def cell_radii(labels: ivec, pos: rvec, cell_r2: rvec, nx: ti.i32, ny: ti.i32, x0: real, y0: real, h: real):
+        """The squared distance from each agent to the farthest pixel centre it labels (``cell_r2`` must
+        hold 0 on entry), from the label image; the row sweep computes it as it labels."""
+        for j in range(ny):
+            y = y0 + (j + 0.5) * h
+            start = 0
+            lab = labels[j * nx]
+            for i in range(1, nx + 1):
+                if i == nx or labels[j * nx + i] != lab:
+                    note_radius(cell_r2, pos, lab, x0 + (start + 0.5) * h, x0 + (i - 0.5) * h, y)
+                    if i < nx:
+                        lab = labels[j * nx + i]
+                        start = i
+
+    @ti.kernel
     def copy_labels(src: ivec, dst: ti.types.ndarray(dtype=ti.i32, ndim=2), nx: ti.i32, ny: ti.i32):
         for j in range(ny):
             for i in range(nx):
@@ -368,8 +400,9 @@ def labelling_kernels(real) -> dict:
         return crossing
 
     @ti.kernel
-    def brute_labels(labels: ivec, pos: rvec, bstart: ivec, bids: ivec, nbx: ti.i32, nby: ti.i32, bx0: real,
-                     by0: real, bside: real, nx: ti.i32, ny: ti.i32, x0: real, y0: real, h: real, margin: real):
+    def brute_labels(labels: ivec, pos: rvec, cell_r2: rvec, bstart: ivec, bids: ivec, nbx: ti.i32, nby: ti.i32,
+                     bx0: real, by0: real, bside: real, nx: ti.i32, ny: ti.i32, x0: real, y0: real, h: real,
+                     margin: real):
         """Exact nearest-agent labels by a sweep along each row, over a uniform bucket grid of the agents.
 
         At a rescan pixel q = (x, y) the nearest agent b is found exactly: from the previous pixel's agent
@@ -423,9 +456,11 @@ def labelling_kernels(real) -> dict:
                         stop += 1
                 for k in range(j * nx + i, j * nx + stop):
                     labels[k] = best
+                note_radius(cell_r2, pos, best, x, x0 + (stop - 0.5) * h, y)
                 i = stop
 
-    kernels = dict(fill_ints=fill_ints, copy_labels=copy_labels, fill_labels=fill_labels, seed_keys=seed_keys,
+    kernels = dict(fill_ints=fill_ints, fill_reals=fill_reals, cell_radii=cell_radii, copy_labels=copy_labels,
+                   fill_labels=fill_labels, seed_keys=seed_keys,
                    merge_seeds=merge_seeds, clear_keys=clear_keys, jfa_pass=jfa_pass, brute_labels=brute_labels,
                    find_neighbours=find_neighbours, repair_labels=repair_labels, adopt_seeds=adopt_seeds)
     _KERNELS[real] = kernels
@@ -497,7 +532,7 @@ class LabellingMixin:
         if mode == "brute":
             if buckets is None:
                 buckets = self._buckets(pos.reshape(-1, 2))
-            k["brute_labels"](self._labels[self._cur], pos, *buckets, nx, ny, x0, y0, h, 1e-9 * self.h)
+            k["brute_labels"](self._labels[self._cur], pos, self._cell_r2, *buckets, nx, ny, x0, y0, h, 1e-9 * self.h)
             return
         if mode == "jfa-full":
             k["fill_labels"](self._labels[self._cur], -1, nx, ny)
@@ -561,6 +596,7 @@ class LabellingMixin:
             self._label(kpos, n, "jfa-warm", self.warm_first_step(2 * move + 1))
         else:
             self._label(kpos, n, "jfa-full", 0)
+        self._k["fill_reals"](self._cell_r2, 0.0, n)  # the sweep's cell radii: integrate() expects 0 on entry
         self._labelled_n = n
         self._labelled_positions = pos.copy()
         return self.labels()

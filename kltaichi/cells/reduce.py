@@ -16,6 +16,9 @@ float atomics are involved, so the output is bit-identical for a fixed input, wh
 
 from .common import CHUNK, kernel_types
 
+#: Longest rival list kept per agent (see candidate_lists); a cell with more rivals (a large cell among many
+#: agents, e.g. an outer cell of a cluster) has its pixels searched on the bucket grid instead.
+RIVALS_MAX = 32
 #: Most candidate agents per cut pixel (beyond: counted in ``CellIntegrals.quadrature_overflow``).
 CANDIDATES = 16
 #: Chebyshev coefficients of log(erfcx(z)/t) in 2t − 1, t = 2/(2 + z), z ≥ 0 (fitted to scipy.special.erfcx
@@ -291,13 +294,6 @@ def reduction_kernels(real) -> dict:
                 ti.atomic_max(rows[2 * a + 1], b)
 
     @ti.func
-    def bucket_span(v: real, radius: real, lo: real, side: real, count: ti.i32):
-        """First and last bucket index (clamped to [0, count)) of the interval [v − radius, v + radius]."""
-        first = ti.cast(ti.max(0.0, ti.min(count - 1.0, ti.floor((v - radius - lo) / side))), ti.i32)
-        last = ti.cast(ti.max(0.0, ti.min(count - 1.0, ti.floor((v + radius - lo) / side))), ti.i32)
-        return first, last
-
-    @ti.func
     def reaches_square(pos: ti.template(), a: ti.i32, c: ti.i32, da: real, dc: real, h: real) -> ti.i32:
         """Whether the half-plane {‖q − p_a‖ ≤ ‖q − p_c‖} holds a corner of the pixel of side h whose centre
         is at squared distances da from p_a and dc from p_c: a half-plane that holds no corner misses the
@@ -309,11 +305,14 @@ def reduction_kernels(real) -> dict:
         return da - dc - h * (ddx + ddy) <= 1e-9 * h * h + 1e-15 * (da + dc)
 
     @ti.func
-    def has_rival(pos: ti.template(), bstart: ti.template(), bids: ti.template(), c: ti.i32, guess: ti.i32,
-                  x: real, y: real, h: real, nbx: ti.i32, nby: ti.i32, bx0: real, by0: real, bside: real) -> ti.i32:
+    def has_rival(pos: ti.template(), lids: ti.template(), rivals: ti.template(),
+                  bstart: ti.template(), bids: ti.template(), c: ti.i32, guess: ti.i32, x: real, y: real, h: real,
+                  nbx: ti.i32, nby: ti.i32, bx0: real, by0: real, bside: real) -> ti.i32:
         """Whether a cell other than V_c may meet the pixel of centre (x, y): some agent b within
         ‖centre − p_c‖ + √2 h whose half-plane {‖q − p_b‖ ≤ ‖q − p_c‖} holds a corner (the candidate test
-        of :func:`cut_pixel`, stopping at the first such agent). False proves the pixel lies in V_c.
+        of :func:`cut_pixel`, stopping at the first such agent), among c's rivals (:func:`rival_lists_body`)
+        or, for a cell with more than RIVALS_MAX of them, the agents of the buckets around the pixel.
+        False proves the pixel lies in V_c.
         ``guess`` (a neighbouring pixel's label other than c, or −1) is tried first: a pixel next to
         another label is usually cut, and then one test settles it (a "true" only sends the pixel to
         :func:`cut_pixel`, which finds its candidates itself)."""
@@ -323,33 +322,51 @@ def reduction_kernels(real) -> dict:
             found = reaches_square(pos, guess, c, dist2(pos, guess, x, y), dc, h)
         radius = ti.sqrt(dc) + 1.4142135623730951 * h * (1.0 + 1e-6)
         r2max = radius * radius
-        qi0, qi1 = bucket_span(x, radius, bx0, bside, nbx)
-        qj0, qj1 = bucket_span(y, radius, by0, bside, nby)
-        bj = qj0
-        while bj <= qj1 and found == 0:
-            bi = qi0
-            while bi <= qi1 and found == 0:
-                bk = bj * nbx + bi
-                for s in range(bstart[bk], bstart[bk + 1]):
-                    a = bids[s]
-                    da = dist2(pos, a, x, y)
-                    if a != c and da <= r2max and reaches_square(pos, a, c, da, dc, h):
-                        found = 1
-                bi += 1
-            bj += 1
+        if rivals[c] <= RIVALS_MAX:
+            s = c * RIVALS_MAX
+            while s < c * RIVALS_MAX + rivals[c] and found == 0:
+                a = lids[s]
+                da = dist2(pos, a, x, y)
+                if da <= r2max and reaches_square(pos, a, c, da, dc, h):
+                    found = 1
+                s += 1
+        else:
+            qi0, qi1 = bucket_span(x, radius, bx0, bside, nbx)
+            qj0, qj1 = bucket_span(y, radius, by0, bside, nby)
+            bj = qj0
+            while bj <= qj1 and found == 0:
+                bi = qi0
+                while bi <= qi1 and found == 0:
+                    bk = bj * nbx + bi
+                    for s in range(bstart[bk], bstart[bk + 1]):
+                        a = bids[s]
+                        da = dist2(pos, a, x, y)
+                        if a != c and da <= r2max and reaches_square(pos, a, c, da, dc, h):
+                            found = 1
+                    bi += 1
+                bj += 1
         return found
 
     @ti.func
+    def bucket_span(v: real, radius: real, lo: real, side: real, count: ti.i32):
+        """First and last bucket index (clamped to [0, count)) of the interval [v − radius, v + radius]."""
+        first = ti.cast(ti.max(0.0, ti.min(count - 1.0, ti.floor((v - radius - lo) / side))), ti.i32)
+        last = ti.cast(ti.max(0.0, ti.min(count - 1.0, ti.floor((v + radius - lo) / side))), ti.i32)
+        return first, last
+
+    @ti.func
     def cut_pixel(g: ti.template(), pos: ti.template(), sums: ti.template(), stamps: ti.template(),
-                  rows: ti.template(), bstart: ti.template(), bids: ti.template(), overflow: ti.template(),
-                  stamp: ti.i32, b: ti.i32, n: ti.i32, c: ti.i32, x: real, y: real, h: real, nbx: ti.i32,
-                  nby: ti.i32, bx0: real, by0: real, bside: real) -> ti.i32:
+                  rows: ti.template(), lids: ti.template(), rivals: ti.template(),
+                  bstart: ti.template(), bids: ti.template(), overflow: ti.template(), stamp: ti.i32, b: ti.i32,
+                  n: ti.i32, c: ti.i32, x: real, y: real, h: real, nbx: ti.i32, nby: ti.i32, bx0: real, by0: real,
+                  bside: real) -> ti.i32:
         """Integrate the pixel of centre (x, y), nearest agent c, that a cell boundary may cut
         (docs/model.md §2.1). Returns the number of candidates; 1 means the pixel lies wholly in V_c and
         nothing was added (the caller adds it as an uncut pixel).
 
         Candidates: every agent b whose half-plane {‖q − p_b‖ ≤ ‖q − p_c‖} holds a corner of the pixel,
-        among the agents within ‖centre − p_c‖ + √2 h of the centre (from the bucket grid). Every agent
+        among c's rivals within ‖centre − p_c‖ + √2 h of the centre (:func:`rival_lists_body`; the bucket grid
+        for a cell with more than RIVALS_MAX rivals). Every agent
         whose cell meets the pixel passes both tests: for z in the pixel and in V_b,
         ‖centre − p_b‖ ≤ ‖z − p_b‖ + h/√2 ≤ ‖z − p_c‖ + h/√2 ≤ ‖centre − p_c‖ + √2 h. Each candidate's
         polygon is the pixel clipped by its bisector half-planes with the other candidates (exactly
@@ -362,13 +379,21 @@ def reduction_kernels(real) -> dict:
         dc = dist2(pos, c, x, y)
         radius = ti.sqrt(dc) + 1.4142135623730951 * h * (1.0 + 1e-6)
         r2max = radius * radius
+        listed = rivals[c] <= RIVALS_MAX
         qi0, qi1 = bucket_span(x, radius, bx0, bside, nbx)
         qj0, qj1 = bucket_span(y, radius, by0, bside, nby)
+        if listed:  # one pass over c's rival list, as if it were the only bucket
+            qi0, qi1, qj0, qj1 = 0, 0, 0, 0
         for bj in range(qj0, qj1 + 1):
             for bi in range(qi0, qi1 + 1):
                 bk = bj * nbx + bi
-                for s in range(bstart[bk], bstart[bk + 1]):
+                first, last = bstart[bk], bstart[bk + 1]
+                if listed:
+                    first, last = c * RIVALS_MAX, c * RIVALS_MAX + rivals[c]
+                for s in range(first, last):
                     a = bids[s]
+                    if listed:
+                        a = lids[s]
                     da = dist2(pos, a, x, y)
                     if a != c and da <= r2max and reaches_square(pos, a, c, da, dc, h):
                         if nc < CANDIDATES:
@@ -632,8 +657,8 @@ def reduction_kernels(real) -> dict:
     def reduce_subpixel_blocks_body(labels: ti.template(), pos: ti.template(), g: ti.template(), sums: ti.template(), stamps: ti.template(), count: ti.template(), rows: ti.template(),
                                radius2: ti.template(), neighbour2: ti.template(), stamp: ti.i32, rows_per_block: ti.i32, n: ti.i32,
                                nx: ti.i32, ny: ti.i32, x0: real, y0: real, h: real, cuts: ti.template(), cut_count: ti.template(),
-                               bstart: ti.template(), bids: ti.template(), nbx: ti.i32, nby: ti.i32, bx0: real, by0: real,
-                               bside: real):
+                               lids: ti.template(), rivals: ti.template(), bstart: ti.template(),
+                               bids: ti.template(), nbx: ti.i32, nby: ti.i32, bx0: real, by0: real, bside: real):
         """Per-cell sums of φ_d, qφ_d, ‖q−p_i‖²φ_d, ‖q−p_i‖²∂φ_d/∂t (eqs. 4.7, 4.8, 4.33, 4.34–4.35) by the
         sub-pixel rule (docs/model.md §2.1).
 
@@ -688,8 +713,8 @@ def reduction_kernels(real) -> dict:
                                 guess = labels[row + nx + i]
                             elif j > 0 and labels[row - nx + i] != c:
                                 guess = labels[row - nx + i]
-                            uncut = has_rival(pos, bstart, bids, c, guess, x0 + (i + 0.5) * h, y, h, nbx, nby, bx0,
-                                              by0, bside) == 0
+                            uncut = has_rival(pos, lids, rivals, bstart, bids, c, guess, x0 + (i + 0.5) * h, y,
+                                              h, nbx, nby, bx0, by0, bside) == 0
                     if strip_start >= 0 and (not uncut or c != lab):  # a strip is one cell's
                         acc += strip_integrals(g, x0 + strip_start * h, x0 + i * h, y, h, pos[2 * lab],
                                                pos[2 * lab + 1])
@@ -722,8 +747,9 @@ def reduction_kernels(real) -> dict:
 
     @ti.func
     def cut_blocks_body(labels: ti.template(), pos: ti.template(), g: ti.template(), sums: ti.template(), stamps: ti.template(), rows: ti.template(), stamp: ti.i32,
-                   rows_per_block: ti.i32, n: ti.i32, nx: ti.i32, x0: real, y0: real, h: real, bstart: ti.template(),
-                   bids: ti.template(), nbx: ti.i32, nby: ti.i32, bx0: real, by0: real, bside: real, overflow: ti.template(),
+                   rows_per_block: ti.i32, n: ti.i32, nx: ti.i32, x0: real, y0: real, h: real,
+                   lids: ti.template(), rivals: ti.template(), bstart: ti.template(), bids: ti.template(), nbx: ti.i32,
+                   nby: ti.i32, bx0: real, by0: real, bside: real, overflow: ti.template(),
                    cuts: ti.template(), cut_count: ti.template(), nblocks: ti.i32):
         """The second pass of the sub-pixel rule: every pixel that :func:`reduce_subpixel_blocks` listed
         as possibly cut, block by block in the order listed (so the sums stay deterministic), through
@@ -739,15 +765,15 @@ def reduction_kernels(real) -> dict:
                 x = x0 + (i + 0.5) * h
                 y = y0 + (j + 0.5) * h
                 c = labels[k]
-                if cut_pixel(g, pos, sums, stamps, rows, bstart, bids, overflow, stamp, b, n, c, x, y, h,
-                             nbx, nby, bx0, by0, bside) == 1:
+                if cut_pixel(g, pos, sums, stamps, rows, lids, rivals, bstart, bids, overflow, stamp, b, n, c, x,
+                             y, h, nbx, nby, bx0, by0, bside) == 1:
                     vals = region_integrals(g, gaussian_at(g, x, y), h * h, x, y, moment, 0.0, moment, 0.0, 0.0, 0.0, 0.0,
                                             pos[2 * c], pos[2 * c + 1])
                     add_slot(sums, stamps, b * n + c, stamp, vals)
 
     @ti.func
     def combine_blocks_body(sums: ti.template(), stamps: ti.template(), count: ti.template(), rows: ti.template(), radius2: ti.template(), neighbour2: ti.template(),
-                       out: ti.template(), n: ti.i32, stamp: ti.i32, nblocks: ti.i32):
+                       cell_r2: ti.template(), out: ti.template(), n: ti.i32, stamp: ti.i32, nblocks: ti.i32):
         """Add each cell's block partials in increasing block order; reset the per-cell counters.
 
         out[9a + k]: k = 0..4 the five sums, 5 pixel count, 6 run count, 7 max r², 8 min neighbour d².
@@ -777,35 +803,73 @@ def reduction_kernels(real) -> dict:
             rows[2 * a] = nblocks
             rows[2 * a + 1] = -1
             radius2[a] = 0.0
+            cell_r2[a] = 0.0  # for the next call's labelling
             neighbour2[a] = big
+
+    @ti.func
+    def rival_lists_body(pos: ti.template(), cell_r2: ti.template(), bstart: ti.template(), bids: ti.template(),
+                         lids: ti.template(), rivals: ti.template(), n: ti.i32, h: real, nbx: ti.i32, nby: ti.i32,
+                         bx0: real, by0: real, bside: real):
+        """Each agent's rivals, for the sub-pixel rule's candidate tests: every agent b ≠ c within
+        2R_c + √2 h of p_c, R_c being the distance from p_c to the farthest pixel centre labelled c
+        (``cell_r2``, docs/model.md §2.1), in bucket order, into lids[c·RIVALS_MAX:], and their number
+        into rivals[c] (a number above RIVALS_MAX once there are more: the scan stops there and that cell's
+        pixels are searched on the bucket grid). They hold every agent whose cell may meet a pixel
+        labelled c: for such a pixel with centre q and z in the pixel and in V_b,
+        ‖q − p_b‖ ≤ ‖q − p_c‖ + √2 h ≤ R_c + √2 h, so ‖p_b − p_c‖ ≤ 2R_c + √2 h. In a centroidal
+        tessellation that is the first ring of neighbours (about 6 agents), a shorter scan than the
+        buckets around each pixel."""
+        for c in range(n):
+            radius = (2.0 * ti.sqrt(cell_r2[c]) + 1.4142135623730951 * h) * (1.0 + 1e-6)
+            r2max = radius * radius
+            px = pos[2 * c]
+            py = pos[2 * c + 1]
+            qi0, qi1 = bucket_span(px, radius, bx0, bside, nbx)
+            qj0, qj1 = bucket_span(py, radius, by0, bside, nby)
+            k = 0
+            bj = qj0
+            while bj <= qj1 and k <= RIVALS_MAX:  # beyond RIVALS_MAX the count does not matter
+                for bi in range(qi0, qi1 + 1):
+                    bk = bj * nbx + bi
+                    for s in range(bstart[bk], bstart[bk + 1]):
+                        a = bids[s]
+                        if a != c and dist2(pos, a, px, py) <= r2max:
+                            if k < RIVALS_MAX:
+                                lids[c * RIVALS_MAX + k] = a
+                            k += 1
+                bj += 1
+            rivals[c] = k
 
     @ti.kernel
     def midpoint_integrals(labels: ivec, pos: rvec, g: rvec, sums: rvec, stamps: ivec, count: ivec, rows: ivec,
                            radius2: rvec, neighbour2: rvec, stamp: ti.i32, rows_per_block: ti.i32, n: ti.i32,
-                           nx: ti.i32, ny: ti.i32, x0: real, y0: real, h: real, out: rvec, nblocks: ti.i32):
+                           nx: ti.i32, ny: ti.i32, x0: real, y0: real, h: real, cell_r2: rvec, out: rvec,
+                           nblocks: ti.i32):
         """The midpoint rule's cell integrals in one launch: :func:`reduce_blocks_body`, then
         :func:`combine_blocks_body` (each a parallel loop; the second starts when the first is done)."""
         reduce_blocks_body(labels, pos, g, sums, stamps, count, rows, radius2, neighbour2, stamp, rows_per_block, n,
                            nx, ny, x0, y0, h)
-        combine_blocks_body(sums, stamps, count, rows, radius2, neighbour2, out, n, stamp, nblocks)
+        combine_blocks_body(sums, stamps, count, rows, radius2, neighbour2, cell_r2, out, n, stamp, nblocks)
 
     @ti.kernel
     def subpixel_integrals(labels: ivec, pos: rvec, g: rvec, sums: rvec, stamps: ivec, count: ivec, rows: ivec,
                            radius2: rvec, neighbour2: rvec, stamp: ti.i32, rows_per_block: ti.i32, n: ti.i32,
                            nx: ti.i32, ny: ti.i32, x0: real, y0: real, h: real, cuts: ivec, cut_count: ivec,
-                           bstart: ivec, bids: ivec, nbx: ti.i32, nby: ti.i32, bx0: real, by0: real, bside: real,
+                           cell_r2: rvec, lids: ivec, rivals: ivec, bstart: ivec, bids: ivec, nbx: ti.i32, nby: ti.i32,
+                           bx0: real, by0: real, bside: real,
                            overflow: ivec, out: rvec, nblocks: ti.i32):
         """The sub-pixel rule's cell integrals in one launch (one argument list to pass, docs/model.md §2.1):
-        pass 1 (:func:`reduce_subpixel_blocks_body`), pass 2 (:func:`cut_blocks_body`), then
+        the rival lists (:func:`rival_lists_body`), pass 1 (:func:`reduce_subpixel_blocks_body`), pass 2
+        (:func:`cut_blocks_body`), then
         :func:`combine_blocks_body`, each a parallel loop over blocks or cells that starts when the one before
         it is done."""
         overflow[0] = 0
+        rival_lists_body(pos, cell_r2, bstart, bids, lids, rivals, n, h, nbx, nby, bx0, by0, bside)
         reduce_subpixel_blocks_body(labels, pos, g, sums, stamps, count, rows, radius2, neighbour2, stamp,
-                                    rows_per_block, n, nx, ny, x0, y0, h, cuts, cut_count, bstart, bids, nbx, nby,
-                                    bx0, by0, bside)
-        cut_blocks_body(labels, pos, g, sums, stamps, rows, stamp, rows_per_block, n, nx, x0, y0, h, bstart, bids, nbx,
-                        nby, bx0, by0, bside, overflow, cuts, cut_count, nblocks)
-        combine_blocks_body(sums, stamps, count, rows, radius2, neighbour2, out, n, stamp, nblocks)
+                                    rows_per_block, n, nx, ny, x0, y0, h, cuts, cut_count, lids, rivals, bstart,
+                                    bids, nbx, nby, bx0, by0, bside)
+        cut_blocks_body(labels, pos, g, sums, stamps, rows, stamp, rows_per_block, n, nx, x0, y0, h, lids, rivals, bstart, bids, nbx, nby, bx0, by0, bside, overflow, cuts, cut_count, nblocks)
+        combine_blocks_body(sums, stamps, count, rows, radius2, neighbour2, cell_r2, out, n, stamp, nblocks)
 
     kernels = dict(midpoint_integrals=midpoint_integrals, subpixel_integrals=subpixel_integrals)
     _KERNELS[real] = kernels
