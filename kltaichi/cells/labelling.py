@@ -301,6 +301,19 @@ def labelling_kernels(real) -> dict:
         return ti.max(0.0, ti.max(lo - v, v - hi))
 
     @ti.func
+    def nearest_in_bucket(pos: ti.template(), bstart: ti.template(), bids: ti.template(), bk: ti.i32, x: real,
+                          y: real, best: ti.i32, bd: real):
+        """The nearer of ``best`` (squared distance ``bd``) and the agents of bucket bk to (x, y), ties to
+        the lowest index."""
+        for s in range(bstart[bk], bstart[bk + 1]):
+            a = bids[s]
+            d = dist2(pos, a, x, y)
+            if d < bd or (d == bd and a < best):
+                best = a
+                bd = d
+        return best, bd
+
+    @ti.func
     def ring_seed(pos: ti.template(), bstart: ti.template(), bids: ti.template(), x: real, y: real, nbx: ti.i32,
                   nby: ti.i32, bx0: real, by0: real, bside: real):
         """Some agent near (x, y) and its squared distance (an upper bound for the nearest one): the
@@ -321,13 +334,7 @@ def labelling_kernels(real) -> dict:
                     while di <= r:
                         bi = ci + di
                         if 0 <= bi < nbx:
-                            bk = bj * nbx + bi
-                            for s in range(bstart[bk], bstart[bk + 1]):
-                                a = bids[s]
-                                d = dist2(pos, a, x, y)
-                                if d < bd or (d == bd and a < best):
-                                    best = a
-                                    bd = d
+                            best, bd = nearest_in_bucket(pos, bstart, bids, bj * nbx + bi, x, y, best, bd)
                         di += step
             r += 1
         return best, bd
@@ -347,13 +354,7 @@ def labelling_kernels(real) -> dict:
                     break
                 half = ti.sqrt(ti.max(bd - gy * gy, 0.0) + 2.0 * slack * bd)
                 for bi in range(bucket_of(x - half, bx0, bside, nbx), bucket_of(x + half, bx0, bside, nbx) + 1):
-                    bk = bj * nbx + bi
-                    for s in range(bstart[bk], bstart[bk + 1]):
-                        a = bids[s]
-                        d = dist2(pos, a, x, y)
-                        if d < bd or (d == bd and a < best):
-                            best = a
-                            bd = d
+                    best, bd = nearest_in_bucket(pos, bstart, bids, bj * nbx + bi, x, y, best, bd)
                 bj += 1 if side == 0 else -1
         return best, bd
 
