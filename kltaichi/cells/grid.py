@@ -130,8 +130,6 @@ class VoronoiGrid(LabellingMixin, MethodChoiceMixin):
         self._count.from_numpy(np.zeros(2 * n, dtype=np.int32))
         self._rows = ti.ndarray(ti.i32, 2 * n)  # first and last block holding the cell
         self._rows.from_numpy(np.tile(np.array([self._nblocks, -1], dtype=np.int32), n))
-        self._radius2 = ti.ndarray(real, n)
-        self._radius2.from_numpy(np.zeros(n, dtype=self._real_np))
         self._neighbour2 = ti.ndarray(real, n)
         self._neighbour2.from_numpy(np.full(n, _BIG[self._real_np], dtype=self._real_np))
         self._out = np.zeros(9 * n, dtype=self._real_np)
@@ -204,6 +202,9 @@ class VoronoiGrid(LabellingMixin, MethodChoiceMixin):
         t0 = time.perf_counter()
         buckets = self._buckets(pos) if mode == "brute" or quadrature == "subpixel" else None
         self._label(kpos, n, mode, first, buckets)
+        if mode != "brute":  # the row sweep measures the cells' radii as it labels; JFA's labels need a pass
+            self._k["cell_radii"](self._labels[self._cur], kpos, self._cell_r2, self.nx, self.ny, self.extent[0],
+                                  self.extent[2], self.h)
         self._labelled_n = n
         self._labelled_positions = pos.copy()
         ti.sync()
@@ -211,19 +212,16 @@ class VoronoiGrid(LabellingMixin, MethodChoiceMixin):
 
         k = self._k
         self._stamp += 1
-        shared = (self._labels[self._cur], kpos, g, self._sums, self._stamps, self._count, self._rows, self._radius2,
+        shared = (self._labels[self._cur], kpos, g, self._sums, self._stamps, self._count, self._rows, self._cell_r2,
                   self._neighbour2, self._stamp, self._rows_per_block, n, self.nx, self.ny, self.extent[0],
                   self.extent[2], self.h)
         overflow = 0
         if quadrature == "midpoint":
-            k["midpoint_integrals"](*shared, self._cell_r2, self._out, self._nblocks)
+            k["midpoint_integrals"](*shared, self._out, self._nblocks)
         else:
             if self._cuts is None:
                 self._cuts = ti.ndarray(ti.i32, self.nx * self.ny)
-            if mode != "brute":  # the row sweep measured the cells' radii as it labelled
-                k["cell_radii"](self._labels[self._cur], kpos, self._cell_r2, self.nx, self.ny, self.extent[0],
-                                self.extent[2], self.h)
-            k["subpixel_integrals"](*shared, self._cuts, self._cut_count, self._cell_r2, self._lids, self._rivals,
+            k["subpixel_integrals"](*shared, self._cuts, self._cut_count, self._lids, self._rivals,
                                     *buckets, self._overflow, self._out, self._nblocks)
             overflow = int(self._overflow[0])
         ti.sync()

@@ -41,8 +41,10 @@ def reduction_kernels(real) -> dict:
 
     @ti.func
     def flush_run(sums: ti.template(), stamps: ti.template(), count: ti.template(), rows: ti.template(),
-                  radius2: ti.template(), slot: ti.i32, lab: ti.i32, b: ti.i32, stamp: ti.i32, run_len: ti.i32,
-                  s0: real, s1: real, s2: real, s3: real, s4: real, rmax: real):
+                  slot: ti.i32, lab: ti.i32, b: ti.i32, stamp: ti.i32, run_len: ti.i32, s0: real, s1: real, s2: real,
+                  s3: real, s4: real):
+        """Add a run's five sums into partial-sum slot ``slot`` and count its pixels, the run and its block.
+        (The cells' radii come from the labelling: see ``note_radius`` and ``cell_radii``.)"""
         base = 5 * slot
         if stamps[slot] != stamp:
             stamps[slot] = stamp
@@ -61,19 +63,14 @@ def reduction_kernels(real) -> dict:
         ti.atomic_add(count[2 * lab + 1], 1)
         ti.atomic_min(rows[2 * lab], b)
         ti.atomic_max(rows[2 * lab + 1], b)
-        ti.atomic_max(radius2[lab], rmax)
 
     @ti.func
     def flush_cell_run(sums: ti.template(), stamps: ti.template(), count: ti.template(), rows: ti.template(),
-                       radius2: ti.template(), pos: ti.template(), slot: ti.i32, lab: ti.i32, b: ti.i32,
-                       stamp: ti.i32, first: ti.i32, end: ti.i32, acc: ti.template(), x0: real, y: real, h: real):
+                       slot: ti.i32, lab: ti.i32, b: ti.i32, stamp: ti.i32, first: ti.i32, end: ti.i32,
+                       acc: ti.template()):
         """The run of pixels [first, end) of one row labelled ``lab``: its sums and bookkeeping, as
-        :func:`flush_run` (r² is convex along a row, so the run's farthest pixel from p is an end)."""
-        dy = y - pos[2 * lab + 1]
-        da = x0 + (first + 0.5) * h - pos[2 * lab]
-        db = x0 + (end - 0.5) * h - pos[2 * lab]
-        flush_run(sums, stamps, count, rows, radius2, slot, lab, b, stamp, end - first, acc[0], acc[1], acc[2],
-                  acc[3], acc[4], ti.max(da * da, db * db) + dy * dy)
+        :func:`flush_run`."""
+        flush_run(sums, stamps, count, rows, slot, lab, b, stamp, end - first, acc[0], acc[1], acc[2], acc[3], acc[4])
 
     @ti.func
     def note_neighbours(neighbour2: ti.template(), pos: ti.template(), a: ti.i32, c: ti.i32):
@@ -88,7 +85,7 @@ def reduction_kernels(real) -> dict:
 
     @ti.func
     def reduce_blocks_body(labels: ti.template(), pos: ti.template(), g: ti.template(), sums: ti.template(), stamps: ti.template(), count: ti.template(), rows: ti.template(),
-                      radius2: ti.template(), neighbour2: ti.template(), stamp: ti.i32, rows_per_block: ti.i32, n: ti.i32,
+                      neighbour2: ti.template(), stamp: ti.i32, rows_per_block: ti.i32, n: ti.i32,
                       nx: ti.i32, ny: ti.i32, x0: real, y0: real, h: real):
         """Fused per-cell sums of φ_d, qφ_d, ‖q−p_i‖²φ_d, ‖q−p_i‖²∂φ_d/∂t (docs/model.md §2; eqs. 4.7, 4.8, 4.33,
         4.34–4.35) by the midpoint rule.
@@ -112,8 +109,6 @@ def reduction_kernels(real) -> dict:
                 px, py = pos[2 * lab], pos[2 * lab + 1]
                 s0, s1, s3, s4 = real(0.0), real(0.0), real(0.0), real(0.0)
                 run_len = 0
-                run_first_r2 = real(0.0)
-                last_r2 = real(0.0)
                 seen_a, seen_c = -1, -1  # last neighbour pair recorded, to skip repeated atomics
                 phi = real(0.0)
                 ratio = real(0.0)
@@ -139,8 +134,8 @@ def reduction_kernels(real) -> dict:
                     chunk_left -= 1
                     c = labels[row + i]
                     if c != lab:
-                        flush_run(sums, stamps, count, rows, radius2, b * n + lab, lab, b, stamp, run_len,
-                                  s0, s1, s0 * y, s3, s4, ti.max(run_first_r2, last_r2))
+                        flush_run(sums, stamps, count, rows, b * n + lab, lab, b, stamp, run_len, s0, s1, s0 * y, s3,
+                                  s4)
                         if lab != seen_a or c != seen_c:
                             note_neighbours(neighbour2, pos, lab, c)
                             seen_a, seen_c = lab, c
@@ -162,12 +157,8 @@ def reduction_kernels(real) -> dict:
                     s1 += phi * x
                     s3 += w
                     s4 += w * rate
-                    if run_len == 0:
-                        run_first_r2 = r2
-                    last_r2 = r2  # r² is convex along a row: a run's farthest pixel is an end
                     run_len += 1
-                flush_run(sums, stamps, count, rows, radius2, b * n + lab, lab, b, stamp, run_len,
-                          s0, s1, s0 * y, s3, s4, ti.max(run_first_r2, last_r2))
+                flush_run(sums, stamps, count, rows, b * n + lab, lab, b, stamp, run_len, s0, s1, s0 * y, s3, s4)
 
     @ti.func
     def add_slot(sums: ti.template(), stamps: ti.template(), slot: ti.i32, stamp: ti.i32, v: ti.template()):
@@ -655,7 +646,7 @@ def reduction_kernels(real) -> dict:
 
     @ti.func
     def reduce_subpixel_blocks_body(labels: ti.template(), pos: ti.template(), g: ti.template(), sums: ti.template(), stamps: ti.template(), count: ti.template(), rows: ti.template(),
-                               radius2: ti.template(), neighbour2: ti.template(), stamp: ti.i32, rows_per_block: ti.i32, n: ti.i32,
+                               neighbour2: ti.template(), stamp: ti.i32, rows_per_block: ti.i32, n: ti.i32,
                                nx: ti.i32, ny: ti.i32, x0: real, y0: real, h: real, cuts: ti.template(), cut_count: ti.template(),
                                lids: ti.template(), rivals: ti.template(), bstart: ti.template(),
                                bids: ti.template(), nbx: ti.i32, nby: ti.i32, bx0: real, by0: real, bside: real):
@@ -666,7 +657,7 @@ def reduction_kernels(real) -> dict:
         holds the nine centres, whose hull covers the pixel); so is any other pixel (a border pixel, or one
         next to a boundary) that :func:`has_rival` clears. Each row's consecutive uncut pixels form a strip
         integrated at once by :func:`strip_integrals`; the pixels a boundary does cut are listed for
-        :func:`cut_blocks`. Pixel counts, run counts, cell radii and neighbour distances
+        :func:`cut_blocks`. Pixel counts, run counts and neighbour distances
         are those of the labels, as in the midpoint kernel.
         """
         nblocks = (ny + rows_per_block - 1) // rows_per_block
@@ -720,11 +711,9 @@ def reduction_kernels(real) -> dict:
                                                pos[2 * lab + 1])
                         strip_start = -1
                     if i == nx:
-                        flush_cell_run(sums, stamps, count, rows, radius2, pos, b * n + lab, lab, b, stamp,
-                                       run_start, nx, acc, x0, y, h)
+                        flush_cell_run(sums, stamps, count, rows, b * n + lab, lab, b, stamp, run_start, nx, acc)
                     elif c != lab:
-                        flush_cell_run(sums, stamps, count, rows, radius2, pos, b * n + lab, lab, b, stamp,
-                                       run_start, i, acc, x0, y, h)
+                        flush_cell_run(sums, stamps, count, rows, b * n + lab, lab, b, stamp, run_start, i, acc)
                         if lab != seen_a or c != seen_c:
                             note_neighbours(neighbour2, pos, lab, c)
                             seen_a, seen_c = lab, c
@@ -773,7 +762,7 @@ def reduction_kernels(real) -> dict:
 
     @ti.func
     def combine_blocks_body(sums: ti.template(), stamps: ti.template(), count: ti.template(), rows: ti.template(), radius2: ti.template(), neighbour2: ti.template(),
-                       cell_r2: ti.template(), out: ti.template(), n: ti.i32, stamp: ti.i32, nblocks: ti.i32):
+                       out: ti.template(), n: ti.i32, stamp: ti.i32, nblocks: ti.i32):
         """Add each cell's block partials in increasing block order; reset the per-cell counters.
 
         out[9a + k]: k = 0..4 the five sums, 5 pixel count, 6 run count, 7 max r², 8 min neighbour d².
@@ -802,8 +791,7 @@ def reduction_kernels(real) -> dict:
             count[2 * a + 1] = 0
             rows[2 * a] = nblocks
             rows[2 * a + 1] = -1
-            radius2[a] = 0.0
-            cell_r2[a] = 0.0  # for the next call's labelling
+            radius2[a] = 0.0  # the labelling's cell radii: 0 on entry to the next call's labelling
             neighbour2[a] = big
 
     @ti.func
@@ -843,19 +831,18 @@ def reduction_kernels(real) -> dict:
     @ti.kernel
     def midpoint_integrals(labels: ivec, pos: rvec, g: rvec, sums: rvec, stamps: ivec, count: ivec, rows: ivec,
                            radius2: rvec, neighbour2: rvec, stamp: ti.i32, rows_per_block: ti.i32, n: ti.i32,
-                           nx: ti.i32, ny: ti.i32, x0: real, y0: real, h: real, cell_r2: rvec, out: rvec,
-                           nblocks: ti.i32):
+                           nx: ti.i32, ny: ti.i32, x0: real, y0: real, h: real, out: rvec, nblocks: ti.i32):
         """The midpoint rule's cell integrals in one launch: :func:`reduce_blocks_body`, then
         :func:`combine_blocks_body` (each a parallel loop; the second starts when the first is done)."""
-        reduce_blocks_body(labels, pos, g, sums, stamps, count, rows, radius2, neighbour2, stamp, rows_per_block, n,
+        reduce_blocks_body(labels, pos, g, sums, stamps, count, rows, neighbour2, stamp, rows_per_block, n,
                            nx, ny, x0, y0, h)
-        combine_blocks_body(sums, stamps, count, rows, radius2, neighbour2, cell_r2, out, n, stamp, nblocks)
+        combine_blocks_body(sums, stamps, count, rows, radius2, neighbour2, out, n, stamp, nblocks)
 
     @ti.kernel
     def subpixel_integrals(labels: ivec, pos: rvec, g: rvec, sums: rvec, stamps: ivec, count: ivec, rows: ivec,
                            radius2: rvec, neighbour2: rvec, stamp: ti.i32, rows_per_block: ti.i32, n: ti.i32,
                            nx: ti.i32, ny: ti.i32, x0: real, y0: real, h: real, cuts: ivec, cut_count: ivec,
-                           cell_r2: rvec, lids: ivec, rivals: ivec, bstart: ivec, bids: ivec, nbx: ti.i32, nby: ti.i32,
+                           lids: ivec, rivals: ivec, bstart: ivec, bids: ivec, nbx: ti.i32, nby: ti.i32,
                            bx0: real, by0: real, bside: real,
                            overflow: ivec, out: rvec, nblocks: ti.i32):
         """The sub-pixel rule's cell integrals in one launch (one argument list to pass, docs/model.md §2.1):
@@ -864,12 +851,12 @@ def reduction_kernels(real) -> dict:
         :func:`combine_blocks_body`, each a parallel loop over blocks or cells that starts when the one before
         it is done."""
         overflow[0] = 0
-        rival_lists_body(pos, cell_r2, bstart, bids, lids, rivals, n, h, nbx, nby, bx0, by0, bside)
-        reduce_subpixel_blocks_body(labels, pos, g, sums, stamps, count, rows, radius2, neighbour2, stamp,
+        rival_lists_body(pos, radius2, bstart, bids, lids, rivals, n, h, nbx, nby, bx0, by0, bside)
+        reduce_subpixel_blocks_body(labels, pos, g, sums, stamps, count, rows, neighbour2, stamp,
                                     rows_per_block, n, nx, ny, x0, y0, h, cuts, cut_count, lids, rivals, bstart,
                                     bids, nbx, nby, bx0, by0, bside)
         cut_blocks_body(labels, pos, g, sums, stamps, rows, stamp, rows_per_block, n, nx, x0, y0, h, lids, rivals, bstart, bids, nbx, nby, bx0, by0, bside, overflow, cuts, cut_count, nblocks)
-        combine_blocks_body(sums, stamps, count, rows, radius2, neighbour2, cell_r2, out, n, stamp, nblocks)
+        combine_blocks_body(sums, stamps, count, rows, radius2, neighbour2, out, n, stamp, nblocks)
 
     kernels = dict(midpoint_integrals=midpoint_integrals, subpixel_integrals=subpixel_integrals)
     _KERNELS[real] = kernels
