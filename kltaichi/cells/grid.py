@@ -6,8 +6,8 @@ A call to :meth:`VoronoiGrid.integrate` does, per step:
 1. **Labelling.** Each pixel gets the index of the agent nearest to its centre, distances measured to
    the agents' true (continuous) positions. Either an exact row sweep over a bucket grid of the agents
    (:func:`brute_labels`: per label change along a row it searches the few buckets that can hold the
-   nearest agent and the next one along the row) or the jump-flooding algorithm (JFA, Rong & Tan 2006; :mod:`.labelling`) with these accuracy
-   fixes:
+   nearest agent and the next one along the row) or the jump-flooding algorithm (JFA, Rong & Tan 2006;
+   :mod:`.labelling`) with these accuracy fixes:
 
    * *window seeding*: every agent seeds the (2r+1)² pixels around it, each pixel keeping the nearest
      seeding agent (deterministic integer ``atomic_min``s: first on the bits of the exact f64 squared

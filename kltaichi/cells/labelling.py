@@ -404,7 +404,8 @@ def labelling_kernels(real) -> dict:
     def brute_labels(labels: ivec, pos: rvec, cell_r2: rvec, bstart: ivec, bids: ivec, nbx: ti.i32, nby: ti.i32,
                      bx0: real, by0: real, bside: real, nx: ti.i32, ny: ti.i32, x0: real, y0: real, h: real,
                      margin: real):
-        """Exact nearest-agent labels by a sweep along each row, over a uniform bucket grid of the agents.
+        """Exact nearest-agent labels by a sweep along each row, over a uniform bucket grid of the agents
+        (docs/model.md §2).
 
         At a rescan pixel q = (x, y) the nearest agent b is found exactly: from the previous pixel's agent
         (or, at a row's start, the nearest agent of the first non-empty ring of buckets), every bucket
