@@ -360,18 +360,21 @@ def labelling_kernels(real) -> dict:
 
     @ti.func
     def first_crossing(pos: ti.template(), bstart: ti.template(), bids: ti.template(), b: ti.i32, bd: real,
-                       x: real, y: real, xg: real, margin: real, nbx: ti.i32, nby: ti.i32, bx0: real, by0: real,
-                       bside: real) -> real:
-        """The first x' in [x, xg] where an agent becomes nearer than b (nearest at x, squared distance bd)
-        along the row, or ``big`` if none does. Only agents with p_ax > p_bx can (the difference of
-        squared distances has slope −2(p_ax − p_bx)), at x + (d_a − d_b)/(2(p_ax − p_bx)). One that is
-        nearer than b at a point z of [x, xe] lies within ‖z − p_b‖ ≤ ‖(xe, y) − p_b‖ of z (convex along
-        the row, largest at an end): the bucket rows are searched outward from y over that band, and xe
-        shrinks to each crossing found, which keeps the first one in the band."""
+                       x: real, y: real, xe: real, h: real, margin: real, nbx: ti.i32, nby: ti.i32, bx0: real,
+                       by0: real, bside: real):
+        """Where agents become nearer than b (nearest at x, squared distance bd) along the row, on [x, xe].
+
+        Only agents with p_ax > p_bx can (the difference of squared distances has slope −2(p_ax − p_bx)), at
+        their crossing x + (d_a − d_b)/(2(p_ax − p_bx)). One that is nearer than b at a point z of [x, xe]
+        lies within ‖z − p_b‖ ≤ ‖(xe, y) − p_b‖ of z (convex along the row, largest at an end): the bucket
+        rows are searched outward from y over that band, and xe shrinks to a pixel past each first crossing
+        found. Returns (X1, a1, X2, xe): every agent whose crossing is ≤ the final xe was scanned, X1 the
+        smallest crossing of those (``big`` if none), a1 its agent, X2 the second smallest."""
         bx = pos[2 * b]
         by = pos[2 * b + 1]
-        crossing = big
-        xe = xg
+        first = big
+        second = big
+        a1 = -1
         dg2 = ((xe - bx) * (xe - bx) + (y - by) * (y - by)) * (1.0 + 2.0 * slack) + margin * margin
         cj = bucket_of(y, by0, bside, nby)
         for side in range(2):
@@ -389,16 +392,20 @@ def labelling_kernels(real) -> dict:
                         gap = pos[2 * a] - bx
                         if gap > 0.0:
                             xa = x + (dist2(pos, a, x, y) - bd) / (2.0 * gap)
-                            if xa < crossing:
-                                crossing = xa
-                                if xa < xe:  # a shorter stretch: a narrower band from here on
-                                    xe = ti.max(xa, x)
+                            if xa < first:
+                                second = first
+                                first = xa
+                                a1 = a
+                                if ti.max(xa, x) + h < xe:  # a shorter stretch: a narrower band from here on
+                                    xe = ti.max(xa, x) + h
                                     dg2 = ((xe - bx) * (xe - bx) + (y - by) * (y - by)) * (1.0 + 2.0 * slack) \
                                         + margin * margin
                                     half = ti.sqrt(ti.max(dg2 - gy * gy, 0.0))
+                            elif xa < second:
+                                second = xa
                     bi += 1
                 bj += 1 if side == 0 else -1
-        return crossing
+        return first, a1, second, xe
 
     @ti.kernel
     def brute_labels(labels: ivec, pos: rvec, cell_r2: rvec, bstart: ivec, bids: ivec, nbx: ti.i32, nby: ti.i32,
@@ -417,7 +424,11 @@ def labelling_kernels(real) -> dict:
         ‖(X_g, y) − p_b‖ of z (‖z − p_b‖ is convex along the row, largest at an end), so the buckets
         within D_g of the stretch hold it (:func:`first_crossing`, which narrows the band to each crossing
         found). If the first crossing found is before X_g, it is exact; otherwise b holds the whole
-        stretch. The next exact scan is at the first pixel with x ≥ X − margin (or ≥ X_g). Cost per row:
+        stretch. The next exact scan is at the first pixel with x ≥ X − margin (or ≥ X_g). There the owner
+        is known without a search when the pixel is past the first crossing X₁ (agent a₁) and before the
+        second X₂, both among every agent whose crossing lies in the searched stretch: an agent c nearer
+        than a₁ there would be nearer than b too, so its crossing would lie in [X₁, x], i.e. X₂ ≤ x. (Likewise
+        b itself before any crossing.) A pixel within 10⁻⁶ h of a computed crossing is searched. Cost per row:
         nx plus, per label change, the agents of a dozen buckets about a cell wide, whatever n and however
         clustered the agents are (the buckets hold one agent each on average over the agents' bounding
         box; 2 to 3 per non-empty bucket in the clusters of a scale run). The x-sorted strip this replaces
@@ -427,26 +438,42 @@ def labelling_kernels(real) -> dict:
         one thread per row segment of ~64 pixels, each starting with a ring seed, gives the tens of
         thousands of threads a GPU needs; the threads of a warp read neighbouring buckets.
         """
+        safe = 1e-6 * h  # how far from every computed crossing a pixel must be to skip the nearest search
         for j in range(ny):
             y = y0 + (j + 0.5) * h
             next_scan = -big
             best = -1
+            # the agent proved nearest on (known_lo, known_hi) by the last crossing search (see below)
+            known = -1
+            known_lo = big
+            known_hi = -big
             i = 0
             while i < nx:
                 x = x0 + (i + 0.5) * h
                 if x >= next_scan:
                     bd = big
-                    if best >= 0:
+                    if known >= 0 and known_lo <= x <= known_hi:
+                        best = known
                         bd = dist2(pos, best, x, y)
                     else:
-                        best, bd = ring_seed(pos, bstart, bids, x, y, nbx, nby, bx0, by0, bside)
-                    best, bd = nearest_agent(pos, bstart, bids, x, y, best, bd, nbx, nby, bx0, by0, bside)
+                        if best >= 0:
+                            bd = dist2(pos, best, x, y)
+                        else:
+                            best, bd = ring_seed(pos, bstart, bids, x, y, nbx, nby, bx0, by0, bside)
+                        best, bd = nearest_agent(pos, bstart, bids, x, y, best, bd, nbx, nby, bx0, by0, bside)
                     xg = ti.max(x, pos[2 * best]) + ti.sqrt(bd) + h  # about the cell's far side
-                    crossing = first_crossing(pos, bstart, bids, best, bd, x, y, xg, margin, nbx, nby, bx0, by0,
-                                              bside)
-                    next_scan = crossing - margin
-                    if crossing > xg:
+                    crossing, taker, second, xe = first_crossing(pos, bstart, bids, best, bd, x, y, xg + h, h,
+                                                                 margin, nbx, nby, bx0, by0, bside)
+                    if crossing <= xg:
+                        next_scan = crossing - margin
+                        known = taker
+                        known_lo = crossing + safe
+                        known_hi = ti.min(second, xe) - safe
+                    else:
                         next_scan = xg
+                        known = best
+                        known_lo = -big
+                        known_hi = ti.min(crossing, xe) - safe
                 # b holds every pixel up to the next one with x ≥ next_scan: find it (estimated, then
                 # checked with the same x as above) and fill the run in one tight loop
                 stop = nx
