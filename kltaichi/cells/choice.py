@@ -10,7 +10,7 @@ import numpy as np
 #: Cost model for choosing the exact row sweep or JFA (see MethodChoiceMixin._choose), wall-clock ns per
 #: unit on the 2-core CPU, fitted to labelling timings on states of recorded runs (`scale_500` at 500 agents
 #: on 600², 2000 on 2048² and 10⁴ on 4096², from the first step to convergence): the sweep to ±42 %, JFA to
-#: ±50 %. On every one of those states the sweep was the faster, by 4× to 30× (`kltaichi bench run` checks
+#: ±50 %. On every one of those states the sweep was the faster, by 4× to 40× (`kltaichi bench run` checks
 #: the choice on the states of a run and prints what it costs against the best method).
 SWEEP_PIXEL_NS = 0.5
 SWEEP_EVENT_NS = 260.0
