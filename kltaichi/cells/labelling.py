@@ -422,8 +422,8 @@ def labelling_kernels(real) -> dict:
         searched over a guessed stretch [x, X_g], X_g = max(x, p_bx) + √d_b + h (about the cell's far
         side): an agent that is nearer than b at some point z of it lies within ‖z − p_b‖ ≤ D_g =
         ‖(X_g, y) − p_b‖ of z (‖z − p_b‖ is convex along the row, largest at an end), so the buckets
-        within D_g of the stretch hold it (:func:`first_crossing`, which narrows the band to each crossing
-        found). If the first crossing found is before X_g, it is exact; otherwise b holds the whole
+        within D_g of the stretch hold it (:func:`first_crossing`, which narrows the band to a pixel past
+        each crossing found). If the first crossing found is before X_g, it is exact; otherwise b holds the whole
         stretch. The next exact scan is at the first pixel with x ≥ X − margin (or ≥ X_g). There the owner
         is known without a search when the pixel is past the first crossing X₁ (agent a₁) and before the
         second X₂, both among every agent whose crossing lies in the searched stretch: an agent c nearer
@@ -432,7 +432,7 @@ def labelling_kernels(real) -> dict:
         nx plus, per label change, the agents of a dozen buckets about a cell wide, whatever n and however
         clustered the agents are (the buckets hold one agent each on average over the agents' bounding
         box; 2 to 3 per non-empty bucket in the clusters of a scale run). The x-sorted strip this replaces
-        scanned ~√n agents per change, 4.5× (2000 agents) to 15× (10⁴) slower on real runs.
+        scanned ~√n agents per change, 6× (2000 agents) to 19× (10⁴) slower on real runs.
 
         Parallel structure: one thread per row here (ny threads, enough for the CPU's cores). On CUDA,
         one thread per row segment of ~64 pixels, each starting with a ring seed, gives the tens of
