@@ -189,3 +189,33 @@ def exact_distances(p, res, k=4):
     _, idx = cKDTree(p).query(q, k=k)
     d = (q[:, None, 0] - p[idx, 0]) ** 2 + (q[:, None, 1] - p[idx, 1]) ** 2
     return np.sort(d, axis=1).reshape(X.shape + (k,))
+
+
+ULP_CASES = {
+    # two agents 29 ulps apart in x: the crossing x + (d_a − d_b)/(2 gap) is pixels off in floating point
+    "29-ulp-pair": (np.array([[75.5 - 29 * 2.0 ** -46, 75.5], [75.5, 75.5 + 2.0 ** -46]]), (0.0, 150.0, 0.0, 150.0), 150),
+    # the same x, 1.5 h above and below a row centre, one of them an ulp farther: the float distances tie at
+    # some pixels of the row and not at others, and the lower index must win the ties
+    "same-x-ulp": (np.array([[20.0, np.nextafter((100.5 + 1.5) * 150.0 / 257, np.inf)],
+                             [20.0, (100.5 - 1.5) * 150.0 / 257]]), (0.0, 150.0, 0.0, 150.0), 257),
+    # the same x, 2e-7 and 1e-7 from a pixel centre: the distances round equal far away, not near them
+    "same-x-close": (np.array([[75.5, 75.5 + 2e-7], [75.5, 75.5 - 1e-7]]), (0.0, 150.0, 0.0, 150.0), 150),
+    # the same x, h/6 and h/3 above the first row of a narrow box
+    "same-x-first-row": (np.array([[0.0, 0.0012970168612191958], [0.0, 0.0025940337224383916]]),
+                         (0.0, 1.0, 0.0, 3.0), 257),
+}
+
+
+@pytest.mark.parametrize("case", list(ULP_CASES), ids=list(ULP_CASES))
+def test_sweep_labels_follow_the_float_comparison_at_rounding_level(case, tol):
+    """Configurations where the row sweep's real-arithmetic reasoning meets float rounding (found by an
+    adversarial review): nearly vertically aligned agents, whose computed crossing has a large error, and
+    agents with the same x, whose float distances tie at some pixels. The labels are those of the float
+    comparison, ties to the lowest index (f64; the inputs are ulp-level, so f32 is not asked)."""
+    if tol.label_rel > 1e-9:
+        pytest.skip("ulp-level f64 inputs")
+    p, extent, res = ULP_CASES[case]
+    for how in ("integrate", "label"):
+        grid = engine.VoronoiGrid(extent, res, labelling="brute", quadrature="midpoint")
+        labels = grid.integrate(p, MEAN, COV).labels if how == "integrate" else grid.label(p)
+        assert_exact_labels(labels, p, extent, res, tol, f"{case}, {how}")

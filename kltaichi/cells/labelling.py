@@ -46,6 +46,9 @@ def labelling_kernels(real) -> dict:
     big, dist2, seed_pixel = t.big, t.dist2, t.seed_pixel
     # relative slack of the bucket searches' bounds: they only ever admit more buckets than needed
     slack = 1e-9 if real == ti.f64 else 1e-4
+    # a few units of rounding of the kernels' float type: squared distances that close are treated as
+    # possible ties, and crossings that uncertain as possibly anywhere in their error bound
+    rounding = 8.0 * (2.0 ** -52 if real == ti.f64 else 2.0 ** -23)
 
     @ti.kernel
     def fill_ints(values: ivec, value: ti.i32, size: ti.i32):
@@ -302,16 +305,20 @@ def labelling_kernels(real) -> dict:
 
     @ti.func
     def nearest_in_bucket(pos: ti.template(), bstart: ti.template(), bids: ti.template(), bk: ti.i32, x: real,
-                          y: real, best: ti.i32, bd: real):
+                          y: real, best: ti.i32, bd: real, bd2: real):
         """The nearer of ``best`` (squared distance ``bd``) and the agents of bucket bk to (x, y), ties to
-        the lowest index."""
+        the lowest index; ``bd2`` is kept the smallest squared distance of another agent seen."""
         for s in range(bstart[bk], bstart[bk + 1]):
             a = bids[s]
-            d = dist2(pos, a, x, y)
-            if d < bd or (d == bd and a < best):
-                best = a
-                bd = d
-        return best, bd
+            if a != best:
+                d = dist2(pos, a, x, y)
+                if d < bd or (d == bd and a < best):
+                    best = a
+                    bd2 = bd
+                    bd = d
+                elif d < bd2:
+                    bd2 = d
+        return best, bd, bd2
 
     @ti.func
     def ring_seed(pos: ti.template(), bstart: ti.template(), bids: ti.template(), x: real, y: real, nbx: ti.i32,
@@ -322,6 +329,7 @@ def labelling_kernels(real) -> dict:
         cj = bucket_of(y, by0, bside, nby)
         best = -1
         bd = big
+        bd2 = big
         r = 0
         while best < 0:
             for dj in range(-r, r + 1):
@@ -334,7 +342,7 @@ def labelling_kernels(real) -> dict:
                     while di <= r:
                         bi = ci + di
                         if 0 <= bi < nbx:
-                            best, bd = nearest_in_bucket(pos, bstart, bids, bj * nbx + bi, x, y, best, bd)
+                            best, bd, bd2 = nearest_in_bucket(pos, bstart, bids, bj * nbx + bi, x, y, best, bd, bd2)
                         di += step
             r += 1
         return best, bd
@@ -344,7 +352,9 @@ def labelling_kernels(real) -> dict:
                       best: ti.i32, bd: real, nbx: ti.i32, nby: ti.i32, bx0: real, by0: real, bside: real):
         """The agent nearest (x, y), ties to the lowest index, given an agent ``best`` at squared distance
         ``bd``: the bucket rows outward from y's, each over the columns within √(bd − gap_y²) of x, with
-        bd the best so far (so the disc shrinks as nearer agents are found)."""
+        bd the best so far (so the disc shrinks as nearer agents are found). Also returns the smallest
+        squared distance of another agent in that disc (``big`` if none)."""
+        bd2 = big
         cj = bucket_of(y, by0, bside, nby)
         for side in range(2):  # rows cj, cj + 1, ... then cj − 1, cj − 2, ...
             bj = cj if side == 0 else cj - 1
@@ -354,9 +364,9 @@ def labelling_kernels(real) -> dict:
                     break
                 half = ti.sqrt(ti.max(bd - gy * gy, 0.0) + 2.0 * slack * bd)
                 for bi in range(bucket_of(x - half, bx0, bside, nbx), bucket_of(x + half, bx0, bside, nbx) + 1):
-                    best, bd = nearest_in_bucket(pos, bstart, bids, bj * nbx + bi, x, y, best, bd)
+                    best, bd, bd2 = nearest_in_bucket(pos, bstart, bids, bj * nbx + bi, x, y, best, bd, bd2)
                 bj += 1 if side == 0 else -1
-        return best, bd
+        return best, bd, bd2
 
     @ti.func
     def first_crossing(pos: ti.template(), bstart: ti.template(), bids: ti.template(), b: ti.i32, bd: real,
@@ -369,12 +379,15 @@ def labelling_kernels(real) -> dict:
         lies within ‖z − p_b‖ ≤ ‖(xe, y) − p_b‖ of z (convex along the row, largest at an end): the bucket
         rows are searched outward from y over that band, and xe shrinks to a pixel past each first crossing
         found. Returns (X1, a1, X2, xe): every agent whose crossing is ≤ the final xe was scanned, X1 the
-        smallest crossing of those (``big`` if none), a1 its agent, X2 the second smallest."""
+        smallest crossing of those (``big`` if none), a1 its agent, X2 the second smallest, and whether a
+        crossing's rounding error bound exceeded half the margin (it is then moved to the earliest point
+        the bound allows)."""
         bx = pos[2 * b]
         by = pos[2 * b + 1]
         first = big
         second = big
         a1 = -1
+        uncertain = 0
         dg2 = ((xe - bx) * (xe - bx) + (y - by) * (y - by)) * (1.0 + 2.0 * slack) + margin * margin
         cj = bucket_of(y, by0, bside, nby)
         for side in range(2):
@@ -391,7 +404,16 @@ def labelling_kernels(real) -> dict:
                         a = bids[s]
                         gap = pos[2 * a] - bx
                         if gap > 0.0:
-                            xa = x + (dist2(pos, a, x, y) - bd) / (2.0 * gap)
+                            da = dist2(pos, a, x, y)
+                            xa = x + (da - bd) / (2.0 * gap)
+                            # the rounding of d_a − d_b and of the gap, divided by the gap: for nearly
+                            # vertically aligned agents the computed crossing can be pixels off, so the
+                            # earliest crossing its error allows is used, and no owner is taken as known
+                            err = rounding * ((da + bd) / (2.0 * gap)
+                                              + ti.abs(xa - x) * (ti.abs(pos[2 * a]) + ti.abs(bx)) / gap + ti.abs(xa))
+                            if err > 0.5 * margin:
+                                xa = ti.max(x, xa - err)
+                                uncertain = 1
                             if xa < first:
                                 second = first
                                 first = xa
@@ -405,7 +427,7 @@ def labelling_kernels(real) -> dict:
                                 second = xa
                     bi += 1
                 bj += 1 if side == 0 else -1
-        return first, a1, second, xe
+        return first, a1, second, xe, uncertain
 
     @ti.kernel
     def brute_labels(labels: ivec, pos: rvec, cell_r2: rvec, bstart: ivec, bids: ivec, nbx: ti.i32, nby: ti.i32,
@@ -427,8 +449,16 @@ def labelling_kernels(real) -> dict:
         stretch. The next exact scan is at the first pixel with x ≥ X − margin (or ≥ X_g). There the owner
         is known without a search when the pixel is past the first crossing X₁ (agent a₁) and before the
         second X₂, both among every agent whose crossing lies in the searched stretch: an agent c nearer
-        than a₁ there would be nearer than b too, so its crossing would lie in [X₁, x], i.e. X₂ ≤ x. (Likewise
-        b itself before any crossing.) A pixel within 10⁻⁶ h of a computed crossing is searched. Cost per row:
+        than a₁ there would be nearer than b too, so its crossing would lie in [X₁, x], i.e. X₂ ≤ x. A pixel
+        within 10⁻⁶ h of a computed crossing is searched.
+
+        Rounding: a crossing is computed as x + (d_a − d_b)/(2 gap), whose error grows as the gap shrinks
+        (nearly vertically aligned agents); where its error bound exceeds half the margin, the earliest
+        crossing the bound allows is used and the next owner is searched, not taken as known. Where another
+        agent is within rounding of the nearest (agents with the same x, whose float distances may tie at
+        some pixels of the row and not at others), every pixel is searched until that is no longer so. So
+        the labels follow the float comparison, ties to the lowest index, except within the rounding of a
+        crossing that is itself within a few ulps of a pixel centre. Cost per row:
         nx plus, per label change, the agents of a dozen buckets about a cell wide, whatever n and however
         clustered the agents are (the buckets hold one agent each on average over the agents' bounding
         box; 2 to 3 per non-empty bucket in the clusters of a scale run). The x-sorted strip this replaces
@@ -452,6 +482,7 @@ def labelling_kernels(real) -> dict:
                 x = x0 + (i + 0.5) * h
                 if x >= next_scan:
                     bd = big
+                    tie = 0  # another agent within rounding of the nearest here
                     if known >= 0 and known_lo <= x <= known_hi:
                         best = known
                         bd = dist2(pos, best, x, y)
@@ -460,20 +491,32 @@ def labelling_kernels(real) -> dict:
                             bd = dist2(pos, best, x, y)
                         else:
                             best, bd = ring_seed(pos, bstart, bids, x, y, nbx, nby, bx0, by0, bside)
-                        best, bd = nearest_agent(pos, bstart, bids, x, y, best, bd, nbx, nby, bx0, by0, bside)
+                        bd2 = big
+                        best, bd, bd2 = nearest_agent(pos, bstart, bids, x, y, best, bd, nbx, nby, bx0, by0, bside)
+                        # the rounding of the squared distances grows along the stretch to their largest there
+                        xr = ti.max(x, pos[2 * best]) + ti.sqrt(bd) + 2.0 * h - pos[2 * best]
+                        reach2 = xr * xr + (y - pos[2 * best + 1]) * (y - pos[2 * best + 1])
+                        if bd2 - bd <= rounding * (bd + bd2 + 2.0 * reach2):
+                            tie = 1
                     xg = ti.max(x, pos[2 * best]) + ti.sqrt(bd) + h  # about the cell's far side
-                    crossing, taker, second, xe = first_crossing(pos, bstart, bids, best, bd, x, y, xg + h, h,
-                                                                 margin, nbx, nby, bx0, by0, bside)
-                    if crossing <= xg:
+                    crossing, taker, second, xe, uncertain = first_crossing(pos, bstart, bids, best, bd, x, y,
+                                                                            xg + h, h, margin, nbx, nby, bx0, by0,
+                                                                            bside)
+                    if tie == 1:
+                        # a tie up to rounding (e.g. two agents with the same x, whose float distances may
+                        # tie at some pixels of the row and not at others): search again at the next pixel
+                        next_scan = x + 0.5 * h
+                        known = -1
+                    elif crossing <= xg:
                         next_scan = crossing - margin
                         known = taker
                         known_lo = crossing + safe
                         known_hi = ti.min(second, xe) - safe
-                    else:
+                    else:  # b holds the stretch; beyond it, search again (ties up to rounding are checked there)
                         next_scan = xg
-                        known = best
-                        known_lo = -big
-                        known_hi = ti.min(crossing, xe) - safe
+                        known = -1
+                    if uncertain == 1:
+                        known = -1
                 # b holds every pixel up to the next one with x ≥ next_scan: find it (estimated, then
                 # checked with the same x as above) and fill the run in one tight loop
                 stop = nx
