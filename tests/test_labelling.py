@@ -206,16 +206,18 @@ ULP_CASES = {
 }
 
 
+@pytest.mark.parametrize("labelling", ["brute", "jfa"])
 @pytest.mark.parametrize("case", list(ULP_CASES), ids=list(ULP_CASES))
-def test_sweep_labels_follow_the_float_comparison_at_rounding_level(case, tol):
-    """Configurations where the row sweep's real-arithmetic reasoning meets float rounding (found by an
+def test_sweep_labels_follow_the_float_comparison_at_rounding_level(case, labelling, tol):
+    """Configurations where the row sweeps' real-arithmetic reasoning meets float rounding (found by an
     adversarial review): nearly vertically aligned agents, whose computed crossing has a large error, and
-    agents with the same x, whose float distances tie at some pixels. The labels are those of the float
-    comparison, ties to the lowest index (f64; the inputs are ulp-level, so f32 is not asked)."""
+    agents with the same x, whose float distances tie at some pixels. The labels of the sweep and of JFA's
+    repair sweep are those of the float comparison, ties to the lowest index (f64; the inputs are
+    ulp-level, so f32 is not asked)."""
     if tol.label_rel > 1e-9:
         pytest.skip("ulp-level f64 inputs")
     p, extent, res = ULP_CASES[case]
     for how in ("integrate", "label"):
-        grid = engine.VoronoiGrid(extent, res, labelling="brute", quadrature="midpoint")
+        grid = engine.VoronoiGrid(extent, res, labelling=labelling, warm_start=False, quadrature="midpoint")
         labels = grid.integrate(p, MEAN, COV).labels if how == "integrate" else grid.label(p)
         assert_exact_labels(labels, p, extent, res, tol, f"{case}, {how}")

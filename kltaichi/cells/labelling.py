@@ -278,16 +278,36 @@ def labelling_kernels(real) -> dict:
                                 best = a
                                 bd = d
                         crossing = x
-                    else:
+                    tie = 0
+                    if count[best] <= k:
                         bx = pos[2 * best]
                         for s in range(count[best]):
                             c = nbr[best * k + s]
                             if c >= 0:
                                 gap = pos[2 * c] - bx
+                                dc = dist2(pos, c, x, y)
                                 if gap > 0.0:
-                                    crossing = ti.min(crossing, x + (dist2(pos, c, x, y) - bd) / (2.0 * gap))
+                                    # as in brute_labels: the earliest crossing the rounding bound allows
+                                    xa = x + (dc - bd) / (2.0 * gap)
+                                    err = rounding * ((dc + bd) / (2.0 * gap)
+                                                      + ti.abs(xa - x) * (ti.abs(pos[2 * c]) + ti.abs(bx)) / gap
+                                                      + ti.abs(xa))
+                                    if err > 0.5 * margin:
+                                        xa = ti.max(x, xa - err)
+                                    crossing = ti.min(crossing, xa)
+                        # a neighbour not to the right of b within rounding of it anywhere up to the crossing
+                        # (the rounding grows with the distance): search every pixel
+                        xend = ti.min(crossing, x0 + nx * h) - bx
+                        by = pos[2 * best + 1]
+                        reach2 = ti.max(xend * xend, (x - bx) * (x - bx)) + (y - by) * (y - by)
+                        for s in range(count[best]):
+                            c = nbr[best * k + s]
+                            if c >= 0 and pos[2 * c] <= bx:
+                                dc = dist2(pos, c, x, y)
+                                if dc - bd <= rounding * (dc + bd + 2.0 * reach2):
+                                    tie = 1
                     next_scan = crossing - margin
-                    if count[best] > k:
+                    if count[best] > k or tie == 1:
                         next_scan = x + 0.5 * h
                 if labels[j * nx + i] != best:
                     labels[j * nx + i] = best
