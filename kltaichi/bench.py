@@ -577,8 +577,8 @@ def _check_method_choice(grid, integrate, states, picks, out, repeats: int = 3) 
     same state (the warm start from the run's previous state, when it is allowed): labelling ms (min of
     ``repeats``) and what the choice costs against the best, in %. ``integrate`` is the grid's own
     (untimed) integrate()."""
-    print("  labelling on the same states, ms (min of 3): step, each method, the cost model's choice, its cost "
-          "over the best", file=out)
+    print(f"  labelling on the same states, ms (min of {repeats}): step, each method, the cost model's choice, "
+          "its cost over the best", file=out)
     worst = 0.0
     for i in picks:
         p = states[i][0]

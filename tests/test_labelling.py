@@ -177,7 +177,7 @@ def test_ties_go_to_the_lowest_index(labelling, tol):
     p = p[np.random.default_rng(3).permutation(len(p))]
     cells = engine.VoronoiGrid(EXTENT, res, labelling=labelling, warm_start=False).integrate(p, MEAN, COV)
     _, d2 = exact_labels(p, EXTENT, res)
-    ties = np.isclose(np.sort(exact_distances(p, res), axis=-1)[..., 1], d2, rtol=0, atol=0)
+    ties = exact_distances(p, res)[..., 1] == d2  # the second nearest as near as the nearest
     assert ties.mean() > 0.3, "the lattice should make a third of the pixels ties"
     assert_exact_labels(cells.labels, p, EXTENT, res, tol, "lattice")
 

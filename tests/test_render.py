@@ -62,6 +62,15 @@ def test_video_decodes_with_the_expected_frames(run8, tmp_path):
     assert np.abs(first - last).mean() > 0.1  # it moves
 
 
+def _changes(image):
+    """Pixels whose value differs from the next one to the right or below (how frames mark cell boundaries
+    and contours), written out independently of the renderer."""
+    out = np.zeros(image.shape, bool)
+    out[:, :-1] |= image[:, :-1] != image[:, 1:]
+    out[:-1, :] |= image[:-1, :] != image[1:, :]
+    return out
+
+
 def _has_pyav():
     try:
         import av  # noqa: F401
@@ -81,9 +90,7 @@ def test_frame_shows_agents_and_cell_boundaries(run8, size):
     hits = img[np.round(rows).astype(int), np.round(cols).astype(int)]
     assert np.all(np.abs(hits.astype(int) - AGENT).sum(axis=1) < 30)
     labels = r.grid.label(run8.positions[k], track=False)[::-1]
-    edge = np.zeros(labels.shape, bool)
-    edge[:, :-1] |= labels[:, :-1] != labels[:, 1:]
-    edge[:-1, :] |= labels[:-1, :] != labels[1:, :]
+    edge = _changes(labels)
     drawn = np.all(img == BOUNDARY, axis=-1)
     assert drawn.sum() > 100
     assert np.all(edge[drawn])  # every boundary-coloured pixel is a label change
@@ -671,12 +678,8 @@ def test_plot_image_layers_written_out(request, fixture):
     centre = (idx + 0.5) * 40.0 / 4096
     shade = (255.0 * matplotlib.colormaps["Blues"](0.04 + 0.56 * np.exp(-0.5 * centre))[..., :3]).astype(np.uint8)
     band = np.searchsorted([confidence_radius2(c) for c in (0.25, 0.5, 0.75)], centre)
-    contour = np.zeros(band.shape, bool)
-    contour[:, :-1] |= band[:, :-1] != band[:, 1:]
-    contour[:-1, :] |= band[:-1, :] != band[1:, :]
-    edge = np.zeros(lab.shape, bool)
-    edge[:, :-1] |= lab[:, :-1] != lab[:, 1:]
-    edge[:-1, :] |= lab[:-1, :] != lab[1:, :]
+    contour = _changes(band)
+    edge = _changes(lab)
     drawn_edge = np.all(img == np.asarray(BOUNDARY, np.uint8), axis=-1)
     assert edge.sum() > 100 and np.sum(drawn_edge != edge) <= 0.01 * edge.sum()
     contour_colour = (np.asarray(TARGET) * 0.5 + 255 * 0.5).astype(np.uint8)
@@ -701,9 +704,7 @@ def test_tinted_cells_written_out(run8):
     s = r.steps[k]
     mass = reference_integrals(run8.positions[k], r.extent, r.nx, run8.mu_d[s], run8.Sigma_d[s])["mass"]
     t = (mass / mass.max())[lab][..., None]
-    edge = np.zeros(lab.shape, bool)
-    edge[:, :-1] |= lab[:, :-1] != lab[:, 1:]
-    edge[:-1, :] |= lab[:-1, :] != lab[1:, :]
+    edge = _changes(lab)
     t = t * ~edge[..., None]
     want = plain * (1 - 0.35 * t) + np.asarray(OKABE_ITO["yellow"], float) * 0.35 * t
     inside = ~edge

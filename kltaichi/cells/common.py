@@ -134,7 +134,18 @@ def kernel_types(real) -> SimpleNamespace:
         cj = ti.cast(ti.floor((pos[2 * a + 1] - y0) / h), ti.i32)
         return ti.max(0, ti.min(ci, nx - 1)), ti.max(0, ti.min(cj, ny - 1))
 
+    @ti.func
+    def bucket_of(v: real, lo: real, side: real, count: ti.i32) -> ti.i32:
+        """The index of the bucket of side ``side`` from ``lo`` that holds coordinate v, clamped to [0, count)."""
+        return ti.cast(ti.max(0.0, ti.min(count - 1.0, ti.floor((v - lo) / side))), ti.i32)
+
+    @ti.func
+    def bucket_span(v: real, radius: real, lo: real, side: real, count: ti.i32):
+        """First and last bucket index (clamped to [0, count)) of the interval [v − radius, v + radius]."""
+        return bucket_of(v - radius, lo, side, count), bucket_of(v + radius, lo, side, count)
+
     types = SimpleNamespace(ti=ti, real=real, ivec=ivec, rvec=rvec, kvec=kvec, key_t=key_t, key_empty=key_empty,
-                            big=big, tiny=tiny, dist2=dist2, seed_pixel=seed_pixel)
+                            big=big, tiny=tiny, dist2=dist2, seed_pixel=seed_pixel, bucket_of=bucket_of,
+                            bucket_span=bucket_span)
     _TYPES[real] = types
     return types

@@ -43,7 +43,7 @@ def labelling_kernels(real) -> dict:
         return _KERNELS[real]
     t = kernel_types(real)
     ti, ivec, rvec, kvec, key_t, key_empty = t.ti, t.ivec, t.rvec, t.kvec, t.key_t, t.key_empty
-    big, dist2, seed_pixel = t.big, t.dist2, t.seed_pixel
+    big, dist2, seed_pixel, bucket_of = t.big, t.dist2, t.seed_pixel, t.bucket_of
     # relative slack of the bucket searches' bounds: they only ever admit more buckets than needed
     slack = 1e-9 if real == ti.f64 else 1e-4
     # a few units of rounding of the kernels' float type: squared distances that close are treated as
@@ -314,11 +314,6 @@ def labelling_kernels(real) -> dict:
                     ti.atomic_add(changed[0], 1)
 
     @ti.func
-    def bucket_of(v: real, lo: real, side: real, count: ti.i32) -> ti.i32:
-        """The bucket index of coordinate v along one axis, clamped to [0, count)."""
-        return ti.cast(ti.max(0.0, ti.min(count - 1.0, ti.floor((v - lo) / side))), ti.i32)
-
-    @ti.func
     def axis_gap(v: real, lo: real, hi: real) -> real:
         """Distance from v to the interval [lo, hi] (0 inside it)."""
         return ti.max(0.0, ti.max(lo - v, v - hi))
@@ -518,25 +513,24 @@ def labelling_kernels(real) -> dict:
                         reach2 = xr * xr + (y - pos[2 * best + 1]) * (y - pos[2 * best + 1])
                         if bd2 - bd <= rounding * (bd + bd2 + 2.0 * reach2):
                             tie = 1
-                    xg = ti.max(x, pos[2 * best]) + ti.sqrt(bd) + h  # about the cell's far side
-                    crossing, taker, second, xe, uncertain = first_crossing(pos, bstart, bids, best, bd, x, y,
-                                                                            xg + h, h, margin, nbx, nby, bx0, by0,
-                                                                            bside)
+                    known = -1
                     if tie == 1:
                         # a tie up to rounding (e.g. two agents with the same x, whose float distances may
                         # tie at some pixels of the row and not at others): search again at the next pixel
                         next_scan = x + 0.5 * h
-                        known = -1
-                    elif crossing <= xg:
-                        next_scan = crossing - margin
-                        known = taker
-                        known_lo = crossing + safe
-                        known_hi = ti.min(second, xe) - safe
-                    else:  # b holds the stretch; beyond it, search again (ties up to rounding are checked there)
-                        next_scan = xg
-                        known = -1
-                    if uncertain == 1:
-                        known = -1
+                    else:
+                        xg = ti.max(x, pos[2 * best]) + ti.sqrt(bd) + h  # about the cell's far side
+                        crossing, taker, second, xe, uncertain = first_crossing(pos, bstart, bids, best, bd, x, y,
+                                                                                xg + h, h, margin, nbx, nby, bx0,
+                                                                                by0, bside)
+                        if crossing > xg:  # b holds the stretch; beyond it, search again
+                            next_scan = xg
+                        else:
+                            next_scan = crossing - margin
+                            if uncertain == 0:
+                                known = taker
+                                known_lo = crossing + safe
+                                known_hi = ti.min(second, xe) - safe
                 # b holds every pixel up to the next one with x ≥ next_scan: find it (estimated, then
                 # checked with the same x as above) and fill the run in one tight loop
                 stop = nx

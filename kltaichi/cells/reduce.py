@@ -16,7 +16,7 @@ float atomics are involved, so the output is bit-identical for a fixed input, wh
 
 from .common import CHUNK, kernel_types
 
-#: Longest rival list kept per agent (see candidate_lists); a cell with more rivals (a large cell among many
+#: Longest rival list kept per agent (see rival_lists_body); a cell with more rivals (a large cell among many
 #: agents, e.g. an outer cell of a cluster) has its pixels searched on the bucket grid instead.
 RIVALS_MAX = 32
 #: Most candidate agents per cut pixel (beyond: counted in ``CellIntegrals.quadrature_overflow``).
@@ -37,7 +37,7 @@ def reduction_kernels(real) -> dict:
     if real in _KERNELS:
         return _KERNELS[real]
     t = kernel_types(real)
-    ti, ivec, rvec, big, tiny, dist2 = t.ti, t.ivec, t.rvec, t.big, t.tiny, t.dist2
+    ti, ivec, rvec, big, tiny, dist2, bucket_span = t.ti, t.ivec, t.rvec, t.big, t.tiny, t.dist2, t.bucket_span
 
     @ti.func
     def flush_run(sums: ti.template(), stamps: ti.template(), count: ti.template(), rows: ti.template(),
@@ -313,36 +313,52 @@ def reduction_kernels(real) -> dict:
             found = reaches_square(pos, guess, c, dist2(pos, guess, x, y), dc, h)
         radius = ti.sqrt(dc) + 1.4142135623730951 * h * (1.0 + 1e-6)
         r2max = radius * radius
-        if rivals[c] <= RIVALS_MAX:
-            s = c * RIVALS_MAX
-            while s < c * RIVALS_MAX + rivals[c] and found == 0:
-                a = lids[s]
-                da = dist2(pos, a, x, y)
-                if da <= r2max and reaches_square(pos, a, c, da, dc, h):
-                    found = 1
-                s += 1
-        else:
-            qi0, qi1 = bucket_span(x, radius, bx0, bside, nbx)
-            qj0, qj1 = bucket_span(y, radius, by0, bside, nby)
-            bj = qj0
-            while bj <= qj1 and found == 0:
-                bi = qi0
-                while bi <= qi1 and found == 0:
-                    bk = bj * nbx + bi
-                    for s in range(bstart[bk], bstart[bk + 1]):
-                        a = bids[s]
-                        da = dist2(pos, a, x, y)
-                        if a != c and da <= r2max and reaches_square(pos, a, c, da, dc, h):
-                            found = 1
-                    bi += 1
-                bj += 1
+        listed = rivals[c] <= RIVALS_MAX
+        qi0, qi1, qj0, qj1 = candidate_buckets(listed, x, y, radius, nbx, nby, bx0, by0, bside)
+        bj = qj0
+        while bj <= qj1 and found == 0:
+            bi = qi0
+            while bi <= qi1 and found == 0:
+                first, last = candidate_range(listed, lids, rivals, bstart, bids, c, bj * nbx + bi)
+                s = first
+                while s < last and found == 0:
+                    a = agent_at(listed, lids, bids, s)
+                    da = dist2(pos, a, x, y)
+                    if a != c and da <= r2max and reaches_square(pos, a, c, da, dc, h):
+                        found = 1
+                    s += 1
+                bi += 1
+            bj += 1
         return found
 
     @ti.func
-    def bucket_span(v: real, radius: real, lo: real, side: real, count: ti.i32):
-        """First and last bucket index (clamped to [0, count)) of the interval [v − radius, v + radius]."""
-        first = ti.cast(ti.max(0.0, ti.min(count - 1.0, ti.floor((v - radius - lo) / side))), ti.i32)
-        last = ti.cast(ti.max(0.0, ti.min(count - 1.0, ti.floor((v + radius - lo) / side))), ti.i32)
+    def candidate_buckets(listed: ti.i32, x: real, y: real, radius: real, nbx: ti.i32, nby: ti.i32, bx0: real,
+                          by0: real, bside: real):
+        """The buckets the candidate tests scan: those within ``radius`` of (x, y), or, for a cell whose rivals
+        are ``listed``, one pass (0, 0, 0, 0) over its rival list, as if it were the only bucket."""
+        qi0, qi1 = bucket_span(x, radius, bx0, bside, nbx)
+        qj0, qj1 = bucket_span(y, radius, by0, bside, nby)
+        if listed:
+            qi0, qi1, qj0, qj1 = 0, 0, 0, 0
+        return qi0, qi1, qj0, qj1
+
+    @ti.func
+    def agent_at(listed: ti.i32, lids: ti.template(), bids: ti.template(), s: ti.i32) -> ti.i32:
+        """The agent in slot s of the rival lists (``listed``) or of the bucket grid."""
+        a = 0
+        if listed:
+            a = lids[s]
+        else:
+            a = bids[s]
+        return a
+
+    @ti.func
+    def candidate_range(listed: ti.i32, lids: ti.template(), rivals: ti.template(), bstart: ti.template(),
+                        bids: ti.template(), c: ti.i32, bk: ti.i32):
+        """The slots [first, last) of bucket bk in ``bids``, or of c's rival list in ``lids``."""
+        first, last = bstart[bk], bstart[bk + 1]
+        if listed:
+            first, last = c * RIVALS_MAX, c * RIVALS_MAX + rivals[c]
         return first, last
 
     @ti.func
@@ -371,20 +387,12 @@ def reduction_kernels(real) -> dict:
         radius = ti.sqrt(dc) + 1.4142135623730951 * h * (1.0 + 1e-6)
         r2max = radius * radius
         listed = rivals[c] <= RIVALS_MAX
-        qi0, qi1 = bucket_span(x, radius, bx0, bside, nbx)
-        qj0, qj1 = bucket_span(y, radius, by0, bside, nby)
-        if listed:  # one pass over c's rival list, as if it were the only bucket
-            qi0, qi1, qj0, qj1 = 0, 0, 0, 0
+        qi0, qi1, qj0, qj1 = candidate_buckets(listed, x, y, radius, nbx, nby, bx0, by0, bside)
         for bj in range(qj0, qj1 + 1):
             for bi in range(qi0, qi1 + 1):
-                bk = bj * nbx + bi
-                first, last = bstart[bk], bstart[bk + 1]
-                if listed:
-                    first, last = c * RIVALS_MAX, c * RIVALS_MAX + rivals[c]
+                first, last = candidate_range(listed, lids, rivals, bstart, bids, c, bj * nbx + bi)
                 for s in range(first, last):
-                    a = bids[s]
-                    if listed:
-                        a = lids[s]
+                    a = agent_at(listed, lids, bids, s)
                     da = dist2(pos, a, x, y)
                     if a != c and da <= r2max and reaches_square(pos, a, c, da, dc, h):
                         if nc < CANDIDATES:
