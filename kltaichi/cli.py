@@ -194,6 +194,10 @@ def _summary_table(summary: dict) -> str:
         ("per step: " + " / ".join(_SPLIT_NAMES.get(k, k) for k in summary["split_ms_per_step"]),
          " / ".join(f"{v:.2f}" for v in summary["split_ms_per_step"].values()) + " ms"),
     ]
+    if "obstacle_pushes" in summary:  # docs/model.md §8
+        rows[-3:-3] = [("pushed out of obstacles", f"{summary['obstacle_pushes']} agent-steps in "
+                                                  f"{summary['steps_pushed']} steps (inside at a step: at most "
+                                                  f"{summary['max_inside_obstacle']})")]
     if "collisions" in summary:  # robots (docs/model.md §9): what a testbed checks before hardware
         ratio = summary.get("min_pair_distance_over_2r")
         rows[-3:-3] = [

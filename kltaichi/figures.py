@@ -12,6 +12,7 @@ import numpy as np
 
 from .atomic import atomic_path
 from .geometry import confidence_radius2, ellipse_points
+from .targets import density_levels
 from .render import AGENT, AGENTS_ELLIPSE, CONTOUR_LEVELS, OKABE_ITO, TARGET, WALL
 
 FIGURES = ("snapshots", "indices", "moments", "moment_errors", "distances")
@@ -65,6 +66,9 @@ def snapshots(trajectory, rows=None, resolution: int = 300):
     n = tr.positions.shape[1]
     size = 28 if n <= MANY_AGENTS else max(2.0, 600.0 / n)
     walls = tr.scenario.geometry.corridor().walls() if tr.scenario.geometry is not None else []
+    schedule = tr.scenario.schedule()
+    general = hasattr(schedule, "evaluate")
+    obstacles = tr.scenario.free_space()
     steps = tr.agent_steps
     for ax, k in zip(axes, rows):
         s = steps[k]  # the step of per-agent row k, for the scalar series
@@ -74,15 +78,21 @@ def snapshots(trajectory, rows=None, resolution: int = 300):
         edges[:-1, :] |= labels[:-1, :] != labels[1:, :]
         ax.imshow(np.ma.masked_where(~edges, edges), extent=extent, origin="lower", cmap="gray_r", vmin=0,
                   vmax=1.6, interpolation="nearest", alpha=0.9)
-        inv = np.linalg.inv(tr.Sigma_d[s])
-        E = np.stack([X - tr.mu_d[s][0], Y - tr.mu_d[s][1]], axis=-1)
-        m2 = np.einsum("...i,ij,...j->...", E, inv, E)
+        m2 = density_levels(schedule, X, Y, float(tr.t[s]), tr.mu_d[s], tr.Sigma_d[s])
+        if general:  # a mixture or an image: its density as the background, its contours over it
+            ax.imshow(np.exp(-0.5 * m2), extent=extent, origin="lower", cmap="Blues", vmin=-0.05, vmax=1.6,
+                      interpolation="bilinear", zorder=0)
         ax.contour(X, Y, m2, levels=[confidence_radius2(c) for c in CONTOUR_LEVELS], colors=[_rgb(TARGET)],
                    linewidths=0.6, alpha=0.7)
         for w, wall in enumerate(walls):
             ax.plot(*wall.T, color=_rgb(WALL), lw=2.0, label="walls" if w == 0 else None)
+        if obstacles is not None:
+            for o, outline in enumerate(obstacles.outlines()):
+                ax.fill(*outline.T, color=_rgb(WALL), alpha=0.85, lw=0, zorder=2,
+                        label="obstacles" if o == 0 else None)
         e = ellipse_points(tr.mu_d[s], tr.Sigma_d[s])
-        ax.plot(*np.vstack([e, e[:1]]).T, color=_rgb(TARGET), lw=1.6, label="target 95% ellipse")
+        ax.plot(*np.vstack([e, e[:1]]).T, color=_rgb(TARGET), lw=1.6,
+                label="95% ellipse of the target's moments" if general else "target 95% ellipse")
         if np.linalg.det(tr.Sigma_P[s]) > 0:
             e = ellipse_points(tr.mu_P[s], tr.Sigma_P[s])
             ax.plot(*np.vstack([e, e[:1]]).T, color=_rgb(AGENTS_ELLIPSE), lw=1.4, ls="--",

@@ -231,15 +231,20 @@ def _triangle_rule(level):
     return u, v, w
 
 
-def _integrate_cells(cells, positions, mean, cov, mean_rate, cov_rate, max_diameter):
-    """The four integrals of :func:`polygon_integrals` over given CCW cells (one per agent)."""
-    p = np.asarray(positions, float)
-    n = len(p)
+def _gaussian_field(mean, cov, mean_rate, cov_rate):
+    """(X, Y) → (φ_d, ∂φ_d/∂t) of one Gaussian, and the default sub-triangle diameter for it."""
     cov = np.asarray(cov, float)
     if cov.shape != (2, 2) or not np.allclose(cov, cov.T, rtol=1e-12, atol=0) or np.linalg.eigvalsh(cov)[0] <= 0:
         raise ValueError(f"cov must be a symmetric positive definite 2×2 matrix, got {cov!r}")
-    if max_diameter is None:
-        max_diameter = 0.25 * float(np.sqrt(np.linalg.eigvalsh(cov)[0]))
+    return (lambda X, Y: gaussian_and_rate(X, Y, mean, cov, mean_rate, cov_rate),
+            0.25 * float(np.sqrt(np.linalg.eigvalsh(cov)[0])))
+
+
+def _integrate_cells(cells, positions, field, max_diameter):
+    """The four integrals of :func:`polygon_integrals` over given CCW cells (one per agent), for the
+    density ``field``: (X, Y) → (φ_d, ∂φ_d/∂t)."""
+    p = np.asarray(positions, float)
+    n = len(p)
     if not max_diameter > 0:
         raise ValueError(f"max_diameter must be positive, got {max_diameter!r}")
     out = dict(mass=np.zeros(n), first_moment=np.zeros((n, 2)), coverage=np.zeros(n), coverage_rate=np.zeros(n),
@@ -273,7 +278,7 @@ def _integrate_cells(cells, positions, mean, cov, mean_rate, cov_rate, max_diame
                 ix = idx[c0:c0 + step]
                 X = A[ix, 0, None] + e1[ix, 0, None] * u + e2[ix, 0, None] * w_
                 Y = A[ix, 1, None] + e1[ix, 1, None] * u + e2[ix, 1, None] * w_
-                phi, phi_t = gaussian_and_rate(X, Y, mean, cov, mean_rate, cov_rate)
+                phi, phi_t = field(X, Y)
                 po = p[owner[ix]]
                 r2 = (X - po[:, 0, None]) ** 2 + (Y - po[:, 1, None]) ** 2
                 a = area[ix]
@@ -294,7 +299,8 @@ def _integrate_cells(cells, positions, mean, cov, mean_rate, cov_rate, max_diame
     return out
 
 
-def polygon_integrals(positions, box, mean, cov, mean_rate=None, cov_rate=None, *, max_diameter=None):
+def polygon_integrals(positions, box, mean=None, cov=None, mean_rate=None, cov_rate=None, *, max_diameter=None,
+                      density=None, obstacles=None):
     """Per-cell integrals of φ_d over the exact Voronoi polygons (docs/model.md §2), converged to ≈1e-12.
 
     Over each cell V_i of :func:`polygon_cells` (clipped to the box):
@@ -317,6 +323,12 @@ def polygon_integrals(positions, box, mean, cov, mean_rate=None, cov_rate=None, 
         mean_rate, cov_rate: μ̇_d (2,) and Σ̇_d (2, 2) (default zero).
         max_diameter: largest sub-triangle diameter; default a quarter of the target's smallest standard
             deviation √λ_min(Σ_d) (the rule's error is then ≈1e-15 relative).
+        density: instead of (mean, cov, ...), any target as a callable (X, Y) → (φ_d, ∂φ_d/∂t) on arrays,
+            e.g. ``lambda X, Y: target.evaluate(X, Y, t)`` for a mixture or an image (docs/model.md §8);
+            ``max_diameter`` must then be given.
+        obstacles: a :class:`kltaichi.obstacles.Obstacles`: each cell becomes V_i ∩ Ω_free, integrated as V_i
+            less its intersection with each of the obstacles' disjoint convex pieces (discs by the same inscribed
+            polygon as the engine's).
 
     Returns:
         dict of arrays: ``mass`` (n,), ``first_moment`` (n, 2), ``coverage`` (n,), ``coverage_rate`` (n,),
@@ -324,7 +336,58 @@ def polygon_integrals(positions, box, mean, cov, mean_rate=None, cov_rate=None, 
         the agent's own position where the mass is 0, e.g. for the empty cell of a coincident agent).
     """
     cells = polygon_cells(positions, box)
-    return _integrate_cells(cells, np.asarray(positions, float), mean, cov, mean_rate, cov_rate, max_diameter)
+    if density is None:
+        field, default = _gaussian_field(mean, cov, mean_rate, cov_rate)
+    else:
+        field, default = density, None
+        if max_diameter is None:
+            raise ValueError("a density given as a callable needs max_diameter")
+    p = np.asarray(positions, float)
+    out = _integrate_cells(cells, p, field, max_diameter or default)
+    if obstacles is not None:  # V_i ∩ Ω_free: less V_i ∩ each (disjoint, convex) obstacle piece
+        clips, owner = [], []
+        for i, cell in enumerate(cells):
+            if len(cell) < 3:
+                continue
+            for piece in obstacles.pieces:
+                part = _clip_convex(np.asarray(cell, float), np.asarray(piece, float))
+                if len(part) >= 3:
+                    clips.append(part)
+                    owner.append(i)
+        if clips:
+            owner = np.asarray(owner)
+            cut = _integrate_cells(clips, p[owner], field, max_diameter or default)
+            n = len(p)
+            for key in ("mass", "coverage", "coverage_rate", "area"):
+                out[key] = out[key] - np.bincount(owner, cut[key], n)
+            out["first_moment"] = out["first_moment"] - np.column_stack(
+                [np.bincount(owner, cut["first_moment"][:, 0], n), np.bincount(owner, cut["first_moment"][:, 1], n)])
+            m = out["mass"]
+            ok = m > 0
+            out["centroid"] = p.copy()
+            out["centroid"][ok] = out["first_moment"][ok] / m[ok, None]
+    return out
+
+
+def _clip_convex(subject: np.ndarray, clip: np.ndarray) -> np.ndarray:
+    """The convex polygon ``subject`` ∩ the convex counter-clockwise polygon ``clip`` (Sutherland–Hodgman)."""
+    out = subject
+    for k in range(len(clip)):
+        a, b = clip[k], clip[(k + 1) % len(clip)]
+        if len(out) == 0:
+            break
+        side = (b[0] - a[0]) * (out[:, 1] - a[1]) - (b[1] - a[1]) * (out[:, 0] - a[0])  # ≥ 0: inside
+        nxt = np.roll(out, -1, axis=0)
+        side_n = np.roll(side, -1)
+        pts = []
+        for v in range(len(out)):
+            if side[v] >= 0:
+                pts.append(out[v])
+            if (side[v] >= 0) != (side_n[v] >= 0):
+                t = side[v] / (side[v] - side_n[v])
+                pts.append(out[v] + t * (nxt[v] - out[v]))
+        out = np.array(pts).reshape(-1, 2)
+    return out
 
 
 def _touches_box(a, b, box):
@@ -396,7 +459,8 @@ class PolygonGrid:
         p = np.column_stack([np.clip(p[:, 0], x0, x1), np.clip(p[:, 1], y0, y1)])
         n = len(p)
         cells, vor, first, _ = _voronoi(p, self.extent)
-        r = _integrate_cells(cells, p, mean, cov, mean_rate, cov_rate, self.max_diameter)
+        field, default = _gaussian_field(mean, cov, mean_rate, cov_rate)
+        r = _integrate_cells(cells, p, field, self.max_diameter or default)
         nd = np.full(n, np.inf)
         if vor is not None:
             k = len(first)

@@ -20,6 +20,7 @@ import numpy as np
 
 from .atomic import atomic_path
 from .geometry import confidence_radius2, ellipse_points  # noqa: F401 (re-exported)
+from .targets import density_levels
 from .progress import Progress
 
 OKABE_ITO = {"orange": (230, 159, 0), "sky": (86, 180, 233), "green": (0, 158, 115), "yellow": (240, 228, 66),
@@ -243,6 +244,12 @@ class FrameRenderer:
                    (f"robots, radius {scenario.robot_radius:g} (to scale)", AGENT, ("", "o", np.array(AGENT) / 255, 0)))]
         if trails:
             legend.append(("trails", TRAIL, ("-", "", "none", 1.5)))
+        general = scenario.target.kind in ("mixture", "image")
+        if general:
+            legend[1:3] = [("target density, contours at 25/50/75% of its peak", TARGET, ("-", "", "none", 0.8)),
+                           ("95% ellipse of the target's moments", TARGET, ("-", "", "none", 2.5))]
+        if scenario.free_space() is not None:
+            legend.append(("obstacles", WALL, ("", "s", np.array(WALL) / 255, 0)))
         self.walls = []
         if scenario.geometry is not None:
             legend.append(("walls", WALL, ("-", "", "none", 3.0)))
@@ -266,6 +273,13 @@ class FrameRenderer:
         xs, ys = self.grid.pixel_centres()
         self.X = xs[None, :].astype(np.float32)
         self.Y = ys[::-1, None].astype(np.float32)  # image rows run top to bottom
+        self.schedule = scenario.schedule()
+        self.general = hasattr(self.schedule, "evaluate")  # a mixture or an image target
+        obstacles = scenario.free_space()
+        self.obstacle_mask = (None if obstacles is None else
+                              obstacles.contains(np.column_stack([np.broadcast_to(self.X, (self.ny, self.nx)).ravel(),
+                                                                  np.broadcast_to(self.Y, (self.ny, self.nx)).ravel()])
+                                                 ).reshape(self.ny, self.nx))
         self.glyphs = _Glyphs(int(20 * size[1] / 720))
         self.px_per_unit = L.width / (xmax - xmin)
         marker = self._marker_radius(trajectory.positions[-1], 9 * size[1] / 720)
@@ -388,11 +402,15 @@ class FrameRenderer:
         s = self.steps[k]  # the step of per-agent row k, for the scalar series
         labels = self.labels(k)
         mean, cov = tr.mu_d[s], tr.Sigma_d[s]
-        inv = np.linalg.inv(cov).astype(np.float32)
-        ex, ey = self.X[0] - np.float32(mean[0]), self.Y[:, 0] - np.float32(mean[1])
-        # Mahalanobis² (ny, nx) of the target, as two rank-one terms and an outer product
-        m2 = np.add.outer(inv[1, 1] * ey * ey, inv[0, 0] * ex * ex)
-        m2 += np.float32(2.0 * inv[0, 1]) * np.outer(ey, ex)
+        if self.general:  # a mixture or an image: −2 ln(φ/φ_max) in place of the Mahalanobis² (docs/model.md §8)
+            m2 = np.minimum(density_levels(self.schedule, self.X, self.Y, float(tr.t[s]), mean, cov),
+                            self._m2_max).astype(np.float32)
+        else:
+            inv = np.linalg.inv(cov).astype(np.float32)
+            ex, ey = self.X[0] - np.float32(mean[0]), self.Y[:, 0] - np.float32(mean[1])
+            # Mahalanobis² (ny, nx) of the target, as two rank-one terms and an outer product
+            m2 = np.add.outer(inv[1, 1] * ey * ey, inv[0, 0] * ex * ex)
+            m2 += np.float32(2.0 * inv[0, 1]) * np.outer(ey, ex)
         # One lookup per pixel: code = quantised Mahalanobis² (density shade), or CONTOUR / CELL_EDGE
         idx = np.minimum(m2 * np.float32(self._bins / self._m2_max), self._bins - 1).astype(np.int32)
         band = np.take(self._band_lut, idx)
@@ -417,6 +435,8 @@ class FrameRenderer:
             self._trails(img, k)
         for wall in self.walls:
             self._curve(img, wall, WALL, thickness=thick + 1)
+        if self.obstacle_mask is not None:
+            img[self.obstacle_mask] = WALL
         rows, cols = self.start_px
         self._stamp(img, rows, cols, self.ring_r, self.ring_c, START)
         rows, cols = self.to_pixels(tr.positions[k])

@@ -18,7 +18,8 @@ import numpy as np
 from .laws import LAWS
 from .robots import FILTERS, MODELS
 from .geometry import Corridor, PathSchedule
-from .targets import GaussianPose, Keyframe, KeyframeSchedule, LinearSchedule, StaticTarget, covariance
+from .targets import (GaussianPose, ImageTarget, Keyframe, KeyframeSchedule, LinearSchedule, MixtureTarget, StaticTarget,
+                      covariance)
 
 
 class ScenarioError(ValueError):
@@ -54,12 +55,14 @@ class Agents:
     cov: tuple[tuple[float, float], tuple[float, float]] | None = None
     seed: int = 0
 
-    def initial_positions(self, separation: float = 0.0, inset: float = 0.0) -> np.ndarray:
+    def initial_positions(self, separation: float = 0.0, inset: float = 0.0, avoid=None) -> np.ndarray:
         """(n, 2) start positions, reproducible from the seed.
 
         For robots of a radius (docs/model.md §9) a random placement keeps every pair at least ``separation``
         apart and every robot ``inset`` inside the region: points that conflict are drawn again, in index
-        order, from the same generator (the placement without a radius is unchanged)."""
+        order, from the same generator (the placement without a radius is unchanged). ``avoid``: a function
+        points (m, 2) → bool (m,), True where a point may not start (inside an obstacle, docs/model.md §8);
+        such points are drawn again the same way."""
         if self.positions is not None:
             return np.array(self.positions, dtype=float)
         rng = np.random.default_rng(self.seed)
@@ -77,6 +80,15 @@ class Agents:
             return np.column_stack([np.clip(q[:, 0], x0, x1), np.clip(q[:, 1], y0, y1)])
 
         p = draw(self.count)
+        if avoid is not None:
+            for _ in range(2000):
+                bad = np.flatnonzero(avoid(p))
+                if not len(bad):
+                    break
+                p[bad] = draw(len(bad))
+            else:
+                raise ScenarioError(f"agents.region: {list(self.region)} is (nearly) covered by obstacles; move the "
+                                    f"region or the obstacles")
         if separation <= 0:
             return p
         from .robots import neighbour_pairs
@@ -87,6 +99,8 @@ class Agents:
                 return p
             redo = np.unique(later)
             p[redo] = draw(len(redo))
+            while avoid is not None and np.any(bad := avoid(p[redo])):
+                p[redo[bad]] = draw(int(bad.sum()))
         raise ScenarioError(f"agents.count: {self.count} robots {separation:g} apart do not fit in agents.region "
                             f"{list(self.region)}; enlarge the region, or lower agents.count or robots.radius")
 
@@ -102,16 +116,29 @@ class Geometry:
     start: tuple[float, float]
     pieces: tuple
     kind: str = "corridor"
+    walls_as_obstacles: bool = False
+    wall_thickness: float = 4.0
 
     def corridor(self) -> Corridor:
         return Corridor.from_points(self.start, self.pieces, self.width)
 
 
 @dataclass(frozen=True)
+class ImageFrame:
+    """One frame of an image target: the density image ``file`` (PNG grey levels or .npy) at time ``t`` (s)."""
+
+    t: float
+    file: str
+
+
+@dataclass(frozen=True)
 class Target:
-    """``kind = "static"`` (``start`` only), ``"linear"`` (``start`` → ``end`` over ``duration``), ``"path"`` (the
-    ellipse slides along the geometry's centre-line, :class:`kltaichi.geometry.PathSchedule`) or ``"keyframes"``
-    (any number of ``[[target.keyframes]]``, :class:`kltaichi.targets.KeyframeSchedule`)."""
+    """One Gaussian: ``kind = "static"`` (``start`` only), ``"linear"`` (``start`` → ``end`` over ``duration``),
+    ``"path"`` (the ellipse slides along the geometry's centre-line, :class:`kltaichi.geometry.PathSchedule`) or
+    ``"keyframes"`` (any number of ``[[target.keyframes]]``, :class:`kltaichi.targets.KeyframeSchedule`).
+    Beyond one Gaussian (docs/model.md §8): ``"mixture"`` (``components``: (weight, Target) pairs, each a
+    Gaussian with its own schedule, :class:`kltaichi.targets.MixtureTarget`) or ``"image"`` (``frames`` stretched
+    over ``region``, :class:`kltaichi.targets.ImageTarget`)."""
 
     kind: str
     start: GaussianPose | None = None
@@ -124,8 +151,16 @@ class Target:
     s_end: float | None = None
     interpolation: str | None = None
     keyframes: tuple | None = None
+    components: tuple | None = None
+    region: tuple[float, float, float, float] | None = None
+    frames: tuple | None = None
 
-    def schedule(self, geometry: Geometry | None = None):
+    def schedule(self, geometry: Geometry | None = None, extent=None):
+        if self.kind == "mixture":
+            return MixtureTarget(tuple(w for w, _ in self.components),
+                                 tuple(c.schedule(geometry, extent) for _, c in self.components))
+        if self.kind == "image":
+            return _image_target(tuple((f.t, f.file) for f in self.frames), self.region, tuple(extent))
         if self.kind == "keyframes":
             return KeyframeSchedule(self.keyframes, self.interpolation, self.confidence)
         if self.kind == "static":
@@ -216,6 +251,18 @@ class Scenario:
     geometry: Geometry | None = None
     robots: Robots | None = None
     safety: Safety | None = None
+    obstacles: tuple | None = None
+
+    @property
+    def h(self) -> float:
+        """The grid's pixel side, length units."""
+        return (self.workspace.extent[1] - self.workspace.extent[0]) / self.workspace.resolution
+
+    def free_space(self):
+        """The scenario's obstacles (``[[obstacles]]``, and the corridor's walls when ``geometry.walls_as_obstacles``)
+        as a :class:`kltaichi.obstacles.Obstacles`, or None (docs/model.md §8)."""
+        return _free_space(self.obstacles or (), self.geometry if self.geometry is not None and
+                           self.geometry.walls_as_obstacles else None, self.h)
 
     @property
     def robot_radius(self) -> float:
@@ -241,8 +288,10 @@ class Scenario:
         return 2.0 * (radius + ell) * (1.0 + 10 * SAFETY_MARGIN), (radius + ell) * (1.0 + 10 * SAFETY_MARGIN)
 
     def initial_positions(self) -> np.ndarray:
-        """(n, 2) start positions (robot centres), reproducible from ``agents.seed``."""
-        return self.agents.initial_positions(*self.start_spacing())
+        """(n, 2) start positions (robot centres), reproducible from ``agents.seed``; a random placement
+        draws again the agents that fall inside an obstacle."""
+        free = self.free_space()
+        return self.agents.initial_positions(*self.start_spacing(), avoid=None if free is None else free.contains)
 
     def initial_headings(self) -> np.ndarray | None:
         """(n,) start headings of unicycle robots, radians (None for single integrators)."""
@@ -257,7 +306,7 @@ class Scenario:
 
     def schedule(self):
         """The target's schedule: ``.at(t)`` gives μ_d, Σ_d, μ̇_d, Σ̇_d."""
-        return self.target.schedule(self.geometry)
+        return self.target.schedule(self.geometry, self.workspace.extent)
 
     def with_overrides(self, overrides: dict | None = None, *, resolution: int | None = None,
                        t_end: float | None = None, quadrature: str | None = None) -> "Scenario":
@@ -549,13 +598,236 @@ def _check_target_in_workspace(target, geometry, workspace) -> None:
 def target_mass_in_workspace(s) -> tuple[float, float]:
     """(least share of the target's mass inside Ω over its schedule, the time it occurs)."""
     target = s.target
-    schedule = target.schedule(s.geometry)
+    schedule = target.schedule(s.geometry, s.workspace.extent)
     times = _schedule_times(target)
     worst = (2.0, 0.0)
+    if target.kind == "image":  # normalised to mass 1 over Ω
+        return 1.0, 0.0
     for t in times:
-        state = schedule.at(float(t))
-        worst = min(worst, (_gaussian_mass_in_box(state.mean, state.cov, s.workspace.extent), float(t)))
+        if target.kind == "mixture":
+            mass = sum(w * _gaussian_mass_in_box(c.mean, c.cov, s.workspace.extent)
+                       for w, c in zip(schedule.weights, schedule.states(float(t))))
+        else:
+            state = schedule.at(float(t))
+            mass = _gaussian_mass_in_box(state.mean, state.cov, s.workspace.extent)
+        worst = min(worst, (mass, float(t)))
     return worst
+
+
+_FREE_SPACE: dict = {}
+
+
+def _free_space(shapes: tuple, geometry, h: float):
+    """Obstacles of a scenario, built once per process for the same shapes (see :meth:`Scenario.free_space`)."""
+    from .obstacles import Obstacles
+
+    key = (repr(shapes), repr(geometry), h)
+    if key not in _FREE_SPACE:
+        if len(_FREE_SPACE) > 16:
+            _FREE_SPACE.clear()
+        if geometry is not None:
+            _FREE_SPACE[key] = Obstacles.corridor_walls(geometry.corridor(), geometry.wall_thickness, h, extra=shapes)
+        else:
+            _FREE_SPACE[key] = Obstacles(shapes, h) if shapes else None
+    return _FREE_SPACE[key]
+
+
+def _obstacles(top: "_Table", extent, h: float) -> tuple | None:
+    """``[[obstacles]]``: each a ``polygon = [[x, y], ...]`` or a ``disc = {centre = [x, y], radius = r}``."""
+    from .obstacles import disc, polygon
+
+    if not top.has("obstacles"):
+        return None
+    raw = top.raw("obstacles")
+    if not isinstance(raw, list) or not all(isinstance(o, dict) for o in raw):
+        raise ScenarioError("obstacles: give one [[obstacles]] table per obstacle, with polygon = [[x, y], ...] or "
+                            "disc = {centre = [x, y], radius = r}")
+    shapes = []
+    for k, data in enumerate(raw):
+        ot = _Table(data, f"obstacles[{k}]")
+        if ot.has("polygon") == ot.has("disc"):
+            raise ScenarioError(f"obstacles[{k}]: give either polygon = [[x, y], ...] or disc = {{centre = [x, y], "
+                                f"radius = r}}")
+        if ot.has("polygon"):
+            v = _numbers(ot.raw("polygon"), lambda shape: len(shape) == 2 and shape[1] == 2 and shape[0] >= 3)
+            if v is None or not np.all(np.isfinite(v)):
+                raise ScenarioError(f"obstacles[{k}].polygon: must be a list of at least 3 finite [x, y] vertices")
+            shapes.append(polygon(v.tolist()))
+        else:
+            dt = ot.table("disc", required=True)
+            centre = dt.vector("centre", 2, required=True)
+            radius = dt.number("radius", required=True, positive=True)
+            dt.finish()
+            shapes.append(disc(centre, radius))
+        ot.finish()
+    return tuple(shapes)
+
+
+def _check_obstacles(scenario: "Scenario") -> None:
+    """Obstacles must be valid shapes, leave the agents' start points free and leave some of the target free."""
+    try:
+        free = scenario.free_space()
+    except ValueError as exc:
+        raise ScenarioError(str(exc).splitlines()[0]) from None
+    if free is None:
+        return
+    if scenario.agents.positions is not None:
+        inside = free.contains(np.array(scenario.agents.positions, float))
+        if inside.any():
+            i = int(np.argmax(inside))
+            raise ScenarioError(f"agents.positions[{i}]: {list(scenario.agents.positions[i])} lies inside an obstacle; "
+                                f"move it into free space")
+    # the target's mass in Ω_free, on a coarse midpoint grid, at the times the checks sample
+    x0, x1, y0, y1 = scenario.workspace.extent
+    m = 200
+    xs = x0 + (np.arange(m) + 0.5) * (x1 - x0) / m
+    ys = y0 + (np.arange(m) + 0.5) * (y1 - y0) / m
+    X, Y = np.meshgrid(xs, ys)
+    blocked = free.contains(np.column_stack([X.ravel(), Y.ravel()])).reshape(X.shape)
+    schedule = scenario.schedule()
+    from .targets import gaussian_and_rate
+
+    for t in _schedule_times(scenario.target)[::8]:
+        if hasattr(schedule, "evaluate"):
+            phi = schedule.evaluate(X, Y, float(t))[0]
+        else:
+            phi = gaussian_and_rate(schedule.at(float(t)), X, Y)[0]
+        total = phi.sum()
+        if total > 0 and phi[~blocked].sum() < 1e-3 * total:
+            raise ScenarioError(f"obstacles: they cover the whole target at t = {t:g} s (under 0.1% of its mass is in "
+                                f"free space); move the obstacles or the target")
+
+
+#: Most components of a mixture target (the engine has no fixed limit; this keeps a typo from costing minutes).
+MAX_COMPONENTS = 64
+
+
+def load_density_image(path) -> np.ndarray:
+    """A density image as a float array, row 0 at the bottom (ymin): a .npy array as stored (row 0 = ymin), or a
+    PNG/JPEG's grey levels (the mean of its colour channels, alpha ignored), flipped so that the picture's
+    top is at ymax (docs/model.md §8)."""
+    path = Path(path)
+    if path.suffix.lower() == ".npy":
+        data = np.load(path, allow_pickle=False)
+        return np.asarray(data, dtype=float)
+    import imageio.v3 as iio
+
+    data = np.asarray(iio.imread(path), dtype=float)
+    if data.ndim == 3:
+        data = data[..., :3].mean(axis=2) if data.shape[2] >= 3 else data[..., 0]
+    return data[::-1].copy()
+
+
+@functools.lru_cache(maxsize=8)
+def _image_target(frames, region, extent) -> ImageTarget:
+    """The image target of resolved frames ((t, absolute path), ...), loaded once per process."""
+    return ImageTarget([load_density_image(f) for _, f in frames], region, extent, times=[t for t, _ in frames])
+
+
+def _image_file(t: "_Table", key: str, base: Path | None) -> str:
+    """An image file named in the scenario, resolved against the scenario file's folder, checked readable."""
+    raw = t.raw(key, required=True)
+    if not isinstance(raw, str) or not raw:
+        raise ScenarioError(f"{t._name(key)}: must be a file name in quotes, e.g. \"density.png\"")
+    path = Path(raw)
+    if not path.is_absolute() and base is not None:
+        path = base / path
+    if path.suffix.lower() not in (".png", ".npy", ".jpg", ".jpeg"):
+        raise ScenarioError(f"{t._name(key)}: {raw!r} is not a .png, .jpg or .npy file")
+    if not path.is_file():
+        raise ScenarioError(f"{t._name(key)}: {str(path)!r} does not exist; give the path relative to the scenario file")
+    try:
+        data = load_density_image(path)
+    except (OSError, ValueError) as exc:
+        raise ScenarioError(f"{t._name(key)}: {str(path)!r} cannot be read as an image ({exc})") from None
+    if data.ndim != 2 or min(data.shape) < 2:
+        raise ScenarioError(f"{t._name(key)}: {str(path)!r} must hold a 2-D image of at least 2×2, got shape {data.shape}")
+    if not np.all(np.isfinite(data)) or data.min() < 0:
+        raise ScenarioError(f"{t._name(key)}: {str(path)!r} has negative or non-finite values; a density is ≥ 0")
+    return str(path.resolve())
+
+
+def _image_target_table(tg: "_Table", extent, base: Path | None) -> Target:
+    """``kind = "image"``: ``region`` and ``file``, or ``[[target.frames]]`` with ``t`` and ``file`` each."""
+    region = tg.vector("region", 4, tuple(extent))
+    if not (region[1] > region[0] and region[3] > region[2]):
+        raise ScenarioError(f"target.region: must be [xmin, xmax, ymin, ymax] with xmin < xmax and ymin < ymax, "
+                            f"got {list(region)}")
+    if not (region[0] < extent[1] and region[1] > extent[0] and region[2] < extent[3] and region[3] > extent[2]):
+        raise ScenarioError(f"target.region: {list(region)} does not overlap the workspace {list(extent)}; move it inside")
+    if tg.has("frames") == tg.has("file"):
+        raise ScenarioError("target.file: give either file (one image) or [[target.frames]] (images at times t), "
+                            "not both or neither")
+    if tg.has("file"):
+        frames = (ImageFrame(0.0, _image_file(tg, "file", base)),)
+    else:
+        raw = tg.raw("frames")
+        if not isinstance(raw, list) or len(raw) < 2 or not all(isinstance(f, dict) for f in raw):
+            raise ScenarioError("target.frames: give at least two [[target.frames]] tables, each with t and file")
+        frames = []
+        for i, data in enumerate(raw):
+            ft = _Table(data, f"target.frames[{i}]")
+            t = ft.number("t", required=True, nonnegative=True)
+            if frames and not t > frames[-1].t:
+                raise ScenarioError(f"target.frames[{i}].t: {t} s does not come after the previous frame's "
+                                    f"{frames[-1].t} s; list frames in increasing time")
+            frames.append(ImageFrame(t, _image_file(ft, "file", base)))
+            ft.finish()
+        frames = tuple(frames)
+    shapes = {load_density_image(f.file).shape for f in frames}
+    if len(shapes) > 1:
+        raise ScenarioError(f"target.frames: every frame must have the same shape, got {sorted(shapes)}")
+    target = Target("image", t0=None, region=region, frames=frames)
+    try:
+        target.schedule(None, extent)
+    except ValueError as exc:
+        raise ScenarioError(f"target.file: {exc}") from None
+    return target
+
+
+def _gaussian_target(tg: "_Table", geometry) -> Target:
+    """One Gaussian target table: kind static, linear, path or keyframes with that kind's keys."""
+    kind = tg.choice("kind", ("static", "linear", "path", "keyframes"), required=True)
+    if kind == "keyframes":
+        return _keyframes_target(tg)
+    if kind == "static":
+        return Target("static", _pose(tg.table("start", required=True)))
+    if kind == "linear":
+        return Target("linear", _pose(tg.table("start", required=True)), _pose(tg.table("end", required=True)),
+                      tg.number("duration", required=True, positive=True), tg.number("t0", 0.0))
+    if geometry is None:
+        raise ScenarioError(f"{tg._name('kind')}: \"path\" slides along a corridor; add a [geometry] section")
+    semi = tg.vector("semi_axes", 2, required=True)
+    if not (semi[0] > 0 and semi[1] > 0):
+        raise ScenarioError(f"{tg._name('semi_axes')}: must be two positive lengths [along, across], got {list(semi)}")
+    confidence = tg.number("confidence", 0.95)
+    if not 0 < confidence < 1:
+        raise ScenarioError(f"{tg._name('confidence')}: must lie strictly between 0 and 1, got {confidence}")
+    target = Target("path", duration=tg.number("duration", required=True, positive=True),
+                    t0=tg.number("t0", 0.0), semi_axes=semi, confidence=confidence,
+                    s_start=tg.number("s_start", required=True), s_end=tg.number("s_end", required=True))
+    try:
+        target.schedule(geometry).check_inside()
+    except ValueError as exc:
+        raise ScenarioError(f"{tg._name('semi_axes')}: {exc}") from None
+    return target
+
+
+def _mixture_target(tg: "_Table", geometry) -> Target:
+    """``kind = "mixture"``: ``[[target.components]]``, each a weight and one Gaussian's schedule."""
+    raw = tg.raw("components", required=True)
+    if not isinstance(raw, list) or not raw or not all(isinstance(c, dict) for c in raw):
+        raise ScenarioError("target.components: give one [[target.components]] table per Gaussian, each with weight "
+                            "and kind (static, linear, path or keyframes) and that kind's keys")
+    if len(raw) > MAX_COMPONENTS:
+        raise ScenarioError(f"target.components: at most {MAX_COMPONENTS} components, got {len(raw)}")
+    components = []
+    for i, data in enumerate(raw):
+        ct = _Table(data, f"target.components[{i}]")
+        weight = ct.number("weight", required=True, positive=True)
+        components.append((weight, _gaussian_target(ct, geometry)))
+        ct.finish()
+    return Target("mixture", t0=None, components=tuple(components))
 
 
 def _keyframes_target(tg: "_Table") -> Target:
@@ -601,6 +873,11 @@ def _schedule_times(target) -> np.ndarray:
     """Times at which the checks sample a schedule: its span, finely, and every key frame."""
     if target.kind == "static":
         return np.array([0.0])
+    if target.kind == "mixture":
+        return functools.reduce(np.union1d, [_schedule_times(c) for _, c in target.components])
+    if target.kind == "image":
+        times = [f.t for f in target.frames]
+        return np.union1d(np.linspace(times[0], times[-1], 65), times)
     if target.kind == "keyframes":
         times = [k.t for k in target.keyframes]
         return np.union1d(np.linspace(times[0], times[-1], 65), times)
@@ -610,8 +887,17 @@ def _schedule_times(target) -> np.ndarray:
 def _check_target_resolution(target, geometry, workspace) -> None:
     """Σ_d must stay finite and SPD along the schedule, with its smallest standard deviation at least one
     pixel: a target narrower than a pixel has meaningless midpoint integrals."""
+    if target.kind == "image":
+        return
+    if target.kind == "mixture":
+        for i, (_, c) in enumerate(target.components):
+            try:
+                _check_target_resolution(c, geometry, workspace)
+            except ScenarioError as exc:
+                raise ScenarioError(f"target.components[{i}]: {str(exc).split(': ', 1)[1]}") from None
+        return
     h = (workspace.extent[1] - workspace.extent[0]) / workspace.resolution
-    schedule = target.schedule(geometry)
+    schedule = target.schedule(geometry, workspace.extent)
     times = _schedule_times(target)
     where = {"static": "target.start", "linear": "target", "path": "target.semi_axes",
              "keyframes": "target.keyframes"}[target.kind]
@@ -677,8 +963,9 @@ def _inside(extent, p):
     return (p[:, 0] >= x0) & (p[:, 0] <= x1) & (p[:, 1] >= y0) & (p[:, 1] <= y1)
 
 
-def scenario_from_dict(data: dict, name: str = "scenario") -> Scenario:
-    """Validate a parsed TOML document into a :class:`Scenario` (raises :class:`ScenarioError`)."""
+def scenario_from_dict(data: dict, name: str = "scenario", base: Path | None = None) -> Scenario:
+    """Validate a parsed TOML document into a :class:`Scenario` (raises :class:`ScenarioError`). ``base``: the
+    folder that relative file names (an image target's) are read from, the scenario file's."""
     top = _Table(data, "")
     name = top.raw("name", name)
     description = top.raw("description", "")
@@ -752,38 +1039,24 @@ def scenario_from_dict(data: dict, name: str = "scenario") -> Scenario:
                 spec["centre"] = list(pt.vector("centre", 2, required=True))
             pt.finish()
             pieces.append(spec)
+        walls_as_obstacles = gm.boolean("walls_as_obstacles", False)
+        wall_thickness = gm.number("wall_thickness", 4.0, positive=True)
         gm.finish()
-        geometry = Geometry(width=width, start=start, pieces=tuple(pieces))
+        geometry = Geometry(width=width, start=start, pieces=tuple(pieces), walls_as_obstacles=walls_as_obstacles,
+                            wall_thickness=wall_thickness)
         try:
             geometry.corridor()
         except (ValueError, ArithmeticError) as exc:
             raise ScenarioError(f"geometry.pieces: {exc}") from None
 
     tg = top.table("target", required=True)
-    kind = tg.choice("kind", ("static", "linear", "path", "keyframes"), required=True)
-    if kind == "keyframes":
-        target = _keyframes_target(tg)
-    elif kind == "static":
-        target = Target("static", _pose(tg.table("start", required=True)))
-    elif kind == "linear":
-        target = Target("linear", _pose(tg.table("start", required=True)), _pose(tg.table("end", required=True)),
-                        tg.number("duration", required=True, positive=True), tg.number("t0", 0.0))
+    kind = tg.choice("kind", ("static", "linear", "path", "keyframes", "mixture", "image"), required=True)
+    if kind == "mixture":
+        target = _mixture_target(tg, geometry)
+    elif kind == "image":
+        target = _image_target_table(tg, extent, base)
     else:
-        if geometry is None:
-            raise ScenarioError("target.kind: \"path\" slides along a corridor; add a [geometry] section")
-        semi = tg.vector("semi_axes", 2, required=True)
-        if not (semi[0] > 0 and semi[1] > 0):
-            raise ScenarioError(f"target.semi_axes: must be two positive lengths [along, across], got {list(semi)}")
-        confidence = tg.number("confidence", 0.95)
-        if not 0 < confidence < 1:
-            raise ScenarioError(f"target.confidence: must lie strictly between 0 and 1, got {confidence}")
-        target = Target("path", duration=tg.number("duration", required=True, positive=True),
-                        t0=tg.number("t0", 0.0), semi_axes=semi, confidence=confidence,
-                        s_start=tg.number("s_start", required=True), s_end=tg.number("s_end", required=True))
-        try:
-            target.schedule(geometry).check_inside()
-        except ValueError as exc:
-            raise ScenarioError(f"target.semi_axes: {exc}") from None
+        target = _gaussian_target(tg, geometry)
     tg.finish()
 
     lw = top.table("law", required=True)
@@ -827,9 +1100,13 @@ def scenario_from_dict(data: dict, name: str = "scenario") -> Scenario:
                     record_every=out.number("record_every", 1, integer=True, positive=True),
                     checkpoint_every=out.number("checkpoint_every", None, integer=True, positive=True))
     out.finish()
+    h = (extent[1] - extent[0]) / workspace.resolution
+    obstacles = _obstacles(top, extent, h)
     top.finish()
     scenario = Scenario(name=name, workspace=workspace, agents=agents, target=target, law=law, time=time,
-                        output=output, description=description, geometry=geometry, robots=robots, safety=safety)
+                        output=output, description=description, geometry=geometry, robots=robots, safety=safety,
+                        obstacles=obstacles)
+    _check_obstacles(scenario)
     if robots is not None and robots.radius > 0 and agents.positions is None:
         scenario.initial_positions()  # a placement that cannot fit the robots is refused here, with one line
     return scenario
@@ -915,7 +1192,7 @@ def load_scenario(path) -> Scenario:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"{path}: is not valid TOML ({exc})") from None
-    return scenario_from_dict(data, name=path.stem)
+    return scenario_from_dict(data, name=path.stem, base=path.parent)
 
 
 # ---------------------------------------------------------------------------------------------- writing
@@ -934,6 +1211,22 @@ def scenario_to_dict(s: Scenario) -> dict:
     target = d["target"]
     if target["kind"] in ("static", "keyframes"):
         target.pop("t0", None)
+    if target["kind"] == "mixture":  # [[target.components]]: the weight beside the component's own keys
+        parts = []
+        for weight, part in target["components"]:
+            if part["kind"] in ("static", "keyframes"):
+                part.pop("t0", None)
+            parts.append({"weight": weight, **part})
+        target["components"] = parts
+    if s.obstacles:
+        d["obstacles"] = [{"polygon": [list(v) for v in o.vertices]} if o.kind == "polygon" else
+                          {"disc": {"centre": list(o.centre), "radius": o.radius}} for o in s.obstacles]
+    if target["kind"] == "image":
+        frames = target.pop("frames")
+        if len(frames) == 1:
+            target["file"] = frames[0]["file"]
+        else:
+            target["frames"] = frames
     return d
 
 

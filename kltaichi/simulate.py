@@ -60,6 +60,8 @@ ARRAYS = {
     "wall_distance": "(T_a, n) signed distance to the nearer corridor wall, > 0 between the walls (with a geometry)",
     "min_wall_distance": "(T,) least wall_distance over the agents (with a geometry)",
     "outside_count": "(T,) agents outside the corridor (with a geometry)",
+    "obstacle_pushes": "(T,) agents moved out of an obstacle onto its boundary in the step that led here (obstacles)",
+    "inside_obstacle": "(T,) agents strictly inside an obstacle (obstacles; 0 at every step)",
     "law_positions": "(T_a, n, 2) the points the law steered: measured (noisy) and/or look-ahead points (robots)",
     "headings": "(T_a, n) unicycle heading θ, radians (robots.model = unicycle)",
     "unicycle_v": "(T_a, n) unicycle forward speed v (robots.model = unicycle)",
@@ -134,6 +136,10 @@ class Trajectory:
         elif "wall_distance" in a:  # runs recorded before min_wall_distance existed
             corridor = {"min_wall_clearance": float(np.min(a["wall_distance"])),
                         "final_outside_count": int(a["outside_count"][-1])}
+        if "obstacle_pushes" in a:  # agents pushed out of obstacles (docs/model.md §8)
+            corridor.update(obstacle_pushes=int(np.sum(a["obstacle_pushes"])),
+                            steps_pushed=int(np.sum(np.asarray(a["obstacle_pushes"]) > 0)),
+                            max_inside_obstacle=int(np.max(a["inside_obstacle"])))
         robots = {}
         if "collision_count" in a:  # what a testbed counts (docs/model.md §9)
             collided, outside = np.asarray(a["collision_count"]), np.asarray(a["boundary_violations"])
@@ -395,13 +401,18 @@ class _Loop:
         validated(scenario)  # a scenario changed with dataclasses.replace is checked here, with a clear message
         ws = scenario.workspace
         self.scenario = scenario
-        self.grid = grid or VoronoiGrid(ws.extent, ws.resolution, quadrature=ws.quadrature)
+        #: obstacles removed from Ω (docs/model.md §8), or None; agents are pushed out of them after each step
+        self.free = scenario.free_space()
+        self.grid = grid or VoronoiGrid(ws.extent, ws.resolution, quadrature=ws.quadrature, obstacles=self.free)
+        self.pushed = 0  # agents moved out of an obstacle since the last recorded step
         if target is None:
             self.schedule = scenario.schedule()
         else:
             from .targets import CallableTarget
 
             self.schedule = CallableTarget(target)
+        #: t → the engine's TargetDensity for targets other than one Gaussian (None for one Gaussian)
+        self.density = getattr(self.schedule, "density", None)
         self.corridor = scenario.geometry.corridor() if scenario.geometry is not None else None
         self.chi2_95 = confidence_radius2(0.95)  # Mahalanobis² of the 95% ellipse (docs/model.md §6)
         self.steps = scenario.time.steps
@@ -432,6 +443,8 @@ class _Loop:
                "agent_step": ((), i), "t_agents": ((), f)}
         if self.corridor is not None:
             out.update({"wall_distance": ((n,), f), "min_wall_distance": ((), f), "outside_count": ((), i)})
+        if self.free is not None:
+            out.update({"obstacle_pushes": ((), i), "inside_obstacle": ((), i)})
         if self.fleet is not None:
             out.update({"collision_count": ((), i), "boundary_violations": ((), i), "actuator_saturations": ((), i),
                         "filter_intervention_mean": ((), f), "filter_intervention_max": ((), f),
@@ -464,7 +477,11 @@ class _Loop:
         law = self.scenario.law
         target = self.schedule.at(t)
         p = state if self.fleet is None else self.fleet.law_points(state, self.rng)
-        cells = self.grid.integrate(p, target.mean, target.cov, target.mean_rate, target.cov_rate, with_labels=False)
+        if self.density is not None:  # a mixture or an image (docs/model.md §8): the law uses its moments
+            cells = self.grid.integrate(p, density=self.density(t), with_labels=False)
+        else:
+            cells = self.grid.integrate(p, target.mean, target.cov, target.mean_rate, target.cov_rate,
+                                        with_labels=False)
         h0 = time.perf_counter()
         obj = evaluate(p, cells, target, law.alpha, law.beta)
         cmd = command(law.kind, obj, p, law.gain, law.u_max, law.gradient_floor)
@@ -492,10 +509,18 @@ class _Loop:
         """One integration step of length h: Π_Ω(p + u h), or the robots' own step (kept in Ω)."""
         extent = self.scenario.workspace.extent
         if self.fleet is None:
-            return project(state + cmd.u * h, extent)
+            return self._push_out(project(state + cmd.u * h, extent))
         nxt = self.fleet.advance(state, control, h)
-        nxt[:, :2] = project(nxt[:, :2], extent)
+        nxt[:, :2] = self._push_out(project(nxt[:, :2], extent))
         return nxt
+
+    def _push_out(self, p: np.ndarray) -> np.ndarray:
+        """Agents inside an obstacle moved to the nearest point of ∂Ω_free (docs/model.md §8), and counted."""
+        if self.free is None:
+            return p
+        q, moved = self.free.project(p)
+        self.pushed += int(np.count_nonzero(moved))
+        return q
 
     def _advance(self, k: int, state: np.ndarray, cmd, control):
         """The state at step k + 1: ``time.substeps`` explicit-Euler sub-steps of Δt/S from the state, the first
@@ -540,6 +565,9 @@ class _Loop:
             "saturated": cmd.saturated, "mass": cells.mass, "stalled": obj.stalled, "agent_step": k, "t_agents": t,
         }
         self.overflow += cells.quadrature_overflow
+        if self.free is not None:
+            row.update(obstacle_pushes=self.pushed, inside_obstacle=int(np.count_nonzero(self.free.contains(p))))
+            self.pushed = 0
         if self.corridor is not None:
             clearance, inside = self.corridor.clearance(p)
             row.update(wall_distance=clearance, min_wall_distance=float(np.min(clearance)),

@@ -14,8 +14,14 @@ PARTIAL_SLOTS = 1 << 21
 CHUNK = 64
 #: Largest value of the kernels' float type ("no value yet"): kept in step with ``big`` in kernel_types.
 _BIG = {np.float64: 1e300, np.float32: 1e38}
-#: Length of the target-parameter vector the kernels take (see gaussian_parameters).
+#: Length of one Gaussian's parameter block (see gaussian_parameters).
 TARGET_PARAMETERS = 16
+#: Layout of the target vector the kernels take (see target_vector): a header of TARGET_PARAMETERS reals
+#: (header[0] = the number K of Gaussian components, 0 for an image), then the K component blocks from
+#: COMPONENTS on, or, for an image, its parameters from IMAGE and its frames from TEXTURE on.
+COMPONENTS = TARGET_PARAMETERS
+IMAGE = TARGET_PARAMETERS
+TEXTURE = 2 * TARGET_PARAMETERS
 
 
 class GridInputError(ValueError):
@@ -92,6 +98,31 @@ def gaussian_parameters(mean, cov, mean_rate=None, cov_rate=None) -> np.ndarray:
     return np.array([mean[0], mean[1], inv[0, 0], inv[0, 1], inv[1, 1], 1.0 / (2.0 * math.pi * math.sqrt(det)),
                      mean_rate[0], mean_rate[1], cov_rate[0, 0], cov_rate[0, 1], cov_rate[1, 1],
                      trace_term, sandwich[0, 0], sandwich[0, 1], sandwich[1, 1], 0.0])
+
+
+def target_vector(density) -> np.ndarray:
+    """The one real vector the reduction kernels read the target from (docs/model.md §8), from a
+    :class:`kltaichi.targets.TargetDensity` or from one Gaussian's :func:`gaussian_parameters`: the header
+    (K components, or 0 for an image), then the K blocks, or the image's parameters and frames."""
+    header = np.zeros(TARGET_PARAMETERS)
+    if isinstance(density, np.ndarray):
+        header[0] = 1
+        return np.concatenate([header, density])
+    params = np.asarray(density.params, dtype=np.float64)
+    if density.kind == "gaussian":
+        k = int(density.components)
+        if k < 1 or params.shape != (k * TARGET_PARAMETERS,):
+            raise GridInputError(f"a Gaussian target needs {TARGET_PARAMETERS} parameters per component, "
+                                 f"got {params.shape} for {k}")
+        header[0] = k
+        return np.concatenate([header, params])
+    if density.kind == "image":
+        if params.shape != (TARGET_PARAMETERS,) or density.texture is None:
+            raise GridInputError("an image target needs its parameters and texture")
+        if not np.all(np.isfinite(density.texture)):
+            raise GridInputError("the image target's texture contains NaN or infinity")
+        return np.concatenate([header, params, np.asarray(density.texture, dtype=np.float64)])
+    raise GridInputError(f"target density kind must be 'gaussian' or 'image', got {density.kind!r}")
 
 
 

@@ -44,7 +44,7 @@ import numpy as np
 
 from .. import backend
 from .choice import MethodChoiceMixin
-from .common import _BIG, PARTIAL_SLOTS, CellIntegrals, GridInputError, gaussian_parameters
+from .common import _BIG, PARTIAL_SLOTS, CellIntegrals, GridInputError, gaussian_parameters, target_vector
 from .labelling import NEIGHBOUR_SLOTS, LabellingMixin, labelling_kernels
 from .reduce import RIVALS_MAX, reduction_kernels
 
@@ -66,12 +66,16 @@ class VoronoiGrid(LabellingMixin, MethodChoiceMixin):
         quadrature: "subpixel" (default: exact cuts of the pixels by the cell boundaries, error O(h⁵),
             docs/model.md §2.1) or "midpoint" (each pixel wholly to the agent nearest its centre, φ_d at
             the centre; error O(h) per boundary pixel).
+        obstacles: a :class:`kltaichi.obstacles.Obstacles` (or a list of :class:`kltaichi.obstacles.Obstacle`)
+            removed from Ω (docs/model.md §8): φ_d is 0 on them, so every integral runs over Ω_free = Ω minus
+            their union, each cell being V_i ∩ Ω_free; the sub-pixel rule clips the pixels they cut exactly
+            (the midpoint rule weights such a pixel by its free fraction). Labels stay the nearest agent's.
 
     Taichi is initialised with the defaults (CPU, f64) if :func:`kltaichi.init` was not called first.
     """
 
     def __init__(self, extent=(0.0, 150.0, 0.0, 150.0), resolution: int = 600, labelling: str = "auto",
-                 warm_start: bool = True, quadrature: str = "subpixel"):
+                 warm_start: bool = True, quadrature: str = "subpixel", obstacles=None):
         xmin, xmax, ymin, ymax = (float(v) for v in extent)
         if not (xmax > xmin and ymax > ymin) or not all(map(math.isfinite, (xmin, xmax, ymin, ymax))):
             raise GridInputError(f"extent must be (xmin, xmax, ymin, ymax) with xmin < xmax and ymin < ymax, "
@@ -113,6 +117,41 @@ class VoronoiGrid(LabellingMixin, MethodChoiceMixin):
         #: Accumulated wall time (s) of labelling and reduction, and the number of calls.
         self.timings = {"labelling": 0.0, "reduction": 0.0, "calls": 0}
         self._jfa_first_step = 1 << max(0, math.ceil(math.log2(max(self.nx, self.ny))) - 1)
+        self._set_obstacles(obstacles)
+
+    def _set_obstacles(self, obstacles) -> None:
+        """The obstacles' per-pixel table as kernel arguments (built once: obstacles do not move)."""
+        import taichi as ti
+
+        from ..obstacles import Obstacles
+
+        if obstacles is not None and not isinstance(obstacles, Obstacles):
+            try:
+                obstacles = Obstacles(list(obstacles), self.h)
+            except ValueError as exc:
+                raise GridInputError(str(exc)) from None
+        self.obstacles = obstacles if obstacles is not None and obstacles.shapes else None
+
+        def upload(dtype, values):
+            arr = ti.ndarray(dtype, max(1, len(values)))
+            if len(values):
+                arr.from_numpy(np.ascontiguousarray(values))
+            return arr
+
+        real = self.backend.real
+        if self.obstacles is None:
+            self._obstacle_args = (upload(ti.i32, np.zeros(1, np.int32)), upload(ti.i32, np.zeros(1, np.int32)),
+                                   upload(ti.i32, np.zeros(1, np.int32)), upload(real, np.zeros(1, self._real_np)),
+                                   upload(real, np.ones(1, self._real_np)), 0)
+            self.free_fraction = None
+            return
+        table = self.obstacles.pixel_table(self.extent, self.nx, self.ny)
+        self.free_fraction = np.clip(1.0 - table.covered_area / (self.h * self.h), 0.0, 1.0).reshape(self.ny, self.nx)
+        self._obstacle_args = (upload(ti.i32, table.status.astype(np.int32)),
+                               upload(ti.i32, table.lists.astype(np.int32)),
+                               upload(ti.i32, table.piece_start.astype(np.int32)),
+                               upload(real, table.vertices.astype(self._real_np)),
+                               upload(real, self.free_fraction.reshape(-1).astype(self._real_np)), 1)
 
     # ------------------------------------------------------------------ per-n buffers
     def _allocate_for(self, n: int) -> None:
@@ -159,8 +198,8 @@ class VoronoiGrid(LabellingMixin, MethodChoiceMixin):
         return pos
 
     # ------------------------------------------------------------------ public
-    def integrate(self, positions, mean, cov, mean_rate=None, cov_rate=None, *, with_labels: bool = True,
-                  method: str | None = None, quadrature: str | None = None) -> CellIntegrals:
+    def integrate(self, positions, mean=None, cov=None, mean_rate=None, cov_rate=None, *, with_labels: bool = True,
+                  method: str | None = None, quadrature: str | None = None, density=None) -> CellIntegrals:
         """Label the grid by nearest agent and integrate φ_d over every cell (docs/model.md §2, eqs. 4.8, 4.33).
 
         Args:
@@ -171,6 +210,8 @@ class VoronoiGrid(LabellingMixin, MethodChoiceMixin):
             with_labels: copy the label image into the result (costs a copy of ny×nx int32).
             method: force "brute", "jfa-full" or "jfa-warm-<s>" (for tests and benchmarks).
             quadrature: this call's rule, "subpixel" or "midpoint" (default: the grid's).
+            density: instead of (mean, cov, ...), any target as a :class:`kltaichi.targets.TargetDensity`
+                (a mixture of Gaussians or an image, docs/model.md §8), e.g. ``target.density(t)``.
 
         Returns:
             :class:`CellIntegrals`.
@@ -181,7 +222,11 @@ class VoronoiGrid(LabellingMixin, MethodChoiceMixin):
             raise GridInputError(f"quadrature must be one of {QUADRATURES}, got {quadrature!r}")
         import taichi as ti
 
-        g = gaussian_parameters(mean, cov, mean_rate, cov_rate).astype(self._real_np)
+        if density is None:
+            if mean is None or cov is None:
+                raise GridInputError("integrate needs the target: mean and cov, or density=")
+            density = gaussian_parameters(mean, cov, mean_rate, cov_rate)
+        g = target_vector(density).astype(self._real_np)
         n = pos.shape[0]
         if n != self._n:
             self._allocate_for(n)
@@ -217,12 +262,12 @@ class VoronoiGrid(LabellingMixin, MethodChoiceMixin):
                   self.extent[2], self.h)
         overflow = 0
         if quadrature == "midpoint":
-            k["midpoint_integrals"](*shared, self._out, self._nblocks)
+            k["midpoint_integrals"](*shared, self._out, self._nblocks, *self._obstacle_args)
         else:
             if self._cuts is None:
                 self._cuts = ti.ndarray(ti.i32, self.nx * self.ny)
             k["subpixel_integrals"](*shared, self._cuts, self._cut_count, self._lids, self._rivals,
-                                    *buckets, self._overflow, self._out, self._nblocks)
+                                    *buckets, self._overflow, self._out, self._nblocks, *self._obstacle_args)
             overflow = int(self._overflow[0])
         ti.sync()
         self.timings["labelling"] += t1 - t0

@@ -14,7 +14,7 @@ float atomics are involved, so the output is bit-identical for a fixed input, wh
 """
 
 
-from .common import CHUNK, kernel_types
+from .common import CHUNK, COMPONENTS, IMAGE, TARGET_PARAMETERS, TEXTURE, kernel_types
 
 #: Longest rival list kept per agent (see rival_lists_body); a cell with more rivals (a large cell among many
 #: agents, e.g. an outer cell of a cluster) has its pixels searched on the bucket grid instead.
@@ -28,6 +28,9 @@ ERFCX_CHEBYSHEV = (-0.6513268598908547, 0.6419697923564901, 0.019476473204185822
 POLYGON_VERTICES = CANDIDATES + 4
 #: Raw moment sums kept per polygon (see polygon_edge): area, first, second and third moments.
 RAW_MOMENTS = 10
+#: Vertex capacity of a cell's polygon clipped by an obstacle piece (the polygon's plus the piece's edges that
+#: cross one pixel; a disc's polygon has edges of about √(0.08 r h), so one or two per pixel).
+CLIP_VERTICES = POLYGON_VERTICES + 12
 
 _KERNELS: dict = {}
 
@@ -86,9 +89,10 @@ def reduction_kernels(real) -> dict:
     @ti.func
     def reduce_blocks_body(labels: ti.template(), pos: ti.template(), g: ti.template(), sums: ti.template(), stamps: ti.template(), count: ti.template(), rows: ti.template(),
                       neighbour2: ti.template(), stamp: ti.i32, rows_per_block: ti.i32, n: ti.i32,
-                      nx: ti.i32, ny: ti.i32, x0: real, y0: real, h: real):
+                      nx: ti.i32, ny: ti.i32, x0: real, y0: real, h: real, ofree: ti.template(), obstacles: ti.i32):
         """Fused per-cell sums of φ_d, qφ_d, ‖q−p_i‖²φ_d, ‖q−p_i‖²∂φ_d/∂t (docs/model.md §2; eqs. 4.7, 4.8, 4.33,
-        4.34–4.35) by the midpoint rule.
+        4.34–4.35) by the midpoint rule. With obstacles each pixel's terms are weighted by its free fraction
+        ``ofree`` (docs/model.md §8).
 
         Along a row the exponent of φ_d is quadratic in x, so φ at consecutive pixels follows the
         exact recurrence φ_{k+1} = φ_k r_k, r_{k+1} = r_k e^{−(Σ⁻¹)xx h²}; it is restarted from a fresh
@@ -96,8 +100,10 @@ def reduction_kernels(real) -> dict:
         where φ is below ``tiny`` (so an underflowed start cannot zero a chunk of a narrow target).
         """
         nblocks = (ny + rows_per_block - 1) // rows_per_block
-        mx, my, ixx, ixy, iyy, coef = g[0], g[1], g[2], g[3], g[4], g[5]
-        vx, vy, sxx, sxy, syy, tr = g[6], g[7], g[8], g[9], g[10], g[11]
+        o = COMPONENTS  # one Gaussian: the recurrence below; a mixture or an image: target_point per pixel
+        single = ti.cast(g[0], ti.i32) == 1
+        mx, my, ixx, ixy, iyy, coef = g[o + 0], g[o + 1], g[o + 2], g[o + 3], g[o + 4], g[o + 5]
+        vx, vy, sxx, sxy, syy, tr = g[o + 6], g[o + 7], g[o + 8], g[o + 9], g[o + 10], g[o + 11]
         area = h * h
         ratio_step = ti.exp(-ixx * h * h)
         for b in range(nblocks):
@@ -111,6 +117,7 @@ def reduction_kernels(real) -> dict:
                 run_len = 0
                 seen_a, seen_c = -1, -1  # last neighbour pair recorded, to skip repeated atomics
                 phi = real(0.0)
+                phit = real(0.0)
                 ratio = real(0.0)
                 # ∂φ/∂t / φ = aᵀμ̇ + ½(aᵀΣ̇a − tr(Σ⁻¹Σ̇)) with a = Σ⁻¹(q − μ_d) (eqs. 4.34–4.35) is a
                 # quadratic in ex = x − μx along the row: rate = r2c ex² + r1c ex + r0c.
@@ -122,7 +129,11 @@ def reduction_kernels(real) -> dict:
                 for i in range(nx):
                     x = x0 + (i + 0.5) * h
                     ex = x - mx
-                    if chunk_left == 0 or phi < tiny:  # tiny: restart at every pixel in the far tail,
+                    if not single:
+                        phi, phit = target_point(g, x, y)
+                        phi *= area
+                        chunk_left = 1
+                    elif chunk_left == 0 or phi < tiny:  # tiny: restart at every pixel in the far tail,
                         chunk_left = CHUNK             # where φ may underflow and the ratio overflow
                         e0 = ex * (ixx * ex + 2.0 * ixy * ey) + iyy * ey * ey
                         phi = coef * area * ti.exp(-0.5 * e0)  # eq. 4.7, times the pixel area
@@ -152,11 +163,18 @@ def reduction_kernels(real) -> dict:
                     dx = x - px
                     dy = y - py
                     r2 = dx * dx + dy * dy
-                    w = phi * r2
-                    s0 += phi
-                    s1 += phi * x
+                    free = real(1.0)
+                    if obstacles:
+                        free = ofree[row + i]
+                    pf = phi * free
+                    w = pf * r2
+                    s0 += pf
+                    s1 += pf * x
                     s3 += w
-                    s4 += w * rate
+                    if single:
+                        s4 += w * rate
+                    else:
+                        s4 += r2 * phit * area * free
                     run_len += 1
                 flush_run(sums, stamps, count, rows, b * n + lab, lab, b, stamp, run_len, s0, s1, s0 * y, s3, s4)
 
@@ -173,7 +191,7 @@ def reduction_kernels(real) -> dict:
                 sums[base + q] += v[q]
 
     @ti.func
-    def region_integrals(g: ti.template(), phi: real, area: real, cx: real, cy: real, jxx: real, jxy: real,
+    def region_integrals(g: ti.template(), o: ti.i32, phi: real, area: real, cx: real, cy: real, jxx: real, jxy: real,
                          jyy: real, k30: real, k21: real, k12: real, k03: real, px: real, py: real):
         """∫_P g ≈ A g(c) + ½ tr(∇²g(c) J) + ⅙ ∇³g(c)·K (docs/model.md §2.1) for the five integrands of one
         cell, g = φ_d, xφ_d, yφ_d, ‖q − p‖²φ_d (eq. 4.8) and ‖q − p‖² ∂φ_d/∂t (eq. 4.33), over a region P of
@@ -188,9 +206,9 @@ def reduction_kernels(real) -> dict:
         A₃ = ∇³φ·K and B = (∇²φ·K)_m, ∇³(sφ)·K is A₃ for s = 1, c_m A₃ + 3B_m for s = x_m, and
         ‖d‖²A₃ + 6 d·B − 6φ Σ_k w_k(K_xxk + K_yyk) for s = ‖q − p‖², d = c − p.
         """
-        ixx, ixy, iyy = g[2], g[3], g[4]
-        ex = cx - g[0]
-        ey = cy - g[1]
+        ixx, ixy, iyy = g[o + 2], g[o + 3], g[o + 4]
+        ex = cx - g[o + 0]
+        ey = cy - g[o + 1]
         wx = ixx * ex + ixy * ey
         wy = ixy * ex + iyy * ey
         gx = -phi * wx  # ∇φ
@@ -204,13 +222,13 @@ def reduction_kernels(real) -> dict:
         dy = cy - py
         r2 = dx * dx + dy * dy
         coverage = r2 * m + 2.0 * (dx * jgx + dy * jgy) + phi * trj
-        vx, vy, sxx, sxy, syy, tr = g[6], g[7], g[8], g[9], g[10], g[11]
+        vx, vy, sxx, sxy, syy, tr = g[o + 6], g[o + 7], g[o + 8], g[o + 9], g[o + 10], g[o + 11]
         rho = wx * vx + wy * vy + 0.5 * (sxx * wx * wx + 2.0 * sxy * wx * wy + syy * wy * wy - tr)
         ux = vx + sxx * wx + sxy * wy
         uy = vy + sxy * wx + syy * wy
         rx = ixx * ux + ixy * uy  # ∇ρ
         ry = ixy * ux + iyy * uy
-        tk = g[12] * jxx + 2.0 * g[13] * jxy + g[14] * jyy  # tr(Σ⁻¹Σ̇Σ⁻¹ J)
+        tk = g[o + 12] * jxx + 2.0 * g[o + 13] * jxy + g[o + 14] * jyy  # tr(Σ⁻¹Σ̇Σ⁻¹ J)
         hess_s = 2.0 * rho * trj + 4.0 * (dx * (jxx * rx + jxy * ry) + dy * (jxy * rx + jyy * ry)) + r2 * tk
         rate = r2 * rho * m + (2.0 * dx * rho + r2 * rx) * jgx + (2.0 * dy * rho + r2 * ry) * jgy + 0.5 * phi * hess_s
         # third order: K contracted with ∇³φ (a3), with ∇²φ along each axis (bx, by), and with Σ⁻¹
@@ -225,11 +243,11 @@ def reduction_kernels(real) -> dict:
                           rate], dt=real)
 
     @ti.func
-    def gaussian_at(g: ti.template(), x: real, y: real) -> real:
+    def gaussian_at(g: ti.template(), o: ti.i32, x: real, y: real) -> real:
         """φ_d(x, y) (eq. 4.7)."""
-        ex = x - g[0]
-        ey = y - g[1]
-        return g[5] * ti.exp(-0.5 * (ex * (g[2] * ex + 2.0 * g[3] * ey) + g[4] * ey * ey))
+        ex = x - g[o + 0]
+        ey = y - g[o + 1]
+        return g[o + 5] * ti.exp(-0.5 * (ex * (g[o + 2] * ex + 2.0 * g[o + 3] * ey) + g[o + 4] * ey * ey))
 
     @ti.func
     def polygon_edge(raw: ti.template(), ax: real, ay: real, bx: real, by: real):
@@ -274,8 +292,7 @@ def reduction_kernels(real) -> dict:
             k12 = raw[9] / 60.0 - 2.0 * ccy * ixy_ - ccx * iyy_ + 2.0 * area * ccx * ccy * ccy
             cx = x + ccx
             cy = y + ccy
-            vals = region_integrals(g, gaussian_at(g, cx, cy), area, cx, cy, jxx, jxy, jyy, k30, k21, k12, k03,
-                                    pos[2 * a], pos[2 * a + 1])
+            vals = target_region(g, area, cx, cy, jxx, jxy, jyy, k30, k21, k12, k03, pos[2 * a], pos[2 * a + 1])
             add_slot(sums, stamps, b * n + a, stamp, vals)
             # the block range only narrows, so a plain read that already covers b stays true; the
             # atomics are needed only for a cell that has no labelled pixel in this block (a sliver)
@@ -362,14 +379,72 @@ def reduction_kernels(real) -> dict:
         return first, last
 
     @ti.func
+    def obstacle_raw(olists: ti.template(), ostart: ti.template(), overt: ti.template(), ol: ti.i32,
+                     vx: ti.template(), vy: ti.template(), nv: ti.i32, x: real, y: real):
+        """The raw moment sums (:func:`polygon_edge`) of the part of a polygon (vertices relative to the pixel
+        centre (x, y)) that lies in obstacles (docs/model.md §8): the polygon clipped by each convex obstacle
+        piece listed for the pixel at ``olists[ol]`` (its count, then the pieces), summed (the pieces are
+        disjoint). Sutherland–Hodgman against each counter-clockwise piece edge a → b, keeping the side
+        cross(b − a, q − a) ≥ 0."""
+        total = ti.Vector([0.0] * RAW_MOMENTS, dt=real)
+        for q in range(olists[ol]):
+            piece = olists[ol + 1 + q]
+            ux = ti.Vector([0.0] * CLIP_VERTICES, dt=real)
+            uy = ti.Vector([0.0] * CLIP_VERTICES, dt=real)
+            tx = ti.Vector([0.0] * CLIP_VERTICES, dt=real)
+            ty = ti.Vector([0.0] * CLIP_VERTICES, dt=real)
+            m = nv
+            for v in range(nv):
+                ux[v], uy[v] = vx[v], vy[v]
+            first, last = ostart[piece], ostart[piece + 1]
+            for e in range(first, last):
+                if m > 0:
+                    e1 = e + 1
+                    if e1 == last:
+                        e1 = first
+                    ax = overt[2 * e] - x
+                    ay = overt[2 * e + 1] - y
+                    ex = overt[2 * e1] - x - ax
+                    ey = overt[2 * e1 + 1] - y - ay
+                    k = 0
+                    for v in range(m):
+                        w = v + 1
+                        if w == m:
+                            w = 0
+                        fa = -(ex * (uy[v] - ay) - ey * (ux[v] - ax))
+                        fb = -(ex * (uy[w] - ay) - ey * (ux[w] - ax))
+                        if fa <= 0.0 and k < CLIP_VERTICES:
+                            tx[k], ty[k] = ux[v], uy[v]
+                            k += 1
+                        if (fa <= 0.0) != (fb <= 0.0) and k < CLIP_VERTICES:
+                            t = fa / (fa - fb)
+                            tx[k] = ux[v] + t * (ux[w] - ux[v])
+                            ty[k] = uy[v] + t * (uy[w] - uy[v])
+                            k += 1
+                    for v in range(k):
+                        ux[v], uy[v] = tx[v], ty[v]
+                    m = k
+                    if m < 3:
+                        m = 0
+            for v in range(m):
+                w = v + 1
+                if w == m:
+                    w = 0
+                total = polygon_edge(total, ux[v], uy[v], ux[w], uy[w])
+        return total
+
+    @ti.func
     def cut_pixel(g: ti.template(), pos: ti.template(), sums: ti.template(), stamps: ti.template(),
                   rows: ti.template(), lids: ti.template(), rivals: ti.template(),
                   bstart: ti.template(), bids: ti.template(), overflow: ti.template(), stamp: ti.i32, b: ti.i32,
                   n: ti.i32, c: ti.i32, x: real, y: real, h: real, nbx: ti.i32, nby: ti.i32, bx0: real, by0: real,
-                  bside: real) -> ti.i32:
+                  bside: real, olists: ti.template(), ostart: ti.template(), overt: ti.template(),
+                  ol: ti.i32) -> ti.i32:
         """Integrate the pixel of centre (x, y), nearest agent c, that a cell boundary may cut
         (docs/model.md §2.1). Returns the number of candidates; 1 means the pixel lies wholly in V_c and
-        nothing was added (the caller adds it as an uncut pixel).
+        nothing was added (the caller adds it as an uncut pixel), unless obstacles meet the pixel (``ol`` ≥ 0,
+        its entry in ``olists``): then every candidate's polygon, the whole square for one candidate, is
+        integrated less its part in the obstacles (:func:`obstacle_raw`, docs/model.md §8).
 
         Candidates: every agent b whose half-plane {‖q − p_b‖ ≤ ‖q − p_c‖} holds a corner of the pixel,
         among c's rivals within ‖centre − p_c‖ + √2 h of the centre (:func:`rival_lists_body`; the bucket grid
@@ -400,7 +475,7 @@ def reduction_kernels(real) -> dict:
                             nc += 1
                         else:
                             ti.atomic_add(overflow[0], 1)
-        if nc == 2:
+        if nc == 2 and ol < 0:
             # one boundary line: both polygons in one streamed pass over the square's edges, no vertex lists
             a, o = cand[0], cand[1]
             ax = pos[2 * a] - x
@@ -468,7 +543,7 @@ def reduction_kernels(real) -> dict:
                     raw = raw_o
                     agent = o
                 add_polygon(g, pos, sums, stamps, rows, stamp, b, n, agent, x, y, raw)
-        elif nc > 2:
+        elif nc > 2 or ol >= 0:
             vx = ti.Vector([0.0] * POLYGON_VERTICES, dt=real)
             vy = ti.Vector([0.0] * POLYGON_VERTICES, dt=real)
             wx = ti.Vector([0.0] * POLYGON_VERTICES, dt=real)
@@ -522,6 +597,8 @@ def reduction_kernels(real) -> dict:
                         if w == nv:
                             w = 0
                         raw = polygon_edge(raw, vx[v], vy[v], vx[w], vy[w])
+                    if ol >= 0:
+                        raw -= obstacle_raw(olists, ostart, overt, ol, vx, vy, nv, x, y)
                     add_polygon(g, pos, sums, stamps, rows, stamp, b, n, a, x, y, raw)
         return nc
 
@@ -565,7 +642,7 @@ def reduction_kernels(real) -> dict:
         return t * ti.exp(s * b1 - b2 + ERFCX_CHEBYSHEV[0])
 
     @ti.func
-    def strip_integrals(g: ti.template(), xa: real, xb: real, y: real, h: real, px: real, py: real):
+    def strip_integrals(g: ti.template(), o: ti.i32, xa: real, xb: real, y: real, h: real, px: real, py: real):
         """The five integrals of :func:`region_integrals` over the strip [xa, xb] × [y − h/2, y + h/2] of
         uncut pixels of one row, one cell (docs/model.md §2.1): exact along x, to O(h⁷) across.
 
@@ -577,13 +654,13 @@ def reduction_kernels(real) -> dict:
         moments J_k = ∫ u^k φ du (k ≤ 8): J₀ from erfc (via :func:`erfcx`, which keeps the tails exact),
         J₁ = [φ]/(Σ⁻¹)xx and J_k = ((k − 1)J_{k−2} − [u^(k−1) φ])/(Σ⁻¹)xx.
         """
-        ixx, ixy, iyy = g[2], g[3], g[4]
-        ey = y - g[1]
-        m = g[0] - ixy / ixx * ey
+        ixx, ixy, iyy = g[o + 2], g[o + 3], g[o + 4]
+        ey = y - g[o + 1]
+        m = g[o + 0] - ixy / ixx * ey
         ua = xa - m
         ub = xb - m
-        fa = gaussian_at(g, xa, y)
-        fb = gaussian_at(g, xb, y)
+        fa = gaussian_at(g, o, xa, y)
+        fb = gaussian_at(g, o, xb, y)
         q = ti.sqrt(0.5 * ixx)
         za = ua * q
         zb = ub * q
@@ -595,7 +672,7 @@ def reduction_kernels(real) -> dict:
         elif zb <= 0.0:
             d = eb - ea
         else:
-            d = 2.0 * gaussian_at(g, m, y) - ea - eb
+            d = 2.0 * gaussian_at(g, o, m, y) - ea - eb
         moments = ti.Vector([0.0] * 9, dt=real)
         moments[0] = ti.sqrt(0.5 * 3.141592653589793 / ixx) * d
         moments[1] = (fa - fb) / ixx
@@ -605,7 +682,7 @@ def reduction_kernels(real) -> dict:
             moments[k] = ((k - 1) * moments[k - 2] - (pb_ - pa_)) / ixx
             pa_ *= ua
             pb_ *= ub
-        vx, vy, sxx, sxy, syy, tr = g[6], g[7], g[8], g[9], g[10], g[11]
+        vx, vy, sxx, sxy, syy, tr = g[o + 6], g[o + 7], g[o + 8], g[o + 9], g[o + 10], g[o + 11]
         wx = ti.Vector([0.0, ixx], dt=real)
         wy = ti.Vector([(iyy - ixy * ixy / ixx) * ey, ixy], dt=real)
         wy2 = pmul(wy, wy)
@@ -622,7 +699,7 @@ def reduction_kernels(real) -> dict:
         ux = padd(padd(sxx * wx, sxy * wy), ti.Vector([vx], dt=real))  # μ̇ + Σ̇w
         uy = padd(padd(sxy * wx, syy * wy), ti.Vector([vy], dt=real))
         ry = ixy * ux + iyy * uy  # ∂ρ/∂y
-        kyy = g[14]  # ∂²ρ/∂y² = (Σ⁻¹Σ̇Σ⁻¹)yy
+        kyy = g[o + 14]  # ∂²ρ/∂y² = (Σ⁻¹Σ̇Σ⁻¹)yy
         c3 = h * h * h / 24.0
         c5 = h * h * h * h * h / 1920.0
         one = ti.Vector([1.0], dt=real)
@@ -644,6 +721,172 @@ def reduction_kernels(real) -> dict:
         return ti.Vector([mass, fx, fy, coverage, rate], dt=real)
 
     @ti.func
+    def image_texel(g: ti.template(), frame: ti.i32, i: ti.i32, j: ti.i32) -> real:
+        """Texel (i, j) of the frame at offset ``frame``, zero outside the W × H image (the zero padding)."""
+        w = ti.cast(g[IMAGE + 4], ti.i32)
+        hgt = ti.cast(g[IMAGE + 5], ti.i32)
+        v = real(0.0)
+        if 0 <= i < w and 0 <= j < hgt:
+            v = g[TEXTURE + frame + j * w + i]
+        return v
+
+    @ti.func
+    def image_frame_jet(g: ti.template(), frame: ti.i32, x: real, y: real):
+        """φ, ∂φ/∂x, ∂φ/∂y and ∂²φ/∂x∂y of one image frame at (x, y) (docs/model.md §8): bilinear between
+        texel centres, so ∂²/∂x² = ∂²/∂y² = 0 inside a texel square; zero outside the region."""
+        x0, y0, sx, sy = g[IMAGE + 0], g[IMAGE + 1], g[IMAGE + 2], g[IMAGE + 3]
+        u = (x - x0) * sx - 0.5
+        v = (y - y0) * sy - 0.5
+        fi = ti.floor(u)
+        fj = ti.floor(v)
+        fx = u - fi
+        fy = v - fj
+        i = ti.cast(fi, ti.i32)
+        j = ti.cast(fj, ti.i32)
+        t00 = image_texel(g, frame, i, j)
+        t10 = image_texel(g, frame, i + 1, j)
+        t01 = image_texel(g, frame, i, j + 1)
+        t11 = image_texel(g, frame, i + 1, j + 1)
+        out = ti.Vector([0.0, 0.0, 0.0, 0.0], dt=real)
+        if x0 <= x <= g[IMAGE + 6] and y0 <= y <= g[IMAGE + 7]:
+            out = ti.Vector([(1.0 - fy) * ((1.0 - fx) * t00 + fx * t10) + fy * ((1.0 - fx) * t01 + fx * t11),
+                             ((1.0 - fy) * (t10 - t00) + fy * (t11 - t01)) * sx,
+                             ((1.0 - fx) * (t01 - t00) + fx * (t11 - t10)) * sy,
+                             (t11 - t10 - t01 + t00) * sx * sy], dt=real)
+        return out
+
+    @ti.func
+    def image_jet(g: ti.template(), x: real, y: real):
+        """(φ_d, ∂φ_d/∂t) jets of the image target at (x, y): each [value, ∂x, ∂y, ∂xy], blending frames a
+        and b as (1 − s) F_a + s F_b, with ∂φ/∂t = (F_b − F_a)/interval (docs/model.md §8)."""
+        fa = image_frame_jet(g, ti.cast(g[IMAGE + 8], ti.i32), x, y)
+        fb = fa
+        if g[IMAGE + 9] != g[IMAGE + 8]:
+            fb = image_frame_jet(g, ti.cast(g[IMAGE + 9], ti.i32), x, y)
+        s = g[IMAGE + 10]
+        return (1.0 - s) * fa + s * fb, (fb - fa) * g[IMAGE + 11]
+
+    @ti.func
+    def jet_integrals(phi: ti.template(), psi: ti.template(), area: real, cx: real, cy: real, jxx: real, jxy: real,
+                      jyy: real, px: real, py: real):
+        """The five integrals of :func:`region_integrals` over a region of area A, centroid c and central
+        second moment J, for a density given by its jet at c: ``phi`` = [φ, ∂xφ, ∂yφ, ∂xyφ] and ``psi`` the
+        same of ∂φ/∂t, with ∂xx = ∂yy = 0 (bilinear): ∫ sφ ≈ A sφ + ½ tr(∇²(sφ) J), ∇²(sφ) = s∇²φ + ∇s∇φᵀ
+        + ∇φ∇sᵀ + φ∇²s (docs/model.md §2.1, §8)."""
+        m = area * phi[0] + phi[3] * jxy
+        jgx = jxx * phi[1] + jxy * phi[2]
+        jgy = jxy * phi[1] + jyy * phi[2]
+        dx = cx - px
+        dy = cy - py
+        r2 = dx * dx + dy * dy
+        trj = jxx + jyy
+        mr = area * psi[0] + psi[3] * jxy
+        coverage = r2 * m + 2.0 * (dx * jgx + dy * jgy) + phi[0] * trj
+        rate = r2 * mr + 2.0 * (dx * (jxx * psi[1] + jxy * psi[2]) + dy * (jxy * psi[1] + jyy * psi[2])) \
+            + psi[0] * trj
+        return ti.Vector([m, cx * m + jgx, cy * m + jgy, coverage, rate], dt=real)
+
+    @ti.func
+    def texel_lines(lo: real, hi: real, start: real, scale: real):
+        """The texel-centre lines start + (k + ½)/scale inside (lo, hi), at most two (where the bilinear image
+        has kinks), and how many; more than two only happen for texels under half a pixel."""
+        k = ti.floor((lo - start) * scale - 0.5) + 1.0
+        a = start + (k + 0.5) / scale
+        b = start + (k + 1.5) / scale
+        count = 0
+        if a < hi:
+            count = 1
+            if b < hi:
+                count = 2
+        return a, b, count
+
+    @ti.func
+    def image_rectangle(g: ti.template(), xa: real, xb: real, ya: real, yb: real, px: real, py: real):
+        """The five integrals over the rectangle [xa, xb] × [ya, yb] of an image target (docs/model.md §8):
+        split at the texel-centre lines that cross it, so that φ_d is bilinear on each piece, and each piece
+        by :func:`jet_integrals` (exact for the mass and first moment, O(h⁶) for the rest)."""
+        ax, bx, cx_ = texel_lines(xa, xb, g[IMAGE + 0], g[IMAGE + 2])
+        ay, by, cy_ = texel_lines(ya, yb, g[IMAGE + 1], g[IMAGE + 3])
+        xs = ti.Vector([xa, ax, bx, xb], dt=real)
+        ys = ti.Vector([ya, ay, by, yb], dt=real)
+        if cx_ < 2:
+            xs[cx_ + 1] = xb
+        if cy_ < 2:
+            ys[cy_ + 1] = yb
+        vals = ti.Vector([0.0, 0.0, 0.0, 0.0, 0.0], dt=real)
+        for q in range(cy_ + 1):
+            y0_ = ys[q]
+            y1_ = ys[q + 1]
+            for r in range(cx_ + 1):
+                x0_ = xs[r]
+                x1_ = xs[r + 1]
+                w = x1_ - x0_
+                hh = y1_ - y0_
+                cx = 0.5 * (x0_ + x1_)
+                cy = 0.5 * (y0_ + y1_)
+                phi, psi = image_jet(g, cx, cy)
+                vals += jet_integrals(phi, psi, w * hh, cx, cy, w * w * w * hh / 12.0, 0.0, w * hh * hh * hh / 12.0,
+                                      px, py)
+        return vals
+
+    @ti.func
+    def target_region(g: ti.template(), area: real, cx: real, cy: real, jxx: real, jxy: real, jyy: real, k30: real,
+                      k21: real, k12: real, k03: real, px: real, py: real):
+        """The five integrals over a region (area, centroid, central second and third moments) for the
+        target in ``g`` (docs/model.md §2.1, §8): a sum over its Gaussian components (:func:`region_integrals`,
+        the weights folded into each one's constant), or the image's jet (:func:`jet_integrals`)."""
+        k = ti.cast(g[0], ti.i32)
+        vals = ti.Vector([0.0, 0.0, 0.0, 0.0, 0.0], dt=real)
+        if k > 0:
+            for c in range(k):
+                o = COMPONENTS + TARGET_PARAMETERS * c
+                vals += region_integrals(g, o, gaussian_at(g, o, cx, cy), area, cx, cy, jxx, jxy, jyy, k30, k21,
+                                         k12, k03, px, py)
+        else:
+            phi, psi = image_jet(g, cx, cy)
+            vals = jet_integrals(phi, psi, area, cx, cy, jxx, jxy, jyy, px, py)
+        return vals
+
+    @ti.func
+    def target_strip(g: ti.template(), xa: real, xb: real, y: real, h: real, px: real, py: real):
+        """The five integrals over a strip [xa, xb] × [y − h/2, y + h/2] of uncut pixels (docs/model.md §2.1):
+        :func:`strip_integrals` per Gaussian component, or, for an image, :func:`image_rectangle` per pixel."""
+        k = ti.cast(g[0], ti.i32)
+        vals = ti.Vector([0.0, 0.0, 0.0, 0.0, 0.0], dt=real)
+        if k > 0:
+            for c in range(k):
+                vals += strip_integrals(g, COMPONENTS + TARGET_PARAMETERS * c, xa, xb, y, h, px, py)
+        else:
+            count = ti.cast(ti.round((xb - xa) / h), ti.i32)
+            for q in range(count):
+                vals += image_rectangle(g, xa + q * h, xa + (q + 1) * h, y - 0.5 * h, y + 0.5 * h, px, py)
+        return vals
+
+    @ti.func
+    def target_point(g: ti.template(), x: real, y: real):
+        """φ_d and ∂φ_d/∂t at (x, y) for the target in ``g`` (eqs. 4.7, 4.34–4.35; docs/model.md §8)."""
+        k = ti.cast(g[0], ti.i32)
+        phi = real(0.0)
+        rate = real(0.0)
+        if k > 0:
+            for c in range(k):
+                o = COMPONENTS + TARGET_PARAMETERS * c
+                f = gaussian_at(g, o, x, y)
+                ex = x - g[o + 0]
+                ey = y - g[o + 1]
+                wx = g[o + 2] * ex + g[o + 3] * ey
+                wy = g[o + 3] * ex + g[o + 4] * ey
+                rho = wx * g[o + 6] + wy * g[o + 7] + 0.5 * (g[o + 8] * wx * wx + 2.0 * g[o + 9] * wx * wy
+                                                            + g[o + 10] * wy * wy - g[o + 11])
+                phi += f
+                rate += f * rho
+        else:
+            a, b = image_jet(g, x, y)
+            phi = a[0]
+            rate = b[0]
+        return phi, rate
+
+    @ti.func
     def column_label(labels: ti.template(), row: ti.i32, nx: ti.i32, k: ti.i32, inner_row: ti.i32) -> ti.i32:
         lab = -1
         if inner_row:
@@ -657,9 +900,11 @@ def reduction_kernels(real) -> dict:
                                neighbour2: ti.template(), stamp: ti.i32, rows_per_block: ti.i32, n: ti.i32,
                                nx: ti.i32, ny: ti.i32, x0: real, y0: real, h: real, cuts: ti.template(), cut_count: ti.template(),
                                lids: ti.template(), rivals: ti.template(), bstart: ti.template(),
-                               bids: ti.template(), nbx: ti.i32, nby: ti.i32, bx0: real, by0: real, bside: real):
+                               bids: ti.template(), nbx: ti.i32, nby: ti.i32, bx0: real, by0: real, bside: real,
+                               ostatus: ti.template(), olists: ti.template(), ostart: ti.template(), overt: ti.template(), ofree: ti.template(), obstacles: ti.i32):
         """Per-cell sums of φ_d, qφ_d, ‖q−p_i‖²φ_d, ‖q−p_i‖²∂φ_d/∂t (eqs. 4.7, 4.8, 4.33, 4.34–4.35) by the
-        sub-pixel rule (docs/model.md §2.1).
+        sub-pixel rule (docs/model.md §2.1). With obstacles (docs/model.md §8) a pixel they cover wholly adds
+        nothing and one they cover in part is listed for the cut pass.
 
         A pixel whose 3×3 neighbourhood holds one label lies wholly in that cell (the cell is convex and
         holds the nine centres, whose hull covers the pixel); so is any other pixel (a border pixel, or one
@@ -690,7 +935,7 @@ def reduction_kernels(real) -> dict:
                         # inside an open strip: skip every pixel whose right-hand column is lab's too (its
                         # 3×3 window is then uniform, it starts no run and meets no other label below)
                         while i + 1 < nx and labels[row + i + 1] == lab and labels[row - nx + i + 1] == lab \
-                                and labels[row + nx + i + 1] == lab:
+                                and labels[row + nx + i + 1] == lab and (obstacles == 0 or ostatus[row + i] == -1):
                             i += 1
                     c = -1
                     uncut = False
@@ -714,8 +959,14 @@ def reduction_kernels(real) -> dict:
                                 guess = labels[row - nx + i]
                             uncut = has_rival(pos, lids, rivals, bstart, bids, c, guess, x0 + (i + 0.5) * h, y,
                                               h, nbx, nby, bx0, by0, bside) == 0
+                    blocked = False  # wholly inside an obstacle: no density, neither a strip nor a cut
+                    if obstacles and i < nx:
+                        st = ostatus[row + i]
+                        if st != -1:
+                            uncut = False
+                            blocked = st == -2
                     if strip_start >= 0 and (not uncut or c != lab):  # a strip is one cell's
-                        acc += strip_integrals(g, x0 + strip_start * h, x0 + i * h, y, h, pos[2 * lab],
+                        acc += target_strip(g, x0 + strip_start * h, x0 + i * h, y, h, pos[2 * lab],
                                                pos[2 * lab + 1])
                         strip_start = -1
                     if i == nx:
@@ -736,7 +987,7 @@ def reduction_kernels(real) -> dict:
                     if uncut:
                         if strip_start < 0:
                             strip_start = i
-                    elif i < nx:  # for cut_blocks, in this block's own stretch of the list
+                    elif i < nx and not blocked:  # for cut_blocks, in this block's own stretch of the list
                         cuts[b * rows_per_block * nx + ncut] = row + i
                         ncut += 1
                     i += 1
@@ -747,7 +998,7 @@ def reduction_kernels(real) -> dict:
                    rows_per_block: ti.i32, n: ti.i32, nx: ti.i32, x0: real, y0: real, h: real,
                    lids: ti.template(), rivals: ti.template(), bstart: ti.template(), bids: ti.template(), nbx: ti.i32,
                    nby: ti.i32, bx0: real, by0: real, bside: real, overflow: ti.template(),
-                   cuts: ti.template(), cut_count: ti.template(), nblocks: ti.i32):
+                   cuts: ti.template(), cut_count: ti.template(), nblocks: ti.i32, ostatus: ti.template(), olists: ti.template(), ostart: ti.template(), overt: ti.template(), ofree: ti.template(), obstacles: ti.i32):
         """The second pass of the sub-pixel rule: every pixel that :func:`reduce_subpixel_blocks` listed
         as possibly cut, block by block in the order listed (so the sums stay deterministic), through
         :func:`cut_pixel`; one that no boundary crosses gets h²g + (h⁴/24)Δg at its centre. A separate
@@ -762,10 +1013,18 @@ def reduction_kernels(real) -> dict:
                 x = x0 + (i + 0.5) * h
                 y = y0 + (j + 0.5) * h
                 c = labels[k]
+                ol = -1  # the pixel's entry in the obstacle lists, −1 for a free pixel
+                if obstacles:
+                    ol = ostatus[k]
                 if cut_pixel(g, pos, sums, stamps, rows, lids, rivals, bstart, bids, overflow, stamp, b, n, c, x,
-                             y, h, nbx, nby, bx0, by0, bside) == 1:
-                    vals = region_integrals(g, gaussian_at(g, x, y), h * h, x, y, moment, 0.0, moment, 0.0, 0.0, 0.0, 0.0,
-                                            pos[2 * c], pos[2 * c + 1])
+                             y, h, nbx, nby, bx0, by0, bside, olists, ostart, overt, ol) == 1 and ol < 0:
+                    vals = ti.Vector([0.0, 0.0, 0.0, 0.0, 0.0], dt=real)
+                    if g[0] > 0.0:
+                        vals = target_region(g, h * h, x, y, moment, 0.0, moment, 0.0, 0.0, 0.0, 0.0, pos[2 * c],
+                                             pos[2 * c + 1])
+                    else:
+                        vals = image_rectangle(g, x - 0.5 * h, x + 0.5 * h, y - 0.5 * h, y + 0.5 * h, pos[2 * c],
+                                               pos[2 * c + 1])
                     add_slot(sums, stamps, b * n + c, stamp, vals)
 
     @ti.func
@@ -839,11 +1098,12 @@ def reduction_kernels(real) -> dict:
     @ti.kernel
     def midpoint_integrals(labels: ivec, pos: rvec, g: rvec, sums: rvec, stamps: ivec, count: ivec, rows: ivec,
                            radius2: rvec, neighbour2: rvec, stamp: ti.i32, rows_per_block: ti.i32, n: ti.i32,
-                           nx: ti.i32, ny: ti.i32, x0: real, y0: real, h: real, out: rvec, nblocks: ti.i32):
+                           nx: ti.i32, ny: ti.i32, x0: real, y0: real, h: real, out: rvec, nblocks: ti.i32,
+                           ostatus: ivec, olists: ivec, ostart: ivec, overt: rvec, ofree: rvec, obstacles: ti.i32):
         """The midpoint rule's cell integrals in one launch: :func:`reduce_blocks_body`, then
         :func:`combine_blocks_body` (each a parallel loop; the second starts when the first is done)."""
         reduce_blocks_body(labels, pos, g, sums, stamps, count, rows, neighbour2, stamp, rows_per_block, n,
-                           nx, ny, x0, y0, h)
+                           nx, ny, x0, y0, h, ofree, obstacles)
         combine_blocks_body(sums, stamps, count, rows, radius2, neighbour2, out, n, stamp, nblocks)
 
     @ti.kernel
@@ -852,7 +1112,8 @@ def reduction_kernels(real) -> dict:
                            nx: ti.i32, ny: ti.i32, x0: real, y0: real, h: real, cuts: ivec, cut_count: ivec,
                            lids: ivec, rivals: ivec, bstart: ivec, bids: ivec, nbx: ti.i32, nby: ti.i32,
                            bx0: real, by0: real, bside: real,
-                           overflow: ivec, out: rvec, nblocks: ti.i32):
+                           overflow: ivec, out: rvec, nblocks: ti.i32,
+                           ostatus: ivec, olists: ivec, ostart: ivec, overt: rvec, ofree: rvec, obstacles: ti.i32):
         """The sub-pixel rule's cell integrals in one launch (one argument list to pass, docs/model.md §2.1):
         the rival lists (:func:`rival_lists_body`), pass 1 (:func:`reduce_subpixel_blocks_body`), pass 2
         (:func:`cut_blocks_body`), then
@@ -862,8 +1123,10 @@ def reduction_kernels(real) -> dict:
         rival_lists_body(pos, radius2, bstart, bids, lids, rivals, n, h, nbx, nby, bx0, by0, bside)
         reduce_subpixel_blocks_body(labels, pos, g, sums, stamps, count, rows, neighbour2, stamp,
                                     rows_per_block, n, nx, ny, x0, y0, h, cuts, cut_count, lids, rivals, bstart,
-                                    bids, nbx, nby, bx0, by0, bside)
-        cut_blocks_body(labels, pos, g, sums, stamps, rows, stamp, rows_per_block, n, nx, x0, y0, h, lids, rivals, bstart, bids, nbx, nby, bx0, by0, bside, overflow, cuts, cut_count, nblocks)
+                                    bids, nbx, nby, bx0, by0, bside, ostatus, olists, ostart, overt, ofree, obstacles)
+        cut_blocks_body(labels, pos, g, sums, stamps, rows, stamp, rows_per_block, n, nx, x0, y0, h, lids, rivals,
+                        bstart, bids, nbx, nby, bx0, by0, bside, overflow, cuts, cut_count, nblocks, ostatus, olists,
+                        ostart, overt, ofree, obstacles)
         combine_blocks_body(sums, stamps, count, rows, radius2, neighbour2, out, n, stamp, nblocks)
 
     kernels = dict(midpoint_integrals=midpoint_integrals, subpixel_integrals=subpixel_integrals)
