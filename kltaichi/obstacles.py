@@ -720,14 +720,16 @@ class Obstacles:
     def corridor_walls(cls, corridor, thickness: float, h: float, extra: Sequence[Obstacle] = ()) -> Obstacles:
         """Walls of a :class:`kltaichi.geometry.Corridor` as obstacles 0 (left) and 1 (right), then ``extra``
         (docs/model.md §8). Each wall is the band between the centre-line offset by width/2 and by
-        width/2 + thickness over s ∈ [0, L]: one polygon (its outline) whose pieces are convex quads, one per
+        width/2 + thickness over s ∈ [0, L] (``thickness``: one value, or (left, right)): one polygon (its outline) whose pieces are convex quads, one per
         line and, on an arc, one per angle step with sagitta ≤ 0.01 h on the larger of the band's two radii.
         Pieces must meet tangentially (a corner is refused)."""
         from .geometry import Arc
 
-        thickness, h = float(thickness), float(h)
-        if not (math.isfinite(thickness) and thickness > 0):
+        sides = tuple(float(v) for v in np.broadcast_to(np.asarray(thickness, float), (2,)))
+        h = float(h)
+        if not all(math.isfinite(v) and v > 0 for v in sides):
             raise ValueError(f"corridor_walls: thickness must be finite and > 0, got {thickness!r}")
+        thickness = max(sides)
         half = corridor.width / 2
         for i in range(1, len(corridor.pieces)):
             _, t_end, _ = corridor.pieces[i - 1].point(corridor.pieces[i - 1].length)
@@ -742,11 +744,11 @@ class Obstacles:
             n = 1
             if isinstance(piece, Arc):
                 sign = math.copysign(1.0, piece.sweep)
-                radii = [piece.radius - sign * o for o in (half, half + thickness, -half, -half - thickness)]
+                radii = [piece.radius - sign * o for o in (half, half + sides[0], -half, -half - sides[1])]
                 if min(radii) <= 0:
                     side = "left" if min(radii[:2]) <= 0 else "right"
                     raise ValueError(f"obstacles[{0 if side == 'left' else 1}] ({side} wall): arc piece {i} of radius "
-                                     f"{piece.radius:g} leaves no room for the wall; make thickness < "
+                                     f"{piece.radius:g} leaves no room for the wall; make its thickness < "
                                      f"{piece.radius - half:g}")
                 c = 1.0 - 0.01 * h / max(radii)
                 step = 2 * math.acos(max(-1.0, c))
@@ -758,7 +760,7 @@ class Obstacles:
         shapes, pieces = [], {}
         for k, sign in enumerate((1.0, -1.0)):
             inner = pts + sign * half * normal
-            outer = pts + sign * (half + thickness) * normal
+            outer = pts + sign * (half + sides[k]) * normal
             quads = []
             for m in range(len(s) - 1):
                 q = np.array([inner[m], inner[m + 1], outer[m + 1], outer[m]])

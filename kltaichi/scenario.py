@@ -117,7 +117,7 @@ class Geometry:
     pieces: tuple
     kind: str = "corridor"
     walls_as_obstacles: bool = False
-    wall_thickness: float = 4.0
+    wall_thickness: float | tuple[float, float] = 4.0
 
     def corridor(self) -> Corridor:
         return Corridor.from_points(self.start, self.pieces, self.width)
@@ -932,7 +932,7 @@ def scenario_warnings(s: "Scenario") -> list[str]:
     if mass[0] < TARGET_MASS_WARN:
         out.append(f"target: only {100 * mass[0]:.0f}% of the target's mass lies in the workspace at t = {mass[1]:g} s; "
                    f"the agents will crowd its edge")
-    if s.law.kind == "autonomous" and s.target.kind != "static":
+    if s.law.kind == "autonomous" and getattr(s.schedule(), "moving", True):
         out.append("law.kind: the autonomous law (4.28) is derived for static targets; with a moving target "
                    "J may increase (use \"non-autonomous\")")
     if s.safety_filter != "none":
@@ -1040,7 +1040,17 @@ def scenario_from_dict(data: dict, name: str = "scenario", base: Path | None = N
             pt.finish()
             pieces.append(spec)
         walls_as_obstacles = gm.boolean("walls_as_obstacles", False)
-        wall_thickness = gm.number("wall_thickness", 4.0, positive=True)
+        thick = gm.raw("wall_thickness", 4.0)
+        if isinstance(thick, (int, float)) and not isinstance(thick, bool):
+            thick = float(thick)
+        elif (isinstance(thick, list) and len(thick) == 2
+              and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in thick)):
+            thick = (float(thick[0]), float(thick[1]))
+        else:
+            thick = None
+        if thick is None or not all(v > 0 and math.isfinite(v) for v in np.atleast_1d(thick)):
+            raise ScenarioError("geometry.wall_thickness: must be a positive length or [left, right] lengths")
+        wall_thickness = thick
         gm.finish()
         geometry = Geometry(width=width, start=start, pieces=tuple(pieces), walls_as_obstacles=walls_as_obstacles,
                             wall_thickness=wall_thickness)

@@ -153,7 +153,8 @@ def test_mixture_integrals_against_the_exact_polygons(grid):
 
 def test_sixteen_components_and_a_changing_count(grid):
     """Up to 16 components (no bound in the engine), the count changing from call to call: each equals the sum
-    of its components integrated one at a time."""
+    of its components integrated one at a time (to the sub-pixel rule's error: a cut pixel of a mixture is
+    expanded once about its centre, not about each polygon's centroid per component)."""
     p = agents(40, seed=3)
     rng = np.random.default_rng(5)
     for k in (16, 5, 9):
@@ -163,7 +164,7 @@ def test_sixteen_components_and_a_changing_count(grid):
         whole = grid.integrate(p, density=m.density(0.0), with_labels=False)
         parts = sum(wk * grid.integrate(p, c.mean, c.cov, with_labels=False).coverage
                     for wk, c in zip(m.weights, comps))
-        np.testing.assert_allclose(whole.coverage, parts, rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(whole.coverage, parts, rtol=1e-8, atol=1e-14)
 
 
 @pytest.mark.parametrize("quadrature", ["midpoint"])

@@ -451,7 +451,7 @@ def test_corridor_walls(tunnel, thickness):
 def test_corridor_walls_refused(tunnel):
     with pytest.raises(ValueError, match=r"^obstacles\[0\] and obstacles\[2\] overlap"):
         Obstacles.corridor_walls(tunnel, 2.0, H, extra=[disc((29.0, 70.0), 1.0)])
-    with pytest.raises(ValueError, match=r"^obstacles\[1\] \(right wall\): .*make thickness < 30"):
+    with pytest.raises(ValueError, match=r"^obstacles\[1\] \(right wall\): .*make its thickness < 30"):
         Obstacles.corridor_walls(tunnel, 31.0, H)
     corner = Corridor.from_points([0.0, 0.0], [{"kind": "line", "to": [10.0, 0.0]},
                                               {"kind": "line", "to": [10.0, 10.0]}], 2.0)

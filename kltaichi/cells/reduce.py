@@ -271,9 +271,74 @@ def reduction_kernels(real) -> dict:
         return ti.Vector([2.0 * h2, 0.0, 0.0, h2 * h2, h2 * h2, 0.0, 0.0, 0.0, 0.0, 0.0], dt=real)
 
     @ti.func
+    def mixture_jet(g: ti.template(), x: real, y: real):
+        """The Taylor data of a mixture target at (x, y), summed over its components (docs/model.md §8):
+        φ, ∂x, ∂y, ∂xx, ∂xy, ∂yy, ∂xxx, ∂xxy, ∂xyy, ∂yyy of φ_d, then ψ = ∂φ_d/∂t, ∂x, ∂y, ∂xx, ∂xy, ∂yy.
+        Per component, with A = Σ⁻¹ and w = A(q − μ): ∂_i φ = −w_i φ, ∂_ij φ = (w_i w_j − A_ij) φ,
+        ∂_ijk φ = (−w_i w_j w_k + A_ij w_k + A_ik w_j + A_jk w_i) φ, and ψ = ρφ with ρ as in
+        :func:`region_integrals` (∇ρ = A(μ̇ + Σ̇w), ∇²ρ = AΣ̇A)."""
+        jet = ti.Vector([0.0] * 16, dt=real)
+        for c in range(ti.cast(g[0], ti.i32)):
+            o = COMPONENTS + TARGET_PARAMETERS * c
+            f = gaussian_at(g, o, x, y)
+            axx, axy, ayy = g[o + 2], g[o + 3], g[o + 4]
+            ex = x - g[o + 0]
+            ey = y - g[o + 1]
+            wx = axx * ex + axy * ey
+            wy = axy * ex + ayy * ey
+            hxx, hxy, hyy = wx * wx - axx, wx * wy - axy, wy * wy - ayy
+            vx, vy, sxx, sxy, syy, tr = g[o + 6], g[o + 7], g[o + 8], g[o + 9], g[o + 10], g[o + 11]
+            rho = wx * vx + wy * vy + 0.5 * (sxx * wx * wx + 2.0 * sxy * wx * wy + syy * wy * wy - tr)
+            ux = vx + sxx * wx + sxy * wy
+            uy = vy + sxy * wx + syy * wy
+            rx = axx * ux + axy * uy
+            ry = axy * ux + ayy * uy
+            jet += f * ti.Vector([1.0, -wx, -wy, hxx, hxy, hyy,
+                                  -wx * wx * wx + 3.0 * axx * wx,
+                                  -wx * wx * wy + axx * wy + 2.0 * axy * wx,
+                                  -wx * wy * wy + ayy * wx + 2.0 * axy * wy,
+                                  -wy * wy * wy + 3.0 * ayy * wy,
+                                  rho, rx - rho * wx, ry - rho * wy,
+                                  g[o + 12] - 2.0 * rx * wx + rho * hxx,
+                                  g[o + 13] - rx * wy - ry * wx + rho * hxy,
+                                  g[o + 14] - 2.0 * ry * wy + rho * hyy], dt=real)
+        return jet
+
+    @ti.func
+    def jet_polygon(jet: ti.template(), raw: ti.template(), x: real, y: real, px: real, py: real):
+        """The five integrals over a polygon of raw moment sums ``raw`` (:func:`polygon_edge`, about the pixel
+        centre (x, y)) from the target's Taylor data at the centre (:func:`mixture_jet`): each integrand
+        expanded to third order in u = q − (x, y) (the rate's second-order part of ∂φ/∂t, with the third
+        moments it meets) and integrated against the polygon's moments M_ab = ∫ u_x^a u_y^b (docs/model.md
+        §2.1, §8). Used for the cut pixels of a mixture: one evaluation of the components per pixel, shared
+        by its polygons."""
+        m00, m10, m01 = 0.5 * raw[0], raw[1] / 6.0, raw[2] / 6.0
+        m20, m02, m11 = raw[3] / 12.0, raw[4] / 12.0, raw[5] / 24.0
+        m30, m03, m21, m12 = raw[6] / 20.0, raw[7] / 20.0, raw[8] / 60.0, raw[9] / 60.0
+        c00, c10, c01 = jet[0], jet[1], jet[2]
+        c20, c11, c02 = 0.5 * jet[3], jet[4], 0.5 * jet[5]
+        c30, c21, c12, c03 = jet[6] / 6.0, 0.5 * jet[7], 0.5 * jet[8], jet[9] / 6.0
+        i0 = (c00 * m00 + c10 * m10 + c01 * m01 + c20 * m20 + c11 * m11 + c02 * m02 + c30 * m30 + c21 * m21
+              + c12 * m12 + c03 * m03)
+        ix = c00 * m10 + c10 * m20 + c01 * m11 + c20 * m30 + c11 * m21 + c02 * m12
+        iy = c00 * m01 + c10 * m11 + c01 * m02 + c20 * m21 + c11 * m12 + c02 * m03
+        iq = c00 * (m20 + m02) + c10 * (m30 + m12) + c01 * (m21 + m03)
+        dx = x - px
+        dy = y - py
+        e00, e10, e01 = jet[10], jet[11], jet[12]
+        e20, e11, e02 = 0.5 * jet[13], jet[14], 0.5 * jet[15]
+        j0 = e00 * m00 + e10 * m10 + e01 * m01 + e20 * m20 + e11 * m11 + e02 * m02
+        jx = e00 * m10 + e10 * m20 + e01 * m11 + e20 * m30 + e11 * m21 + e02 * m12
+        jy = e00 * m01 + e10 * m11 + e01 * m02 + e20 * m21 + e11 * m12 + e02 * m03
+        jq = e00 * (m20 + m02) + e10 * (m30 + m12) + e01 * (m21 + m03)
+        d2 = dx * dx + dy * dy
+        return ti.Vector([i0, x * i0 + ix, y * i0 + iy, d2 * i0 + 2.0 * (dx * ix + dy * iy) + iq,
+                          d2 * j0 + 2.0 * (dx * jx + dy * jy) + jq], dt=real)
+
+    @ti.func
     def add_polygon(g: ti.template(), pos: ti.template(), sums: ti.template(), stamps: ti.template(),
                     rows: ti.template(), stamp: ti.i32, b: ti.i32, n: ti.i32, a: ti.i32, x: real, y: real,
-                    raw: ti.template()):
+                    raw: ti.template(), jet: ti.template()):
         """Integrate over the polygon with raw moment sums ``raw`` (pixel centre (x, y)) for agent a: its
         area A, centroid c and central second moment J give A g(c) + ½ tr(∇²g(c) J); into block b's slot."""
         a2 = raw[0]
@@ -292,7 +357,11 @@ def reduction_kernels(real) -> dict:
             k12 = raw[9] / 60.0 - 2.0 * ccy * ixy_ - ccx * iyy_ + 2.0 * area * ccx * ccy * ccy
             cx = x + ccx
             cy = y + ccy
-            vals = target_region(g, area, cx, cy, jxx, jxy, jyy, k30, k21, k12, k03, pos[2 * a], pos[2 * a + 1])
+            vals = ti.Vector([0.0, 0.0, 0.0, 0.0, 0.0], dt=real)
+            if g[0] > 1.0:  # a mixture: the pixel's shared Taylor data
+                vals = jet_polygon(jet, raw, x, y, pos[2 * a], pos[2 * a + 1])
+            else:
+                vals = target_region(g, area, cx, cy, jxx, jxy, jyy, k30, k21, k12, k03, pos[2 * a], pos[2 * a + 1])
             add_slot(sums, stamps, b * n + a, stamp, vals)
             # the block range only narrows, so a plain read that already covers b stays true; the
             # atomics are needed only for a cell that has no labelled pixel in this block (a sliver)
@@ -475,6 +544,9 @@ def reduction_kernels(real) -> dict:
                             nc += 1
                         else:
                             ti.atomic_add(overflow[0], 1)
+        jet = ti.Vector([0.0] * 16, dt=real)
+        if g[0] > 1.0 and (nc > 1 or ol >= 0):
+            jet = mixture_jet(g, x, y)
         if nc == 2 and ol < 0:
             # one boundary line: both polygons in one streamed pass over the square's edges, no vertex lists
             a, o = cand[0], cand[1]
@@ -542,7 +614,7 @@ def reduction_kernels(real) -> dict:
                 if side == 1:
                     raw = raw_o
                     agent = o
-                add_polygon(g, pos, sums, stamps, rows, stamp, b, n, agent, x, y, raw)
+                add_polygon(g, pos, sums, stamps, rows, stamp, b, n, agent, x, y, raw, jet)
         elif nc > 2 or ol >= 0:
             vx = ti.Vector([0.0] * POLYGON_VERTICES, dt=real)
             vy = ti.Vector([0.0] * POLYGON_VERTICES, dt=real)
@@ -599,7 +671,7 @@ def reduction_kernels(real) -> dict:
                         raw = polygon_edge(raw, vx[v], vy[v], vx[w], vy[w])
                     if ol >= 0:
                         raw -= obstacle_raw(olists, ostart, overt, ol, vx, vy, nv, x, y)
-                    add_polygon(g, pos, sums, stamps, rows, stamp, b, n, a, x, y, raw)
+                    add_polygon(g, pos, sums, stamps, rows, stamp, b, n, a, x, y, raw, jet)
         return nc
 
     @ti.func
