@@ -1,5 +1,8 @@
-"""Benchmarks: ``kltaichi bench cells``, ``accuracy``, ``record``, ``sweep``, ``robots`` and ``thesis`` (also
-``python -m kltaichi.bench``).
+"""Benchmarks: ``kltaichi bench cells``, ``accuracy``, ``record``, ``sweep``, ``robots``, ``thesis``, ``run`` and
+``targets`` (also ``python -m kltaichi.bench``).
+
+``targets``: the cost of targets beyond one Gaussian and of obstacles (docs/model.md §8), as ratios to one
+Gaussian in an empty box on the same agents, the cases interleaved call by call (median of ``--repeats``).
 
 ``cells``: speed of the grid engine against the NumPy/SciPy reference.
 
@@ -70,6 +73,9 @@ HELP = """Benchmarks. Every figure is a median over repeated calls or runs after
             (ellipse test, row, record), the labelling method of each step, and the k-d tree + bincount
             reference timed on --reference-states states of the same run against the engine's midpoint rule
             on the same states and its rule in the run, as ratios.
+  targets   ms per integrate() call at --targets-size (default 500 agents, 600x600) for mixtures of 2, 4, 8 and 16
+            Gaussians, an image target and 13 obstacles, as ratios to one Gaussian in an empty box (the same
+            agents, moved a little before each call; the cases interleaved).
   thesis    `kltaichi run` end to end in a fresh process for each of --scenarios, sub-pixel and midpoint rule
             alternately: wall seconds (start-up, kernel front end and cache loads, the run), the run loop's seconds and ms per
             step, H and D at the end, and the sub-pixel / midpoint ratio; median of --repeats after a warm-up.
@@ -613,6 +619,75 @@ def _check_method_choice(grid, integrate, states, picks, out, repeats: int = 3) 
     print(f"  the choice costs at most {worst:.0f}% over the best method on these states", file=out)
 
 
+def _targets_cases(res: int):
+    """The cases of ``bench targets``: (name, target density or None for the Gaussian, obstacles or None)."""
+    from .obstacles import Obstacles, disc, polygon
+    from .scenario import load_density_image
+    from .targets import ImageTarget, MixtureTarget, StaticTarget, covariance
+
+    rng = np.random.default_rng(7)
+    comps = [StaticTarget(MEAN + rng.normal(0, 12, 2), covariance(*rng.uniform(12, 24, 2), rng.uniform(-0.3, 0.3)))
+             for _ in range(16)]
+    weights = rng.uniform(0.5, 1.0, 16)
+    shelves = [polygon([(x, y), (x + 30, y), (x + 30, y + 6), (x, y + 6)]) for x in (15, 60, 105)
+               for y in (35, 65, 95, 125)] + [disc((75, 15), 6.0)]
+    obstacles = Obstacles(shelves, (EXTENT[1] - EXTENT[0]) / res)
+    root = __import__("pathlib").Path(__file__).resolve().parents[1] / "scenarios" / "data" / "letter_k.png"
+    cases = [("one Gaussian", None, None)]
+    cases += [(f"mixture of {k}", MixtureTarget(tuple(weights[:k]), tuple(comps[:k])).density(0.0), None)
+              for k in (2, 4, 8, 16)]
+    if root.exists():
+        cases.append(("image (128² texels)", ImageTarget([load_density_image(root)], EXTENT, EXTENT).density(0.0),
+                      None))
+    cases += [("one Gaussian, 13 obstacles", None, obstacles),
+              ("mixture of 8, 13 obstacles", MixtureTarget(tuple(weights[:8]), tuple(comps[:8])).density(0.0),
+               obstacles)]
+    return cases
+
+
+def bench_targets(size, repeats: int, out=sys.stdout):
+    """ms per integrate() for targets beyond one Gaussian and with obstacles, as ratios to one Gaussian in an
+    empty box (docs/model.md §8): the same agents (drawn from the Gaussian, moved a little before every call, as
+    in a run), the cases interleaved call by call, median of ``repeats`` calls each after a warm-up."""
+    from .cells import VoronoiGrid
+
+    n, res = size
+    rng = np.random.default_rng(0)
+    cases = _targets_cases(res)
+    grids = {}
+    for name, _, obstacles in cases:
+        key = id(obstacles)
+        if key not in grids:
+            grids[key] = VoronoiGrid(EXTENT, res, obstacles=obstacles)
+    base = rng.multivariate_normal(MEAN, COV, n)
+    base = np.clip(base, 1.0, 149.0)
+    for _, _, obstacles in cases:
+        if obstacles is not None:
+            inside = obstacles.contains(base)
+            base[inside] = rng.uniform(1, 149, (int(inside.sum()), 2))
+            while np.any(inside := obstacles.contains(base)):
+                base[inside] = rng.uniform(1, 149, (int(inside.sum()), 2))
+    times = {name: [] for name, _, _ in cases}
+    for r in range(repeats + 1):
+        p = base + rng.normal(0, 0.01, base.shape)
+        for name, density, obstacles in cases:
+            grid = grids[id(obstacles)]
+            t0 = time.perf_counter()
+            if density is None:
+                grid.integrate(p, MEAN, COV, MEAN_RATE, COV_RATE, with_labels=False)
+            else:
+                grid.integrate(p, density=density, with_labels=False)
+            if r > 0:
+                times[name].append(time.perf_counter() - t0)
+    ref = statistics.median(times[cases[0][0]]) * 1e3
+    print(f"# integrate() for other targets and obstacles: {n} agents, {res}x{res} pixels, sub-pixel rule, "
+          f"median of {repeats} interleaved calls", file=out)
+    print(f"{'case':>30} {'ms/call':>9} {'ratio':>7}", file=out)
+    for name, _, _ in cases:
+        ms = statistics.median(times[name]) * 1e3
+        print(f"{name:>30} {ms:9.2f} {ms / ref:7.2f}", file=out)
+
+
 def _size(text: str):
     try:
         (n, res), = parse_sizes(text)
@@ -622,13 +697,14 @@ def _size(text: str):
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("what", choices=["cells", "accuracy", "record", "sweep", "robots", "thesis", "run"],
+    parser.add_argument("what", choices=["cells", "accuracy", "record", "sweep", "robots", "thesis", "run", "targets"],
                         help="what to benchmark: 'cells' = the grid engine's speed against the NumPy/SciPy "
                              "reference; 'accuracy' = the midpoint and sub-pixel rules against exact polygons; "
                              "'record' = the streamed record's peak memory and time; 'sweep' = a 4-member sweep "
                              "on 2 workers against 1; 'robots' = the safety filter's cost and the robot scenarios' "
                              "collisions and outcomes; 'thesis' = end-to-end runs, sub-pixel against midpoint; "
-                             "'run' = a real run of SCENARIO replayed, each part of a step timed")
+                             "'run' = a real run of SCENARIO replayed, each part of a step timed; 'targets' = "
+                             "mixtures, an image and obstacles against one Gaussian")
     parser.add_argument("scenario", nargs="?", default=None, metavar="SCENARIO",
                         help="run: the scenario file (or name under scenarios/) to replay")
     parser.add_argument("--set", action="append", metavar="KEY=VALUE", default=None,
@@ -648,6 +724,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--steps", type=_int_list, default=None, metavar="S,S,...",
                         help="record: run lengths in steps for the peak-memory comparison (default 300,3000); "
                              "run: steps to replay (default: the scenario's whole run)")
+    parser.add_argument("--targets-size", type=_size, default=(500, 600), metavar="NxRES",
+                        help="targets: agents and grid pixels along x (default 500x600)")
     parser.add_argument("--record-size", type=_size, default=(1000, 300), metavar="NxRES",
                         help="record: agents and grid pixels along x of the memory runs (default 1000x300)")
     parser.add_argument("--t-end", type=float, default=None, metavar="T",
@@ -739,6 +817,9 @@ def run(args) -> int:
         except (ScenarioError, FileNotFoundError) as exc:
             print(f"kltaichi bench: error: {exc}", file=sys.stderr)
             return 2
+        return 0
+    if args.what == "targets":
+        bench_targets(args.targets_size, max(1, args.repeats))
         return 0
     if args.what == "record":
         bench_record(args.record_size, args.steps or (300, 3000), max(1, args.repeats), args.t_end)

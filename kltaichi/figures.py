@@ -81,7 +81,7 @@ def snapshots(trajectory, rows=None, resolution: int = 300):
         m2 = density_levels(schedule, X, Y, float(tr.t[s]), tr.mu_d[s], tr.Sigma_d[s])
         if general:  # a mixture or an image: its density as the background, its contours over it
             ax.imshow(np.exp(-0.5 * m2), extent=extent, origin="lower", cmap="Blues", vmin=-0.05, vmax=1.6,
-                      interpolation="bilinear", zorder=0)
+                      interpolation="bilinear", zorder=-1)  # under the cell boundaries
         ax.contour(X, Y, m2, levels=[confidence_radius2(c) for c in CONTOUR_LEVELS], colors=[_rgb(TARGET)],
                    linewidths=0.6, alpha=0.7)
         for w, wall in enumerate(walls):

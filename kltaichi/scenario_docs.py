@@ -42,8 +42,46 @@ KEY_DOCS = {
     "geometry.pieces[].kind": ("", "a straight line or a circular arc"),
     "geometry.pieces[].to": ("length", "end point of the piece"),
     "geometry.pieces[].centre": ("length", "centre of an arc"),
-    "target": ("", "the target density φ_d and its motion (docs/model.md §1, §7)"),
-    "target.kind": ("", "static (start only), linear (start → end), path (along the corridor) or keyframes"),
+    "geometry.walls_as_obstacles": ("", "make the corridor's walls obstacles: no density on them, cells stop at "
+                                    "them, agents pushed off them (docs/model.md §8)"),
+    "geometry.wall_thickness": ("length", "thickness of the walls as obstacles: one value, or [left, right] of the "
+                                "direction of travel", "number or [left, right]"),
+    "obstacles": ("", "obstacles removed from Ω (docs/model.md §8): one [[obstacles]] table each, a polygon or a "
+                  "disc; they may touch but not overlap", "array of tables"),
+    "obstacles[].polygon": ("length", "a simple polygon's vertices [[x, y], ...], either orientation, not closed",
+                            "list of [x, y] pairs"),
+    "obstacles[].disc": ("", "a disc {centre, radius} (the integrals use its inscribed polygon, sagitta ≤ 0.01 h)"),
+    "obstacles[].disc.centre": ("length", "centre of the disc"),
+    "obstacles[].disc.radius": ("length", "radius of the disc"),
+    "target": ("", "the target density φ_d and its motion (docs/model.md §1, §7, §8)"),
+    "target.kind": ("", "one Gaussian: static (start only), linear (start → end), path (along the corridor) or "
+                    "keyframes; mixture (components) or image (file or frames), docs/model.md §8"),
+    "target.components": ("", "mixture: one [[target.components]] per Gaussian, each a weight and a Gaussian "
+                          "target's keys (kind static, linear, path or keyframes)", "array of tables"),
+    "target.components[].weight": ("", "the component's weight w_k (the weights are normalised to sum 1)"),
+    "target.components[].kind": ("", "the component's schedule, as target.kind for one Gaussian"),
+    "target.components[].start": ("", "the component at t0, as target.start"),
+    "target.components[].start.mean": ("length", "μ_k at t0"),
+    "target.components[].start.sigma_x": ("length", "standard deviation along x"),
+    "target.components[].start.sigma_y": ("length", "standard deviation along y"),
+    "target.components[].start.rho": ("", "correlation, strictly between −1 and 1"),
+    "target.components[].start.cov": ("length²", "Σ_k, instead of sigma_x, sigma_y, rho"),
+    "target.components[].end": ("", "the component at t0 + duration (linear), as target.end"),
+    "target.components[].end.mean": ("length", "μ_k at the end"),
+    "target.components[].end.sigma_x": ("length", "standard deviation along x at the end"),
+    "target.components[].end.sigma_y": ("length", "standard deviation along y at the end"),
+    "target.components[].end.rho": ("", "correlation at the end"),
+    "target.components[].end.cov": ("length²", "Σ_k at the end, instead of the sigmas"),
+    "target.components[].duration": ("s", "time from t0 to the end (linear)"),
+    "target.components[].t0": ("s", "start time of the component's motion"),
+    "target.file": ("", "image: a PNG (grey levels, top row at ymax) or .npy (row 0 at ymin) density, relative to the "
+                    "scenario file (excludes frames)", "file name"),
+    "target.region": ("length", "image: [xmin, xmax, ymin, ymax] the image is stretched over (default: Ω); bilinear "
+                      "between texel centres, zero outside, normalised to mass 1 over Ω"),
+    "target.frames": ("", "image: at least two [[target.frames]] (t, file), linear in t between them "
+                      "(excludes file)", "array of tables"),
+    "target.frames[].t": ("s", "time of the frame"),
+    "target.frames[].file": ("", "the frame's image, as target.file", "file name"),
     "target.start": ("", "the target at t0 (static, linear): mean and sigma_x, sigma_y, rho, or cov"),
     "target.start.mean": ("length", "μ_d"),
     "target.start.sigma_x": ("length", "standard deviation along x"),
@@ -114,7 +152,16 @@ def _probes(shipped: dict) -> list[dict]:
     cov_form = copy.deepcopy(multi)
     cov_form["target"]["start"] = {"mean": [30.0, 75.0], "cov": [[256.0, 0.0], [0.0, 256.0]]}
     cov_form["target"]["end"] = {"mean": [80.0, 75.0], "cov": [[484.0, 0.0], [0.0, 100.0]]}
-    return [gaussian, cov_form]
+    obstacle = copy.deepcopy(shipped["warehouse_obstacles"])
+    obstacle["obstacles"] = [{"disc": {"centre": [75.0, 140.0], "radius": 4.0}}]
+    obstacle["target"]["components"][0]["start"] = {"mean": [55.0, 85.0], "cov": [[400.0, 0.0], [0.0, 500.0]]}
+    obstacle["target"]["components"][1] = {"weight": 0.4, "kind": "linear", "duration": 10.0,
+                                           "start": {"mean": [100.0, 60.0], "cov": [[300.0, 0.0], [0.0, 300.0]]},
+                                           "end": {"mean": [105.0, 60.0], "cov": [[300.0, 0.0], [0.0, 300.0]]}}
+    frames = copy.deepcopy(shipped["image_density"])
+    del frames["target"]["file"]
+    frames["target"]["frames"] = [{"t": 0.0, "file": "data/letter_k.png"}, {"t": 10.0, "file": "data/letter_k.png"}]
+    return [gaussian, cov_form, obstacle, frames]
 
 
 def collect() -> dict:
@@ -125,9 +172,9 @@ def collect() -> dict:
     S.SCHEMA.clear()
     try:
         for name, data in shipped.items():
-            S.scenario_from_dict(data, name=name)
+            S.scenario_from_dict(data, name=name, base=root)
         for data in _probes(shipped):
-            S.scenario_from_dict(data)
+            S.scenario_from_dict(data, base=root)
         return dict(S.SCHEMA)
     finally:
         for key, value in before.items():
@@ -150,7 +197,7 @@ def render() -> str:
         head = key.split(".")[0].split("[")[0]
         sections.setdefault("top level" if "." not in key and schema[key]["kind"] != "section" else head,
                             []).append(key)
-    order = ["top level", "workspace", "agents", "geometry", "target", "law", "time", "output"]
+    order = ["top level", "workspace", "agents", "geometry", "obstacles", "target", "law", "time", "output"]
     for top in sorted(sections, key=lambda k: order.index(k) if k in order else len(order)):
         lines += [f"## `[{top}]`" if top != "top level" else "## Top level", "",
                   "| key | type | unit | default | needed | meaning |", "|---|---|---|---|---|---|"]

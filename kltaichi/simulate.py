@@ -515,7 +515,7 @@ class _Loop:
         return nxt
 
     def _push_out(self, p: np.ndarray) -> np.ndarray:
-        """Agents inside an obstacle moved to the nearest point of ∂Ω_free (docs/model.md §8), and counted."""
+        """Agents inside an obstacle moved to the nearest point of ∂Ω_free (eq. 8.9, docs/model.md §8), and counted."""
         if self.free is None:
             return p
         q, moved = self.free.project(p)

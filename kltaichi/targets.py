@@ -209,7 +209,7 @@ class TargetDensity:
 
 
 def mixture_moments(weights, states) -> TargetState:
-    """μ_d, Σ_d and their rates of φ_d = Σ_k w_k N(μ_k, Σ_k) over the plane (docs/model.md §8):
+    """μ_d, Σ_d and their rates of φ_d = Σ_k w_k N(μ_k, Σ_k) over the plane (eq. 8.3, docs/model.md §8):
     μ_d = Σ w_k μ_k, Σ_d = Σ w_k (Σ_k + d_k d_kᵀ) with d_k = μ_k − μ_d; μ̇_d = Σ w_k μ̇_k and
     Σ̇_d = Σ w_k (Σ̇_k + ḋ_k d_kᵀ + d_k ḋ_kᵀ), ḋ_k = μ̇_k − μ̇_d."""
     w = np.asarray(weights, float)
@@ -228,7 +228,7 @@ def mixture_moments(weights, states) -> TargetState:
 
 @dataclass(frozen=True)
 class MixtureTarget:
-    """φ_d = Σ_k w_k N(μ_k(t), Σ_k(t)) (docs/model.md §8): ``weights`` (normalised here to sum 1) and one
+    """φ_d = Σ_k w_k N(μ_k(t), Σ_k(t)) (eq. 8.1, docs/model.md §8): ``weights`` (normalised here to sum 1) and one
     schedule per component (anything with ``at(t)``: :class:`StaticTarget`, :class:`LinearSchedule`, ...).
     :meth:`at` gives the mixture's own moments (what the KL term uses), :meth:`density` what the engine
     integrates."""
@@ -292,7 +292,7 @@ _GL2 = (np.array([0.5 - 0.5 / math.sqrt(3.0), 0.5 + 0.5 / math.sqrt(3.0)]), np.a
 
 
 class ImageTarget:
-    """A target density given as an image (docs/model.md §8): a non-negative array stretched over the
+    """A target density given as an image (eqs. 8.4–8.6, docs/model.md §8): a non-negative array stretched over the
     rectangle ``region`` = (xmin, xmax, ymin, ymax), bilinear between texel centres (texel (i, j) of a
     W × H frame sits at (xmin + (i + ½)w, ymin + (j + ½)w'), w = (xmax − xmin)/W, w' = (ymax − ymin)/H),
     zero beyond the outermost centres' neighbours (the frame is padded with zeros) and zero outside the
@@ -410,7 +410,7 @@ class ImageTarget:
                          (Y * Y * f).sum()])
 
     def at(self, t: float) -> TargetState:
-        """The density's mean and covariance over Ω and their rates (docs/model.md §8)."""
+        """The density's mean and covariance over Ω and their rates (eq. 8.6, docs/model.md §8)."""
         a, b, s, rate = self._blend(t)
         ma, mb = self._frame_moments[a], self._frame_moments[b]
         m = (1 - s) * ma + s * mb

@@ -38,7 +38,8 @@ def runs():
 def test_record_shapes(runs):
     tr = runs["thesis_5_2_1_multi"]
     T, n = 751, 8
-    need_more = {"wall_distance", "min_wall_distance", "outside_count", *ROBOT_SERIES}  # a geometry, robots
+    need_more = {"wall_distance", "min_wall_distance", "outside_count", "obstacle_pushes", "inside_obstacle",
+                 *ROBOT_SERIES}  # a geometry, obstacles, robots
     assert set(ARRAYS) - need_more <= set(tr.arrays) and not set(ROBOT_SERIES) & set(tr.arrays)
     assert tr.positions.shape == (T, n, 2) and tr.velocities.shape == (T, n, 2)
     for key in ("t", "H", "D", "J", "dJdt", "min_pair_distance"):

@@ -273,7 +273,7 @@ def reduction_kernels(real) -> dict:
     @ti.func
     def mixture_jet(g: ti.template(), x: real, y: real):
         """The Taylor data of a mixture target at (x, y), summed over its components (docs/model.md §8):
-        φ, ∂x, ∂y, ∂xx, ∂xy, ∂yy, ∂xxx, ∂xxy, ∂xyy, ∂yyy of φ_d, then ψ = ∂φ_d/∂t, ∂x, ∂y, ∂xx, ∂xy, ∂yy.
+        φ, ∂x, ∂y, ∂xx, ∂xy, ∂yy, ∂xxx, ∂xxy, ∂xyy, ∂yyy of φ_d (eq. 8.1), then ψ = ∂φ_d/∂t, ∂x, ∂y, ∂xx, ∂xy, ∂yy.
         Per component, with A = Σ⁻¹ and w = A(q − μ): ∂_i φ = −w_i φ, ∂_ij φ = (w_i w_j − A_ij) φ,
         ∂_ijk φ = (−w_i w_j w_k + A_ij w_k + A_ik w_j + A_jk w_i) φ, and ψ = ρφ with ρ as in
         :func:`region_integrals` (∇ρ = A(μ̇ + Σ̇w), ∇²ρ = AΣ̇A)."""
@@ -309,8 +309,8 @@ def reduction_kernels(real) -> dict:
         """The five integrals over a polygon of raw moment sums ``raw`` (:func:`polygon_edge`, about the pixel
         centre (x, y)) from the target's Taylor data at the centre (:func:`mixture_jet`): each integrand
         expanded to third order in u = q − (x, y) (the rate's second-order part of ∂φ/∂t, with the third
-        moments it meets) and integrated against the polygon's moments M_ab = ∫ u_x^a u_y^b (docs/model.md
-        §2.1, §8). Used for the cut pixels of a mixture: one evaluation of the components per pixel, shared
+        moments it meets) and integrated against the polygon's moments M_ab = ∫ u_x^a u_y^b (eq. 8.2,
+        docs/model.md §2.1, §8). Used for the cut pixels of a mixture: one evaluation of the components per pixel, shared
         by its polygons."""
         m00, m10, m01 = 0.5 * raw[0], raw[1] / 6.0, raw[2] / 6.0
         m20, m02, m11 = raw[3] / 12.0, raw[4] / 12.0, raw[5] / 24.0
@@ -451,7 +451,7 @@ def reduction_kernels(real) -> dict:
     def obstacle_raw(olists: ti.template(), ostart: ti.template(), overt: ti.template(), ol: ti.i32,
                      vx: ti.template(), vy: ti.template(), nv: ti.i32, x: real, y: real):
         """The raw moment sums (:func:`polygon_edge`) of the part of a polygon (vertices relative to the pixel
-        centre (x, y)) that lies in obstacles (docs/model.md §8): the polygon clipped by each convex obstacle
+        centre (x, y)) that lies in obstacles (eq. 8.8, docs/model.md §8): the polygon clipped by each convex obstacle
         piece listed for the pixel at ``olists[ol]`` (its count, then the pieces), summed (the pieces are
         disjoint). Sutherland–Hodgman against each counter-clockwise piece edge a → b, keeping the side
         cross(b − a, q − a) ≥ 0."""
@@ -804,7 +804,7 @@ def reduction_kernels(real) -> dict:
 
     @ti.func
     def image_frame_jet(g: ti.template(), frame: ti.i32, x: real, y: real):
-        """φ, ∂φ/∂x, ∂φ/∂y and ∂²φ/∂x∂y of one image frame at (x, y) (docs/model.md §8): bilinear between
+        """φ, ∂φ/∂x, ∂φ/∂y and ∂²φ/∂x∂y of one image frame at (x, y) (eq. 8.4, docs/model.md §8): bilinear between
         texel centres, so ∂²/∂x² = ∂²/∂y² = 0 inside a texel square; zero outside the region."""
         x0, y0, sx, sy = g[IMAGE + 0], g[IMAGE + 1], g[IMAGE + 2], g[IMAGE + 3]
         u = (x - x0) * sx - 0.5
@@ -830,7 +830,7 @@ def reduction_kernels(real) -> dict:
     @ti.func
     def image_jet(g: ti.template(), x: real, y: real):
         """(φ_d, ∂φ_d/∂t) jets of the image target at (x, y): each [value, ∂x, ∂y, ∂xy], blending frames a
-        and b as (1 − s) F_a + s F_b, with ∂φ/∂t = (F_b − F_a)/interval (docs/model.md §8)."""
+        and b as (1 − s) F_a + s F_b, with ∂φ/∂t = (F_b − F_a)/interval (eq. 8.5, docs/model.md §8)."""
         fa = image_frame_jet(g, ti.cast(g[IMAGE + 8], ti.i32), x, y)
         fb = fa
         if g[IMAGE + 9] != g[IMAGE + 8]:
