@@ -192,7 +192,7 @@ def test_image_integrals_against_the_exact_polygons(grid):
     (an O(h³) error on those few), hence the looser bounds than for a smooth target."""
     im, t, p = image(), 20.0, agents()
     cells = grid.integrate(p, density=im.density(t), with_labels=False)
-    ref = polygon_integrals(p, EXTENT, density=lambda X, Y: im.evaluate(X, Y, t), max_diameter=0.3)
+    ref = polygon_integrals(p, EXTENT, density=lambda X, Y: im.evaluate(X, Y, t), max_diameter=0.4)
     mass, centroid, coverage, rate = _errors(cells, ref)
     assert cells.mass.sum() == pytest.approx(1.0, abs=1e-6)
     assert np.median(mass) < 1e-5 and mass.max() < 3e-4

@@ -76,7 +76,7 @@ def test_mixture_and_image_with_obstacles_against_the_exact_polygons(grid, obsta
     target, t = (mixture(), 30.0) if kind == "mixture" else (image(), 20.0)
     cells = grid.integrate(agents, density=target.density(t), with_labels=False)
     ref = polygon_integrals(agents, EXTENT, density=lambda X, Y: target.evaluate(X, Y, t), obstacles=obstacles,
-                            max_diameter=1.5 if kind == "mixture" else 0.3)
+                            max_diameter=1.5 if kind == "mixture" else 0.6)
     # cells of mass below 1e-6 are left out for the image: the reference's triangles straddle the jump at the
     # image region's edge (pixel edges there, so the engine has none) and converge slowly on them
     mass, centroid, coverage = _errors(cells, ref, floor=1e-7 if kind == "mixture" else 1e-6)
