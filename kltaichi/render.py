@@ -246,8 +246,8 @@ class FrameRenderer:
             legend.append(("trails", TRAIL, ("-", "", "none", 1.5)))
         general = scenario.target.kind in ("mixture", "image")
         if general:
-            legend[1:3] = [("target density, contours at 25/50/75% of its peak", TARGET, ("-", "", "none", 0.8)),
-                           ("95% ellipse of the target's moments", TARGET, ("-", "", "none", 2.5))]
+            legend[1:3] = [("density contours at ¼, ½, ¾ of peak", TARGET, ("-", "", "none", 0.8)),
+                           ("target moments' 95% ellipse", TARGET, ("-", "", "none", 2.5))]
         if scenario.free_space() is not None:
             legend.append(("obstacles", WALL, ("", "s", np.array(WALL) / 255, 0)))
         self.walls = []
