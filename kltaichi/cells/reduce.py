@@ -448,6 +448,32 @@ def reduction_kernels(real) -> dict:
         return first, last
 
     @ti.func
+    def clip_polygon(vx: ti.template(), vy: ti.template(), wx: ti.template(), wy: ti.template(), nv: ti.i32,
+                     nxv: real, nyv: real, rhs: real) -> ti.i32:
+        """Sutherland–Hodgman: clip the convex polygon (vx, vy)[:nv] to the half-plane {nxv·x + nyv·y ≤ rhs}, in
+        place (wx, wy are scratch of the same capacity); returns its new vertex count, 0 below three."""
+        m = 0
+        for v in range(nv):
+            w = v + 1
+            if w == nv:
+                w = 0
+            fa = nxv * vx[v] + nyv * vy[v] - rhs
+            fb = nxv * vx[w] + nyv * vy[w] - rhs
+            if fa <= 0.0 and m < ti.static(vx.n):
+                wx[m], wy[m] = vx[v], vy[v]
+                m += 1
+            if (fa <= 0.0) != (fb <= 0.0) and m < ti.static(vx.n):
+                t = fa / (fa - fb)
+                wx[m] = vx[v] + t * (vx[w] - vx[v])
+                wy[m] = vy[v] + t * (vy[w] - vy[v])
+                m += 1
+        for v in range(m):
+            vx[v], vy[v] = wx[v], wy[v]
+        if m < 3:
+            m = 0
+        return m
+
+    @ti.func
     def obstacle_raw(olists: ti.template(), ostart: ti.template(), overt: ti.template(), ol: ti.i32,
                      vx: ti.template(), vy: ti.template(), nv: ti.i32, x: real, y: real):
         """The raw moment sums (:func:`polygon_edge`) of the part of a polygon (vertices relative to the pixel
@@ -475,26 +501,8 @@ def reduction_kernels(real) -> dict:
                     ay = overt[2 * e + 1] - y
                     ex = overt[2 * e1] - x - ax
                     ey = overt[2 * e1 + 1] - y - ay
-                    k = 0
-                    for v in range(m):
-                        w = v + 1
-                        if w == m:
-                            w = 0
-                        fa = -(ex * (uy[v] - ay) - ey * (ux[v] - ax))
-                        fb = -(ex * (uy[w] - ay) - ey * (ux[w] - ax))
-                        if fa <= 0.0 and k < CLIP_VERTICES:
-                            tx[k], ty[k] = ux[v], uy[v]
-                            k += 1
-                        if (fa <= 0.0) != (fb <= 0.0) and k < CLIP_VERTICES:
-                            t = fa / (fa - fb)
-                            tx[k] = ux[v] + t * (ux[w] - ux[v])
-                            ty[k] = uy[v] + t * (uy[w] - uy[v])
-                            k += 1
-                    for v in range(k):
-                        ux[v], uy[v] = tx[v], ty[v]
-                    m = k
-                    if m < 3:
-                        m = 0
+                    # inside: cross(e, u − a) ≥ 0, i.e. (ey, −ex)·u ≤ ey·ax − ex·ay
+                    m = clip_polygon(ux, uy, tx, ty, m, ey, -ex, ey * ax - ex * ay)
             for v in range(m):
                 w = v + 1
                 if w == m:
@@ -642,26 +650,7 @@ def reduction_kernels(real) -> dict:
                         else:
                             # keep ‖u − a‖ ≤ ‖u − o‖, i.e. (o − a)·u ≤ (‖o‖² − ‖a‖²)/2
                             rhs = 0.5 * ((ox * ox + oy * oy) - (ax * ax + ay * ay))
-                            m = 0
-                            for v in range(nv):
-                                w = v + 1
-                                if w == nv:
-                                    w = 0
-                                fa = nxv * vx[v] + nyv * vy[v] - rhs
-                                fb = nxv * vx[w] + nyv * vy[w] - rhs
-                                if fa <= 0.0 and m < POLYGON_VERTICES:
-                                    wx[m], wy[m] = vx[v], vy[v]
-                                    m += 1
-                                if (fa <= 0.0) != (fb <= 0.0) and m < POLYGON_VERTICES:
-                                    t = fa / (fa - fb)
-                                    wx[m] = vx[v] + t * (vx[w] - vx[v])
-                                    wy[m] = vy[v] + t * (vy[w] - vy[v])
-                                    m += 1
-                            for v in range(m):
-                                vx[v], vy[v] = wx[v], wy[v]
-                            nv = m
-                            if nv < 3:
-                                nv = 0
+                            nv = clip_polygon(vx, vy, wx, wy, nv, nxv, nyv, rhs)
                 if nv >= 3:
                     raw = ti.Vector([0.0] * RAW_MOMENTS, dt=real)
                     for v in range(nv):
