@@ -32,6 +32,7 @@ bench: $(VENV)/.installed-test
 	$(BIN)/kltaichi bench sweep
 	$(BIN)/kltaichi bench robots
 	$(BIN)/kltaichi bench thesis
+	$(BIN)/kltaichi bench targets
 	$(BIN)/kltaichi bench run scale_500
 
 # Mutation testing (docs/mutation.md; not part of `make test`): about two hours on 2 cores (the loop group most of it; sample it with `python tests/mutate.py --group loop --sample 4`).

@@ -143,3 +143,14 @@ def test_bench_scenario_is_only_for_run():
     res = subprocess.run([sys.executable, "-m", "kltaichi.bench", "cells", "scale_500"], capture_output=True, text=True,
                          timeout=600)
     assert res.returncode == 2 and "for `bench run` only" in res.stderr
+
+
+def test_bench_targets_runs():
+    """`bench targets` in a tiny size: one row per case, one Gaussian's ratio 1."""
+    res = subprocess.run([sys.executable, "-m", "kltaichi.bench", "targets", "--targets-size", "40x150",
+                          "--repeats", "1"], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    rows = [line for line in res.stdout.splitlines()[2:] if line.strip()]
+    names = [r.rsplit(None, 2)[0].strip() for r in rows]
+    assert names[:5] == ["one Gaussian", "mixture of 2", "mixture of 4", "mixture of 8", "mixture of 16"]
+    assert "one Gaussian, 13 obstacles" in names and float(rows[0].split()[-1]) == 1.0
