@@ -218,10 +218,27 @@ def _row_ranges(v: np.ndarray, lines: np.ndarray, xs: np.ndarray, tol: float):
 
 
 def _disc_sides(radius: float, h: float) -> int:
-    """N of the inscribed regular N-gon with sagitta ≤ 0.01 h, clamped to [16, 1024]."""
+    """N of the inscribed regular N-gon with sagitta ≤ 0.01 h, clamped to [16, 1024] (a radius so large that
+    1 − 0.01 h/r rounds to 1 gets the most sides)."""
     c = max(-1.0, 1.0 - 0.01 * h / radius)
+    if c >= 1.0:
+        return 1024
     n = 16 if c <= -1.0 else math.ceil(math.pi / math.acos(c))
     return int(min(1024, max(16, n)))
+
+
+#: Most vertices of one convex piece: the engine clips a cell's polygon (up to 24 vertices) by a piece in a buffer
+#: of 36 (``reduce.CLIP_VERTICES``), so a piece may add at most 12; larger convex pieces are split by chords.
+PIECE_VERTICES = 12
+
+
+def _split_convex(v: np.ndarray, limit: int = PIECE_VERTICES) -> list[np.ndarray]:
+    """A convex counter-clockwise polygon as disjoint convex pieces of at most ``limit`` vertices, halved
+    recursively along the chord between vertex 0 and the middle one (docs/model.md §8)."""
+    if len(v) <= limit:
+        return [v]
+    m = len(v) // 2
+    return _split_convex(v[: m + 1], limit) + _split_convex(np.concatenate([v[m:], v[:1]]), limit)
 
 
 def _ear_clip(v: np.ndarray) -> list[list[int]]:
@@ -358,6 +375,9 @@ class Obstacles:
             self.pieces.extend(parts)
             owners.extend([k] * len(parts))
         self.piece_owner = np.asarray(owners, dtype=np.int64)
+        #: the pieces the pixel table (and the engine) uses: ``pieces`` split so that none has more than
+        #: PIECE_VERTICES vertices
+        self.table_pieces = [q for v in self.pieces for q in _split_convex(v)]
         self._bbox = np.array([self._shape_bbox(k) for k in range(len(self.shapes))]).reshape(-1, 4)
         self._check_overlaps()
         self._build_boundary()
@@ -628,6 +648,7 @@ class Obstacles:
         """Per-pixel table of the convex pieces for the grid of nx × ny pixels over extent (xmin, xmax, ymin,
         ymax); pixel (i, j) has flat index j·nx + i (docs/model.md §8). Vectorised per piece: the rows of its
         bounding box at once, then the partial pixels of each piece clipped at once."""
+        pieces = self.table_pieces
         xmin, xmax, ymin, ymax = (float(e) for e in extent)
         nx, ny = int(nx), int(ny)
         finite = all(map(math.isfinite, (xmin, xmax, ymin, ymax)))
@@ -642,7 +663,7 @@ class Obstacles:
         ys = ymin + np.arange(ny + 1) * hy
         starts = np.zeros((ny, nx + 1), np.int32)  # +1 / −1 where a run of wholly covered pixels starts / ends
         part_pix, part_piece = [], []
-        for p, v in enumerate(self.pieces):
+        for p, v in enumerate(pieces):
             j0 = max(0, int(np.searchsorted(ys, v[:, 1].min() + tol, "right")) - 1)
             j1 = min(ny, int(np.searchsorted(ys, v[:, 1].max() - tol, "left")))
             step = max(1, _BLOCK // (4 * len(v)))
@@ -680,7 +701,7 @@ class Obstacles:
         for grp_pix, grp_piece in zip(np.split(pix, bounds), np.split(piece, bounds)):
             if not grp_pix.size:
                 continue
-            v = self.pieces[int(grp_piece[0])]
+            v = pieces[int(grp_piece[0])]
             step = max(1, _BLOCK // (4 * (len(v) + 4)))
             for s in range(0, len(grp_pix), step):
                 q = grp_pix[s:s + step]
@@ -709,9 +730,9 @@ class Obstacles:
         rank = np.arange(len(pix)) - np.repeat(first, counts)
         lists[np.repeat(offsets, counts) + 1 + rank] = piece
         status[upix] = offsets
-        sizes = np.array([len(v) for v in self.pieces], dtype=np.int64)
+        sizes = np.array([len(v) for v in pieces], dtype=np.int64)
         piece_start = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int32)
-        verts = np.concatenate([v.ravel() for v in self.pieces]) if self.pieces else np.zeros(0)
+        verts = np.concatenate([v.ravel() for v in pieces]) if pieces else np.zeros(0)
         return PixelTable(status=status, lists=lists, piece_start=piece_start, vertices=verts.astype(np.float64),
                           covered_area=area)
 

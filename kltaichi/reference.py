@@ -300,7 +300,7 @@ def _integrate_cells(cells, positions, field, max_diameter):
 
 
 def polygon_integrals(positions, box, mean=None, cov=None, mean_rate=None, cov_rate=None, *, max_diameter=None,
-                      density=None, obstacles=None):
+                      density=None, obstacles=None, breaks=None):
     """Per-cell integrals of φ_d over the exact Voronoi polygons (docs/model.md §2), converged to ≈1e-12.
 
     Over each cell V_i of :func:`polygon_cells` (clipped to the box):
@@ -329,6 +329,8 @@ def polygon_integrals(positions, box, mean=None, cov=None, mean_rate=None, cov_r
         obstacles: a :class:`kltaichi.obstacles.Obstacles`: each cell becomes V_i ∩ Ω_free, integrated as V_i
             less its intersection with each of the obstacles' disjoint convex pieces (discs by the same inscribed
             polygon as the engine's).
+        breaks: (x values, y values) of lines where the density is not smooth (:func:`image_breaks` for an
+            image): every cell is cut at them first, so that a piecewise polynomial density is integrated exactly.
 
     Returns:
         dict of arrays: ``mass`` (n,), ``first_moment`` (n, 2), ``coverage`` (n,), ``coverage_rate`` (n,),
@@ -343,29 +345,74 @@ def polygon_integrals(positions, box, mean=None, cov=None, mean_rate=None, cov_r
         if max_diameter is None:
             raise ValueError("a density given as a callable needs max_diameter")
     p = np.asarray(positions, float)
-    out = _integrate_cells(cells, p, field, max_diameter or default)
+    n = len(p)
+    md = max_diameter or default
+    cells = [np.asarray(c, float) for c in cells]
+    out = _integrate_parts(cells, np.arange(n), p, field, md, breaks, box)
     if obstacles is not None:  # V_i ∩ Ω_free: less V_i ∩ each (disjoint, convex) obstacle piece
         clips, owner = [], []
         for i, cell in enumerate(cells):
             if len(cell) < 3:
                 continue
             for piece in obstacles.pieces:
-                part = _clip_convex(np.asarray(cell, float), np.asarray(piece, float))
+                part = _clip_convex(cell, np.asarray(piece, float))
                 if len(part) >= 3:
                     clips.append(part)
                     owner.append(i)
         if clips:
-            owner = np.asarray(owner)
-            cut = _integrate_cells(clips, p[owner], field, max_diameter or default)
-            n = len(p)
-            for key in ("mass", "coverage", "coverage_rate", "area"):
-                out[key] = out[key] - np.bincount(owner, cut[key], n)
-            out["first_moment"] = out["first_moment"] - np.column_stack(
-                [np.bincount(owner, cut["first_moment"][:, 0], n), np.bincount(owner, cut["first_moment"][:, 1], n)])
-            m = out["mass"]
-            ok = m > 0
-            out["centroid"] = p.copy()
-            out["centroid"][ok] = out["first_moment"][ok] / m[ok, None]
+            cut = _integrate_parts(clips, np.asarray(owner), p, field, md, breaks, box)
+            for key in ("mass", "coverage", "coverage_rate", "area", "first_moment"):
+                out[key] = out[key] - cut[key]
+    m = out["mass"]
+    ok = m > 0
+    out["centroid"] = p.copy()
+    out["centroid"][ok] = out["first_moment"][ok] / m[ok, None]
+    return out
+
+
+def image_breaks(image):
+    """The lines (x values, y values) where an :class:`kltaichi.targets.ImageTarget` is not smooth: its
+    texel-centre lines and its region's edges; with them as ``breaks``, :func:`polygon_integrals` integrates
+    its bilinear pieces exactly (docs/model.md §8)."""
+    x0, x1, y0, y1 = image.region
+    H, W = image.shape
+    tw, th = image.texel
+    xs = np.concatenate([[x0, x1], x0 + (np.arange(-1, W + 1) + 0.5) * tw])
+    ys = np.concatenate([[y0, y1], y0 + (np.arange(-1, H + 1) + 0.5) * th])
+    return np.unique(xs), np.unique(ys)
+
+
+def _integrate_parts(parts, owner, p, field, max_diameter, breaks, box):
+    """The integrals of convex polygons ``parts`` of the cells of agents ``owner``, summed per agent; with
+    ``breaks`` (x lines, y lines) each part is first cut at those lines (so that a piecewise density is smooth
+    on each piece)."""
+    n = len(p)
+    if breaks is not None:
+        xb, yb = (np.asarray(v, float) for v in breaks)
+        split, split_owner = [], []
+        for part, i in zip(parts, owner):
+            if len(part) < 3:
+                continue
+            lo, hi = part.min(axis=0), part.max(axis=0)
+            xl = np.concatenate([[lo[0]], xb[(xb > lo[0]) & (xb < hi[0])], [hi[0]]])
+            yl = np.concatenate([[lo[1]], yb[(yb > lo[1]) & (yb < hi[1])], [hi[1]]])
+            for a in range(len(xl) - 1):
+                for b_ in range(len(yl) - 1):
+                    q = _clip(part, (xl[a], xl[a + 1], yl[b_], yl[b_ + 1]))
+                    if len(q) >= 3:
+                        split.append(q)
+                        split_owner.append(i)
+        parts, owner = split, np.asarray(split_owner, dtype=int)
+    keys = ("mass", "coverage", "coverage_rate", "area")
+    out = {k: np.zeros(n) for k in keys}
+    out["first_moment"] = np.zeros((n, 2))
+    if len(parts):
+        owner = np.asarray(owner, dtype=int)
+        r = _integrate_cells(parts, p[owner], field, max_diameter)
+        for k in keys:
+            out[k] = np.bincount(owner, r[k], n)
+        out["first_moment"] = np.column_stack([np.bincount(owner, r["first_moment"][:, 0], n),
+                                               np.bincount(owner, r["first_moment"][:, 1], n)])
     return out
 
 

@@ -435,6 +435,8 @@ class _Table:
         name = self._name(key)
         if isinstance(v, bool) or not isinstance(v, (int, float)):
             raise ScenarioError(f"{name}: must be a number, got {v!r}")
+        if isinstance(v, int) and abs(v) > 1e300:
+            raise ScenarioError(f"{name}: must be finite, got an integer of {len(str(abs(v)))} digits")
         if not math.isfinite(v):
             raise ScenarioError(f"{name}: must be finite, got {v}")
         if integer and int(v) != v:
@@ -505,7 +507,7 @@ def _numbers(v, shape_ok) -> np.ndarray | None:
         return None
     try:
         arr = np.array(v, dtype=float)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         return None
     return arr if shape_ok(arr.shape) else None
 
@@ -643,6 +645,14 @@ def _obstacles(top: "_Table", extent, h: float) -> tuple | None:
         raise ScenarioError("obstacles: give one [[obstacles]] table per obstacle, with polygon = [[x, y], ...] or "
                             "disc = {centre = [x, y], radius = r}")
     shapes = []
+    x0, x1, y0, y1 = extent
+    far = 1e6 * max(x1 - x0, y1 - y0) + max(map(abs, extent))  # beyond this a coordinate is a typo
+
+    def near(values, what):
+        if not np.all(np.abs(np.asarray(values, float)) <= far):
+            raise ScenarioError(f"obstacles[{k}].{what}: lies absurdly far from the workspace {list(extent)}; check "
+                                f"the coordinates")
+
     for k, data in enumerate(raw):
         ot = _Table(data, f"obstacles[{k}]")
         if ot.has("polygon") == ot.has("disc"):
@@ -652,12 +662,14 @@ def _obstacles(top: "_Table", extent, h: float) -> tuple | None:
             v = _numbers(ot.raw("polygon"), lambda shape: len(shape) == 2 and shape[1] == 2 and shape[0] >= 3)
             if v is None or not np.all(np.isfinite(v)):
                 raise ScenarioError(f"obstacles[{k}].polygon: must be a list of at least 3 finite [x, y] vertices")
+            near(v, "polygon")
             shapes.append(polygon(v.tolist()))
         else:
             dt = ot.table("disc", required=True)
             centre = dt.vector("centre", 2, required=True)
             radius = dt.number("radius", required=True, positive=True)
             dt.finish()
+            near(list(centre) + [radius], "disc")
             shapes.append(disc(centre, radius))
         ot.finish()
     return tuple(shapes)
@@ -709,6 +721,8 @@ def load_density_image(path) -> np.ndarray:
     path = Path(path)
     if path.suffix.lower() == ".npy":
         data = np.load(path, allow_pickle=False)
+        if not (np.issubdtype(data.dtype, np.integer) or np.issubdtype(data.dtype, np.floating)):
+            raise ValueError(f"its values are of type {data.dtype}, not real numbers")
         return np.asarray(data, dtype=float)
     import imageio.v3 as iio
 
@@ -738,8 +752,9 @@ def _image_file(t: "_Table", key: str, base: Path | None) -> str:
         raise ScenarioError(f"{t._name(key)}: {str(path)!r} does not exist; give the path relative to the scenario file")
     try:
         data = load_density_image(path)
-    except (OSError, ValueError) as exc:
-        raise ScenarioError(f"{t._name(key)}: {str(path)!r} cannot be read as an image ({exc})") from None
+    except (OSError, ValueError, TypeError) as exc:
+        why = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+        raise ScenarioError(f"{t._name(key)}: {str(path)!r} cannot be read as an image ({why})") from None
     if data.ndim != 2 or min(data.shape) < 2:
         raise ScenarioError(f"{t._name(key)}: {str(path)!r} must hold a 2-D image of at least 2×2, got shape {data.shape}")
     if not np.all(np.isfinite(data)) or data.min() < 0:
@@ -747,7 +762,7 @@ def _image_file(t: "_Table", key: str, base: Path | None) -> str:
     return str(path.resolve())
 
 
-def _image_target_table(tg: "_Table", extent, base: Path | None) -> Target:
+def _image_target_table(tg: "_Table", extent, base: Path | None, resolution: int) -> Target:
     """``kind = "image"``: ``region`` and ``file``, or ``[[target.frames]]`` with ``t`` and ``file`` each."""
     region = tg.vector("region", 4, tuple(extent))
     if not (region[1] > region[0] and region[3] > region[2]):
@@ -779,9 +794,15 @@ def _image_target_table(tg: "_Table", extent, base: Path | None) -> Target:
         raise ScenarioError(f"target.frames: every frame must have the same shape, got {sorted(shapes)}")
     target = Target("image", t0=None, region=region, frames=frames)
     try:
-        target.schedule(None, extent)
+        image = target.schedule(None, extent)
     except ValueError as exc:
-        raise ScenarioError(f"target.file: {exc}") from None
+        raise ScenarioError(f"target.file: {str(exc).splitlines()[0]}") from None
+    h = (extent[1] - extent[0]) / resolution
+    texel = min(image.texel)
+    if texel < 0.5 * h:
+        need = math.ceil(2 * (extent[1] - extent[0]) / texel)
+        raise ScenarioError(f"target.region: the image's texels ({texel:.3g} wide) are smaller than half a pixel "
+                            f"(h = {h:.3g}); use a coarser image, a larger region, or workspace.resolution ≥ {need}")
     return target
 
 
@@ -1064,7 +1085,7 @@ def scenario_from_dict(data: dict, name: str = "scenario", base: Path | None = N
     if kind == "mixture":
         target = _mixture_target(tg, geometry)
     elif kind == "image":
-        target = _image_target_table(tg, extent, base)
+        target = _image_target_table(tg, extent, base, workspace.resolution)
     else:
         target = _gaussian_target(tg, geometry)
     tg.finish()
@@ -1117,6 +1138,8 @@ def scenario_from_dict(data: dict, name: str = "scenario", base: Path | None = N
                         output=output, description=description, geometry=geometry, robots=robots, safety=safety,
                         obstacles=obstacles)
     _check_obstacles(scenario)
+    if obstacles and agents.positions is None:
+        scenario.initial_positions()  # a region the obstacles cover is refused here, with one line
     if robots is not None and robots.radius > 0 and agents.positions is None:
         scenario.initial_positions()  # a placement that cannot fit the robots is refused here, with one line
     return scenario

@@ -327,8 +327,10 @@ class ImageTarget:
         self._nodes = self._quadrature()
         raw = []
         for k, f in enumerate(frames):
+            peak = float(f.max())
+            f = f / peak if peak > 0 else f  # scaled first, so that the mass of huge values cannot overflow
             mass = self._moments(f)[0]
-            if not mass > 0:
+            if not (np.isfinite(mass) and mass > 0):
                 raise ValueError(f"frame {k}: the image has no mass inside the workspace")
             raw.append(f / mass)
         self.frames = tuple(raw)

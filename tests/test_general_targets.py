@@ -8,7 +8,7 @@ import pytest
 
 import kltaichi
 from kltaichi.objectives import evaluate
-from kltaichi.reference import polygon_integrals, reference_labels
+from kltaichi.reference import image_breaks, polygon_integrals, reference_labels
 from kltaichi.targets import GaussianPose, ImageTarget, LinearSchedule, MixtureTarget, StaticTarget, covariance
 
 EXTENT = (0.0, 150.0, 0.0, 150.0)
@@ -187,18 +187,28 @@ def test_midpoint_rule_for_a_mixture_and_an_image(grid, quadrature):
 
 
 def test_image_integrals_against_the_exact_polygons(grid):
-    """Sub-pixel integrals of a moving image against the exact polygons. The bilinear image has kinks on the
-    texel-centre lines: uncut pixels are split there (exact), pixels also cut by a cell boundary are not
-    (an O(h³) error on those few), hence the looser bounds than for a smooth target."""
+    """Sub-pixel integrals of a moving image against the exact polygons cut at the image's texel-centre lines
+    (where the bilinear image has kinks, :func:`kltaichi.reference.image_breaks`), so that the reference is exact.
+    The engine splits its pixels (uncut and cut) at those lines too: the mass and first moment are exact; H_i
+    and Ḣ_i keep the rule's fourth-order term (their integrands are quartic on a piece)."""
     im, t, p = image(), 20.0, agents()
     cells = grid.integrate(p, density=im.density(t), with_labels=False)
-    ref = polygon_integrals(p, EXTENT, density=lambda X, Y: im.evaluate(X, Y, t), max_diameter=0.4)
-    mass, centroid, coverage, rate = _errors(cells, ref)
-    assert cells.mass.sum() == pytest.approx(1.0, abs=1e-6)
-    assert np.median(mass) < 1e-5 and mass.max() < 3e-4
-    assert centroid.max() < 5e-4
-    assert coverage.max() < 3e-4
-    assert rate < 2e-6
+    ref = polygon_integrals(p, EXTENT, density=lambda X, Y: im.evaluate(X, Y, t), max_diameter=50.0,
+                            breaks=image_breaks(im))
+    mass, centroid, coverage, rate = _errors(cells, ref, floor=1e-9)
+    assert cells.mass.sum() == pytest.approx(1.0, abs=1e-12)
+    assert mass.max() < 1e-12 and centroid.max() < 1e-5
+    assert coverage.max() < 1e-6 and np.median(coverage) < 1e-8
+    assert rate < 1e-8
+
+
+def test_image_texels_under_half_a_pixel_are_refused(grid):
+    """The kernels split a pixel at two texel lines per axis at most: texels under half a pixel are refused."""
+    fine = ImageTarget([np.ones((64, 64))], (0.0, 10.0, 0.0, 10.0), EXTENT)  # texels 0.156 ≥ h/2 = 0.125
+    grid.integrate(agents(), density=fine.density(0.0), with_labels=False)
+    finer = ImageTarget([np.ones((100, 100))], (0.0, 10.0, 0.0, 10.0), EXTENT)  # texels 0.1 < 0.125
+    with pytest.raises(kltaichi.GridInputError, match="smaller than half a pixel"):
+        grid.integrate(agents(), density=finer.density(0.0), with_labels=False)
 
 
 # ------------------------------------------------------------------------------------------ ∂J/∂p, ∂J/∂t

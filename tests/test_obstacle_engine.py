@@ -13,7 +13,7 @@ from matplotlib.path import Path as MplPath
 import kltaichi
 from kltaichi.obstacles import Obstacles, disc, polygon
 from kltaichi.objectives import evaluate
-from kltaichi.reference import polygon_integrals, reference_labels
+from kltaichi.reference import image_breaks, polygon_integrals, reference_labels
 from kltaichi.scenario import ScenarioError, dumps_toml, load_scenario, scenario_from_dict
 from kltaichi.targets import GaussianPose, LinearSchedule, MixtureTarget, StaticTarget, covariance
 
@@ -75,14 +75,16 @@ def test_gaussian_cells_minus_obstacles_against_the_exact_polygons(grid, obstacl
 def test_mixture_and_image_with_obstacles_against_the_exact_polygons(grid, obstacles, agents, kind):
     target, t = (mixture(), 30.0) if kind == "mixture" else (image(), 20.0)
     cells = grid.integrate(agents, density=target.density(t), with_labels=False)
+    # the image's reference cuts the cells at its texel-centre lines, where it has kinks: exact there too
     ref = polygon_integrals(agents, EXTENT, density=lambda X, Y: target.evaluate(X, Y, t), obstacles=obstacles,
-                            max_diameter=1.5 if kind == "mixture" else 0.6)
-    # cells of mass below 1e-6 are left out for the image: the reference's triangles straddle the jump at the
-    # image region's edge (pixel edges there, so the engine has none) and converge slowly on them
-    mass, centroid, coverage = _errors(cells, ref, floor=1e-7 if kind == "mixture" else 1e-6)
-    bound = 1e-6 if kind == "mixture" else 3e-4  # the image's kinks, see test_general_targets
-    assert mass.max() < bound and coverage.max() < bound and centroid.max() < 10 * bound
-    assert cells.mass.sum() == pytest.approx(ref["mass"].sum(), rel=bound)
+                            max_diameter=1.5 if kind == "mixture" else 50.0,
+                            breaks=None if kind == "mixture" else image_breaks(target))
+    mass, centroid, coverage = _errors(cells, ref, floor=1e-9)
+    if kind == "mixture":
+        assert mass.max() < 1e-6 and coverage.max() < 1e-6 and centroid.max() < 1e-5
+    else:  # mass and first moment exact; H_i keeps the rule's fourth-order term
+        assert mass.max() < 1e-11 and coverage.max() < 3e-6 and centroid.max() < 1e-5
+    assert cells.mass.sum() == pytest.approx(ref["mass"].sum(), rel=1e-10)
 
 
 def _fine_grid(agents, resolution, field):
@@ -134,6 +136,23 @@ def test_midpoint_rule_weights_pixels_by_their_free_fraction(grid, agents):
     np.testing.assert_allclose(cells.mass, np.bincount(cells.labels.ravel(), phi.ravel(), len(agents)), rtol=1e-11,
                                atol=1e-17)
     assert np.all((grid.free_fraction >= 0) & (grid.free_fraction <= 1))
+
+
+@pytest.mark.engine
+@pytest.mark.parametrize("sides,radius", [(200, 0.1), (2000, 2.0)])
+def test_many_vertices_in_one_pixel(sides, radius):
+    """A finely sampled outline puts many edges in one pixel: its convex piece is split (at most 12 vertices
+    each) so that the kernels' clipping buffer always holds the result."""
+    theta = 2 * np.pi * np.arange(sides) / sides
+    ring = np.column_stack([75.125 + radius * np.cos(theta), 70.125 + radius * np.sin(theta)])
+    obs = Obstacles([polygon(ring)], 0.25)
+    g = kltaichi.VoronoiGrid(EXTENT, 600, obstacles=obs)
+    p = np.array([[70.0, 70.0], [80.0, 72.0], [75.0, 80.0], [60.0, 60.0], [90.0, 90.0]])
+    cells = g.integrate(p, MEAN, COV, with_labels=False)
+    ref = polygon_integrals(p, EXTENT, MEAN, COV, obstacles=obs, max_diameter=2.0)
+    np.testing.assert_allclose(cells.mass, ref["mass"], rtol=1e-9)
+    free = polygon_integrals(p, EXTENT, MEAN, COV, max_diameter=2.0)["mass"].sum()
+    assert free - cells.mass.sum() == pytest.approx(free - ref["mass"].sum(), rel=1e-6)
 
 
 @pytest.mark.engine

@@ -123,14 +123,14 @@ def test_pixel_table_layout(single):
     assert isinstance(tab, PixelTable)
     assert tab.status.dtype == np.int32 and tab.lists.dtype == np.int32 and tab.piece_start.dtype == np.int32
     assert tab.status.shape == tab.covered_area.shape == (NX * NY,)
-    for p, v in enumerate(obs.pieces):
+    for p, v in enumerate(obs.table_pieces):
         assert np.array_equal(tab.vertices[2 * tab.piece_start[p]:2 * tab.piece_start[p + 1]], v.ravel())
     listed = np.flatnonzero(tab.status >= 0)
     assert listed.size
     for k in listed:
         c = tab.lists[tab.status[k]]
         ids = tab.lists[tab.status[k] + 1:tab.status[k] + 1 + c]
-        assert c >= 1 and np.all(np.diff(ids) > 0) and np.all(ids < len(obs.pieces))
+        assert c >= 1 and np.all(np.diff(ids) > 0) and np.all(ids < len(obs.table_pieces))
     assert np.all(tab.covered_area[tab.status == -1] == 0)
     assert np.all(tab.covered_area[tab.status == -2] == H * H)
     assert np.all((tab.covered_area[listed] > 0) & (tab.covered_area[listed] < H * H))
@@ -221,9 +221,9 @@ def test_classification_against_separating_axes():
               disc((7.5, 7.5), 1.5), polygon(hull)]
     obs = Obstacles(shapes, H)
     tab = obs.pixel_table(EXTENT, NX, NY)
-    meets = np.zeros((len(obs.pieces), NX * NY), bool)
+    meets = np.zeros((len(obs.table_pieces), NX * NY), bool)
     covered = np.zeros(NX * NY, bool)
-    for p, v in enumerate(obs.pieces):
+    for p, v in enumerate(obs.table_pieces):
         m, c = sat(v)
         meets[p] = m & ~c
         covered |= c
@@ -236,7 +236,7 @@ def test_classification_against_separating_axes():
             continue
         c = tab.lists[tab.status[k]]
         assert tab.lists[tab.status[k] + 1:tab.status[k] + 1 + c].tolist() == np.flatnonzero(meets[:, k]).tolist()
-    assert tab.covered_area.sum() == pytest.approx(sum(area(v) for v in obs.pieces), rel=1e-12)
+    assert tab.covered_area.sum() == pytest.approx(sum(area(v) for v in obs.table_pieces), rel=1e-12)
     # the aligned square covers exactly its 16 pixels and nothing is listed along its edges
     sq = tab.status.reshape(NY, NX)
     assert np.all(sq[4:8, 4:8] == -2) and np.all(sq[3, 4:8] == -1) and np.all(sq[4:8, 3] == -1)

@@ -226,6 +226,10 @@ class VoronoiGrid(LabellingMixin, MethodChoiceMixin):
             if mean is None or cov is None:
                 raise GridInputError("integrate needs the target: mean and cov, or density=")
             density = gaussian_parameters(mean, cov, mean_rate, cov_rate)
+        if getattr(density, "kind", None) == "image" and max(density.params[2], density.params[3]) * 0.5 * self.h > 1.0:
+            raise GridInputError(f"the image target's texels (1/{max(density.params[2], density.params[3]):.3g} wide) "
+                                 f"are smaller than half a pixel (h = {self.h:.3g}); use a coarser image or a finer "
+                                 f"grid")  # the kernels split a pixel at no more than two texel lines per axis
         g = target_vector(density).astype(self._real_np)
         n = pos.shape[0]
         if n != self._n:

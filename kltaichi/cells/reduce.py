@@ -6,7 +6,9 @@
   cell (proved by a uniform 3×3 neighbourhood, or by the candidate test of :func:`has_rival`) are
   integrated a row strip at a time, exactly along the row (incomplete Gaussian moments from erfc) and to
   O(h⁶) across it (:func:`strip_integrals`); a pixel a cell boundary cuts is clipped into one convex
-  polygon per candidate agent, and each polygon gets A g(c) + ½ tr(∇²g(c) I) (:func:`cut_pixel`).
+  polygon per candidate agent, and each polygon gets the integrals of the target's third-order Taylor expansion
+  about the pixel centre against its raw moments (:func:`cut_pixel`, :func:`jet_polygon`; an image's polygons:
+  A g(c) + ½ tr(∇²g(c) I) at their centroids).
 
 Both split the rows into fixed blocks; one thread walks a block in row-major order and adds into that
 block's partial sums; :func:`combine_blocks` adds the blocks of each cell in increasing block order. No
@@ -28,9 +30,13 @@ ERFCX_CHEBYSHEV = (-0.6513268598908547, 0.6419697923564901, 0.019476473204185822
 POLYGON_VERTICES = CANDIDATES + 4
 #: Raw moment sums kept per polygon (see polygon_edge): area, first, second and third moments.
 RAW_MOMENTS = 10
-#: Vertex capacity of a cell's polygon clipped by an obstacle piece (the polygon's plus the piece's edges that
-#: cross one pixel; a disc's polygon has edges of about √(0.08 r h), so one or two per pixel).
-CLIP_VERTICES = POLYGON_VERTICES + 12
+#: A cut pixel of a Gaussian or mixture target is integrated from one Taylor expansion about its centre (eq. 8.2)
+#: where the target varies little across it, h²(|Σ⁻¹(q − μ)|² + tr Σ⁻¹) ≤ JET_SPREAD_MAX for every component;
+#: elsewhere (a target a few pixels wide, or far in its tail) each polygon is expanded about its own centroid.
+JET_SPREAD_MAX = 0.02
+#: Vertex capacity of a cell's polygon clipped by an obstacle piece: the polygon's 20, 4 more from an image's texel
+#: lines, and one per edge of the piece (at most 12, see kltaichi.obstacles.PIECE_VERTICES).
+CLIP_VERTICES = POLYGON_VERTICES + 16
 
 _KERNELS: dict = {}
 
@@ -271,13 +277,14 @@ def reduction_kernels(real) -> dict:
         return ti.Vector([2.0 * h2, 0.0, 0.0, h2 * h2, h2 * h2, 0.0, 0.0, 0.0, 0.0, 0.0], dt=real)
 
     @ti.func
-    def mixture_jet(g: ti.template(), x: real, y: real):
+    def mixture_jet(g: ti.template(), x: real, y: real, h: real):
         """The Taylor data of a mixture target at (x, y), summed over its components (docs/model.md §8):
-        φ, ∂x, ∂y, ∂xx, ∂xy, ∂yy, ∂xxx, ∂xxy, ∂xyy, ∂yyy of φ_d (eq. 8.1), then ψ = ∂φ_d/∂t, ∂x, ∂y, ∂xx, ∂xy, ∂yy.
-        Per component, with A = Σ⁻¹ and w = A(q − μ): ∂_i φ = −w_i φ, ∂_ij φ = (w_i w_j − A_ij) φ,
-        ∂_ijk φ = (−w_i w_j w_k + A_ij w_k + A_ik w_j + A_jk w_i) φ, and ψ = ρφ with ρ as in
-        :func:`region_integrals` (∇ρ = A(μ̇ + Σ̇w), ∇²ρ = AΣ̇A)."""
-        jet = ti.Vector([0.0] * 16, dt=real)
+        φ, ∂x, ∂y, ∂xx, ∂xy, ∂yy, ∂xxx, ∂xxy, ∂xyy, ∂yyy of φ_d (eq. 8.1), then ψ = ∂φ_d/∂t, ∂x, ∂y, ∂xx, ∂xy, ∂yy,
+        and last the largest h²(|w|² + tr A) over the components, how far the target varies across the pixel
+        (:data:`JET_SPREAD_MAX`). Per component, with A = Σ⁻¹ and w = A(q − μ): ∂_i φ = −w_i φ,
+        ∂_ij φ = (w_i w_j − A_ij) φ, ∂_ijk φ = (−w_i w_j w_k + A_ij w_k + A_ik w_j + A_jk w_i) φ, and ψ = ρφ with
+        ρ as in :func:`region_integrals` (∇ρ = A(μ̇ + Σ̇w), ∇²ρ = AΣ̇A)."""
+        jet = ti.Vector([0.0] * 17, dt=real)
         for c in range(ti.cast(g[0], ti.i32)):
             o = COMPONENTS + TARGET_PARAMETERS * c
             f = gaussian_at(g, o, x, y)
@@ -301,7 +308,8 @@ def reduction_kernels(real) -> dict:
                                   rho, rx - rho * wx, ry - rho * wy,
                                   g[o + 12] - 2.0 * rx * wx + rho * hxx,
                                   g[o + 13] - rx * wy - ry * wx + rho * hxy,
-                                  g[o + 14] - 2.0 * ry * wy + rho * hyy], dt=real)
+                                  g[o + 14] - 2.0 * ry * wy + rho * hyy, 0.0], dt=real)
+            jet[16] = ti.max(jet[16], h * h * (wx * wx + wy * wy + axx + ayy))
         return jet
 
     @ti.func
@@ -310,8 +318,8 @@ def reduction_kernels(real) -> dict:
         centre (x, y)) from the target's Taylor data at the centre (:func:`mixture_jet`): each integrand
         expanded to third order in u = q − (x, y) (the rate's second-order part of ∂φ/∂t, with the third
         moments it meets) and integrated against the polygon's moments M_ab = ∫ u_x^a u_y^b (eq. 8.2,
-        docs/model.md §2.1, §8). Used for the cut pixels of a mixture: one evaluation of the components per pixel, shared
-        by its polygons."""
+        docs/model.md §2.1, §8). Used for the cut pixels of a Gaussian or a mixture target: one evaluation of the
+        components per pixel, shared by its polygons."""
         m00, m10, m01 = 0.5 * raw[0], raw[1] / 6.0, raw[2] / 6.0
         m20, m02, m11 = raw[3] / 12.0, raw[4] / 12.0, raw[5] / 24.0
         m30, m03, m21, m12 = raw[6] / 20.0, raw[7] / 20.0, raw[8] / 60.0, raw[9] / 60.0
@@ -340,7 +348,9 @@ def reduction_kernels(real) -> dict:
                     rows: ti.template(), stamp: ti.i32, b: ti.i32, n: ti.i32, a: ti.i32, x: real, y: real,
                     raw: ti.template(), jet: ti.template()):
         """Integrate over the polygon with raw moment sums ``raw`` (pixel centre (x, y)) for agent a: its
-        area A, centroid c and central second moment J give A g(c) + ½ tr(∇²g(c) J); into block b's slot."""
+        area A, centroid c and central second moment J give A g(c) + ½ tr(∇²g(c) J) for an image, and for
+        Gaussians ``jet`` (the target's Taylor data at the pixel centre, :func:`mixture_jet`) is integrated
+        against its raw moments (:func:`jet_polygon`); into block b's slot."""
         a2 = raw[0]
         if a2 > 0.0:
             area = 0.5 * a2
@@ -358,7 +368,7 @@ def reduction_kernels(real) -> dict:
             cx = x + ccx
             cy = y + ccy
             vals = ti.Vector([0.0, 0.0, 0.0, 0.0, 0.0], dt=real)
-            if g[0] > 1.0:  # a mixture: the pixel's shared Taylor data
+            if g[0] > 0.0 and jet[16] <= JET_SPREAD_MAX:  # Gaussians: the pixel's shared Taylor data (eq. 8.2)
                 vals = jet_polygon(jet, raw, x, y, pos[2 * a], pos[2 * a + 1])
             else:
                 vals = target_region(g, area, cx, cy, jxx, jxy, jyy, k30, k21, k12, k03, pos[2 * a], pos[2 * a + 1])
@@ -552,10 +562,10 @@ def reduction_kernels(real) -> dict:
                             nc += 1
                         else:
                             ti.atomic_add(overflow[0], 1)
-        jet = ti.Vector([0.0] * 16, dt=real)
-        if g[0] > 1.0 and (nc > 1 or ol >= 0):
-            jet = mixture_jet(g, x, y)
-        if nc == 2 and ol < 0:
+        jet = ti.Vector([0.0] * 17, dt=real)
+        if g[0] > 0.0 and (nc > 1 or ol >= 0):
+            jet = mixture_jet(g, x, y, h)
+        if nc == 2 and ol < 0 and g[0] > 0.0:
             # one boundary line: both polygons in one streamed pass over the square's edges, no vertex lists
             a, o = cand[0], cand[1]
             ax = pos[2 * a] - x
@@ -623,7 +633,7 @@ def reduction_kernels(real) -> dict:
                     raw = raw_o
                     agent = o
                 add_polygon(g, pos, sums, stamps, rows, stamp, b, n, agent, x, y, raw, jet)
-        elif nc > 2 or ol >= 0:
+        elif nc > 2 or ol >= 0 or (nc == 2 and g[0] == 0.0):  # (an image's pieces: split at its texel lines)
             vx = ti.Vector([0.0] * POLYGON_VERTICES, dt=real)
             vy = ti.Vector([0.0] * POLYGON_VERTICES, dt=real)
             wx = ti.Vector([0.0] * POLYGON_VERTICES, dt=real)
@@ -652,15 +662,43 @@ def reduction_kernels(real) -> dict:
                             rhs = 0.5 * ((ox * ox + oy * oy) - (ax * ax + ay * ay))
                             nv = clip_polygon(vx, vy, wx, wy, nv, nxv, nyv, rhs)
                 if nv >= 3:
-                    raw = ti.Vector([0.0] * RAW_MOMENTS, dt=real)
-                    for v in range(nv):
-                        w = v + 1
-                        if w == nv:
-                            w = 0
-                        raw = polygon_edge(raw, vx[v], vy[v], vx[w], vy[w])
-                    if ol >= 0:
-                        raw -= obstacle_raw(olists, ostart, overt, ol, vx, vy, nv, x, y)
-                    add_polygon(g, pos, sums, stamps, rows, stamp, b, n, a, x, y, raw, jet)
+                    # an image's φ_d is bilinear only between texel-centre lines: the polygon is split at those
+                    # that cross the pixel (at most two per axis), each piece integrated on its own (eq. 8.4)
+                    lx0, lx1, ncx = real(0.0), real(0.0), 0
+                    ly0, ly1, ncy = real(0.0), real(0.0), 0
+                    if g[0] == 0.0:
+                        lx0, lx1, ncx = texel_lines(x - hh, x + hh, g[IMAGE + 0], g[IMAGE + 2])
+                        ly0, ly1, ncy = texel_lines(y - hh, y + hh, g[IMAGE + 1], g[IMAGE + 3])
+                    xs = ti.Vector([-hh, lx0 - x, lx1 - x, hh], dt=real)
+                    ys = ti.Vector([-hh, ly0 - y, ly1 - y, hh], dt=real)
+                    if ncx < 2:
+                        xs[ncx + 1] = hh
+                    if ncy < 2:
+                        ys[ncy + 1] = hh
+                    ux = ti.Vector([0.0] * CLIP_VERTICES, dt=real)
+                    uy = ti.Vector([0.0] * CLIP_VERTICES, dt=real)
+                    tx = ti.Vector([0.0] * CLIP_VERTICES, dt=real)
+                    ty = ti.Vector([0.0] * CLIP_VERTICES, dt=real)
+                    for q in range(ncy + 1):
+                        for r in range(ncx + 1):
+                            for v in range(nv):
+                                ux[v], uy[v] = vx[v], vy[v]
+                            m = nv
+                            if ncx + ncy > 0:
+                                m = clip_polygon(ux, uy, tx, ty, m, 1.0, 0.0, xs[r + 1])
+                                m = clip_polygon(ux, uy, tx, ty, m, -1.0, 0.0, -xs[r])
+                                m = clip_polygon(ux, uy, tx, ty, m, 0.0, 1.0, ys[q + 1])
+                                m = clip_polygon(ux, uy, tx, ty, m, 0.0, -1.0, -ys[q])
+                            if m >= 3:
+                                raw = ti.Vector([0.0] * RAW_MOMENTS, dt=real)
+                                for v in range(m):
+                                    w = v + 1
+                                    if w == m:
+                                        w = 0
+                                    raw = polygon_edge(raw, ux[v], uy[v], ux[w], uy[w])
+                                if ol >= 0:
+                                    raw -= obstacle_raw(olists, ostart, overt, ol, ux, uy, m, x, y)
+                                add_polygon(g, pos, sums, stamps, rows, stamp, b, n, a, x, y, raw, jet)
         return nc
 
     @ti.func
