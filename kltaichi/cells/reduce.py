@@ -280,11 +280,11 @@ def reduction_kernels(real) -> dict:
     def mixture_jet(g: ti.template(), x: real, y: real, h: real):
         """The Taylor data of a mixture target at (x, y), summed over its components (docs/model.md §8):
         φ, ∂x, ∂y, ∂xx, ∂xy, ∂yy, ∂xxx, ∂xxy, ∂xyy, ∂yyy of φ_d (eq. 8.1), then ψ = ∂φ_d/∂t, ∂x, ∂y, ∂xx, ∂xy, ∂yy,
-        and last the largest h²(|w|² + tr A) over the components, how far the target varies across the pixel
-        (:data:`JET_SPREAD_MAX`). Per component, with A = Σ⁻¹ and w = A(q − μ): ∂_i φ = −w_i φ,
+        the largest h²(|w|² + tr A) over the components, how far the target varies across the pixel
+        (:data:`JET_SPREAD_MAX`), and ψ's ∂xxx, ∂xxy, ∂xyy, ∂yyy. Per component, with A = Σ⁻¹ and w = A(q − μ): ∂_i φ = −w_i φ,
         ∂_ij φ = (w_i w_j − A_ij) φ, ∂_ijk φ = (−w_i w_j w_k + A_ij w_k + A_ik w_j + A_jk w_i) φ, and ψ = ρφ with
         ρ as in :func:`region_integrals` (∇ρ = A(μ̇ + Σ̇w), ∇²ρ = AΣ̇A)."""
-        jet = ti.Vector([0.0] * 17, dt=real)
+        jet = ti.Vector([0.0] * 21, dt=real)
         for c in range(ti.cast(g[0], ti.i32)):
             o = COMPONENTS + TARGET_PARAMETERS * c
             f = gaussian_at(g, o, x, y)
@@ -308,7 +308,19 @@ def reduction_kernels(real) -> dict:
                                   rho, rx - rho * wx, ry - rho * wy,
                                   g[o + 12] - 2.0 * rx * wx + rho * hxx,
                                   g[o + 13] - rx * wy - ry * wx + rho * hxy,
-                                  g[o + 14] - 2.0 * ry * wy + rho * hyy, 0.0], dt=real)
+                                  g[o + 14] - 2.0 * ry * wy + rho * hyy, 0.0,
+                                  0.0, 0.0, 0.0, 0.0], dt=real)
+            # third derivatives of ψ = ρφ (ρ is quadratic, ∂³ρ = 0), with K = ∇²ρ:
+            # ψ_ijk = Σ_cyc K_ij φ_k + Σ_cyc ρ_i φ_jk + ρ φ_ijk
+            kxx, kxy, kyy = g[o + 12], g[o + 13], g[o + 14]
+            pxxx = -wx * wx * wx + 3.0 * axx * wx
+            pxxy = -wx * wx * wy + axx * wy + 2.0 * axy * wx
+            pxyy = -wx * wy * wy + ayy * wx + 2.0 * axy * wy
+            pyyy = -wy * wy * wy + 3.0 * ayy * wy
+            jet[17] += f * (-3.0 * kxx * wx + 3.0 * rx * hxx + rho * pxxx)
+            jet[18] += f * (-(kxx * wy + 2.0 * kxy * wx) + ry * hxx + 2.0 * rx * hxy + rho * pxxy)
+            jet[19] += f * (-(kyy * wx + 2.0 * kxy * wy) + rx * hyy + 2.0 * ry * hxy + rho * pxyy)
+            jet[20] += f * (-3.0 * kyy * wy + 3.0 * ry * hyy + rho * pyyy)
             jet[16] = ti.max(jet[16], h * h * (wx * wx + wy * wy + axx + ayy))
         return jet
 
@@ -316,8 +328,7 @@ def reduction_kernels(real) -> dict:
     def jet_polygon(jet: ti.template(), raw: ti.template(), x: real, y: real, px: real, py: real):
         """The five integrals over a polygon of raw moment sums ``raw`` (:func:`polygon_edge`, about the pixel
         centre (x, y)) from the target's Taylor data at the centre (:func:`mixture_jet`): each integrand
-        expanded to third order in u = q − (x, y) (the rate's second-order part of ∂φ/∂t, with the third
-        moments it meets) and integrated against the polygon's moments M_ab = ∫ u_x^a u_y^b (eq. 8.2,
+        expanded to third order in u = q − (x, y) and integrated against the polygon's moments M_ab = ∫ u_x^a u_y^b (eq. 8.2,
         docs/model.md §2.1, §8). Used for the cut pixels of a Gaussian or a mixture target: one evaluation of the
         components per pixel, shared by its polygons."""
         m00, m10, m01 = 0.5 * raw[0], raw[1] / 6.0, raw[2] / 6.0
@@ -335,7 +346,8 @@ def reduction_kernels(real) -> dict:
         dy = y - py
         e00, e10, e01 = jet[10], jet[11], jet[12]
         e20, e11, e02 = 0.5 * jet[13], jet[14], 0.5 * jet[15]
-        j0 = e00 * m00 + e10 * m10 + e01 * m01 + e20 * m20 + e11 * m11 + e02 * m02
+        j0 = (e00 * m00 + e10 * m10 + e01 * m01 + e20 * m20 + e11 * m11 + e02 * m02 + jet[17] / 6.0 * m30
+              + 0.5 * jet[18] * m21 + 0.5 * jet[19] * m12 + jet[20] / 6.0 * m03)
         jx = e00 * m10 + e10 * m20 + e01 * m11 + e20 * m30 + e11 * m21 + e02 * m12
         jy = e00 * m01 + e10 * m11 + e01 * m02 + e20 * m21 + e11 * m12 + e02 * m03
         jq = e00 * (m20 + m02) + e10 * (m30 + m12) + e01 * (m21 + m03)
@@ -562,7 +574,7 @@ def reduction_kernels(real) -> dict:
                             nc += 1
                         else:
                             ti.atomic_add(overflow[0], 1)
-        jet = ti.Vector([0.0] * 17, dt=real)
+        jet = ti.Vector([0.0] * 21, dt=real)
         if g[0] > 0.0 and (nc > 1 or ol >= 0):
             jet = mixture_jet(g, x, y, h)
         if nc == 2 and ol < 0 and g[0] > 0.0:
