@@ -23,9 +23,9 @@ from .common import CHUNK, COMPONENTS, IMAGE, TARGET_PARAMETERS, TEXTURE, kernel
 RIVALS_MAX = 32
 #: Most candidate agents per cut pixel (beyond: counted in ``CellIntegrals.quadrature_overflow``).
 CANDIDATES = 16
-#: Chebyshev coefficients of log(erfcx(z)/t) in 2t − 1, t = 2/(2 + z), z ≥ 0 (fitted to scipy.special.erfcx
-#: at 4000 Chebyshev nodes; max relative error of erfcx 1.9e-15 on [0, 1e6]).
-ERFCX_CHEBYSHEV = (-0.6513268598908547, 0.6419697923564901, 0.019476473204185822, -0.009561514786808696, -0.0009465953444820353, 0.00036683949785295785, 4.252332480683497e-05, -2.0278578112577386e-05, -1.6242900047043562e-06, 1.3036558355667433e-06, 1.5626441699532624e-08, -8.523809586352723e-08, 6.529054323570931e-09, 5.059343429707625e-09, -9.913642072050286e-10, -2.2736503474548161e-10, 9.646769384958323e-11, 2.3940431568914755e-12, -6.886083007046495e-12, 8.945431190742051e-13, 3.13074990421205e-13, -1.1264084717143942e-13, 2.435474147951291e-16, 7.15908151171167e-15, -1.536346459004248e-15, -9.126272896624343e-17, -3.449641036856549e-17, 1.0519314891757497e-17, -5.390632132990972e-17)
+#: Chebyshev coefficients of erfcx(z)/t in 2t − 1, t = 2/(2 + z), z ≥ 0 (fitted to scipy.special.erfcx at 4000
+#: Chebyshev nodes; max relative error of erfcx 2.1e-15 on [0, 1e6]; no exp() needed).
+ERFCX_CHEBYSHEV = (0.5770337386164697, 0.35543692127049853, 0.06509515882878648, 0.0036711423958365515, -0.0011128447433526704, -0.0001607582991537442, 3.2780315741695974e-05, 5.4424416454739555e-06, -1.5154665553332599e-06, -1.429760818589115e-07, 8.234608822934222e-08, -1.2962846775463124e-09, -4.154721663981244e-09, 6.347058147199236e-10, 1.4320821165015445e-10, -6.160386741266871e-11, 2.0611720733937253e-12, 3.5714831240347507e-12, -8.586135624696243e-13, -6.1397559664248e-14, 7.41219910518682e-14, -1.286898203657032e-14, -2.4195906152499622e-15, 1.5763013319208427e-15, -2.3922897933970215e-16, -7.622387440578961e-17, 3.362718319375984e-18, 2.8927566709562134e-17, -5.930233855931484e-17)
 #: Vertex capacity of a clipped polygon: the square's 4 plus one per clipping half-plane.
 POLYGON_VERTICES = CANDIDATES + 4
 #: Raw moment sums kept per polygon (see polygon_edge): area, first, second and third moments.
@@ -742,15 +742,15 @@ def reduction_kernels(real) -> dict:
 
     @ti.func
     def erfcx(z: real) -> real:
-        """exp(z²) erfc(z) for z ≥ 0, to ~2e-15 relative: t·exp(Σ c_k T_k(2t − 1)) with t = 2/(2 + z)
-        (a Chebyshev fit of log(erfcx(z)/t), see ERFCX_CHEBYSHEV), by Clenshaw's recurrence."""
+        """exp(z²) erfc(z) for z ≥ 0, to ~2e-15 relative: t·Σ c_k T_k(2t − 1) with t = 2/(2 + z) (a Chebyshev
+        fit of erfcx(z)/t, see ERFCX_CHEBYSHEV), by Clenshaw's recurrence."""
         t = 2.0 / (2.0 + z)
         s = 2.0 * t - 1.0
         b1 = real(0.0)
         b2 = real(0.0)
         for k in ti.static(range(len(ERFCX_CHEBYSHEV) - 1, 0, -1)):
             b1, b2 = 2.0 * s * b1 - b2 + ERFCX_CHEBYSHEV[k], b1
-        return t * ti.exp(s * b1 - b2 + ERFCX_CHEBYSHEV[0])
+        return t * (s * b1 - b2 + ERFCX_CHEBYSHEV[0])
 
     @ti.func
     def strip_integrals(g: ti.template(), o: ti.i32, xa: real, xb: real, y: real, h: real, px: real, py: real):
