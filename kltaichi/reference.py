@@ -31,17 +31,13 @@ def pixel_centres(extent, resolution):
 
 
 def gaussian_and_rate(X, Y, mean, cov, mean_rate=None, cov_rate=None):
-    """φ_d(q) (eq. 4.7) and ∂φ_d/∂t (eqs. 4.34–4.35) on arrays of points."""
-    mean = np.asarray(mean, float)
-    cov = np.asarray(cov, float)
-    mean_rate = np.zeros(2) if mean_rate is None else np.asarray(mean_rate, float)
-    cov_rate = np.zeros((2, 2)) if cov_rate is None else np.asarray(cov_rate, float)
-    inv = np.linalg.inv(cov)
-    E = np.stack([X - mean[0], Y - mean[1]], axis=-1)
-    A = E @ inv.T
-    phi = np.exp(-0.5 * np.einsum("...i,...i->...", E, A)) / (2 * np.pi * np.sqrt(np.linalg.det(cov)))
-    rate = A @ mean_rate + 0.5 * (np.einsum("...i,ij,...j->...", A, cov_rate, A) - np.trace(inv @ cov_rate))
-    return phi, phi * rate
+    """φ_d(q) (eq. 4.7) and ∂φ_d/∂t (eqs. 4.34–4.35) on arrays of points (:func:`kltaichi.targets.gaussian_and_rate`,
+    host NumPy that shares nothing with the kernels)."""
+    from .targets import TargetState, gaussian_and_rate as field
+
+    return field(TargetState(np.asarray(mean, float), np.asarray(cov, float),
+                             np.zeros(2) if mean_rate is None else np.asarray(mean_rate, float),
+                             np.zeros((2, 2)) if cov_rate is None else np.asarray(cov_rate, float)), X, Y)
 
 
 def reference_labels(positions, extent, resolution, workers=1):

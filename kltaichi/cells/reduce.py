@@ -197,6 +197,13 @@ def reduction_kernels(real) -> dict:
                 sums[base + q] += v[q]
 
     @ti.func
+    def relative_rate(g: ti.template(), o: ti.i32, wx: real, wy: real) -> real:
+        """ρ = (∂φ/∂t)/φ = wᵀμ̇ + ½(wᵀΣ̇w − tr(Σ⁻¹Σ̇)) of the Gaussian block at offset o, w = Σ⁻¹(q − μ)
+        (eqs. 4.34–4.35)."""
+        return wx * g[o + 6] + wy * g[o + 7] + 0.5 * (g[o + 8] * wx * wx + 2.0 * g[o + 9] * wx * wy
+                                                     + g[o + 10] * wy * wy - g[o + 11])
+
+    @ti.func
     def region_integrals(g: ti.template(), o: ti.i32, phi: real, area: real, cx: real, cy: real, jxx: real, jxy: real,
                          jyy: real, k30: real, k21: real, k12: real, k03: real, px: real, py: real):
         """∫_P g ≈ A g(c) + ½ tr(∇²g(c) J) + ⅙ ∇³g(c)·K (docs/model.md §2.1) for the five integrands of one
@@ -228,8 +235,8 @@ def reduction_kernels(real) -> dict:
         dy = cy - py
         r2 = dx * dx + dy * dy
         coverage = r2 * m + 2.0 * (dx * jgx + dy * jgy) + phi * trj
-        vx, vy, sxx, sxy, syy, tr = g[o + 6], g[o + 7], g[o + 8], g[o + 9], g[o + 10], g[o + 11]
-        rho = wx * vx + wy * vy + 0.5 * (sxx * wx * wx + 2.0 * sxy * wx * wy + syy * wy * wy - tr)
+        vx, vy, sxx, sxy, syy = g[o + 6], g[o + 7], g[o + 8], g[o + 9], g[o + 10]
+        rho = relative_rate(g, o, wx, wy)
         ux = vx + sxx * wx + sxy * wy
         uy = vy + sxy * wx + syy * wy
         rx = ixx * ux + ixy * uy  # ∇ρ
@@ -294,8 +301,8 @@ def reduction_kernels(real) -> dict:
             wx = axx * ex + axy * ey
             wy = axy * ex + ayy * ey
             hxx, hxy, hyy = wx * wx - axx, wx * wy - axy, wy * wy - ayy
-            vx, vy, sxx, sxy, syy, tr = g[o + 6], g[o + 7], g[o + 8], g[o + 9], g[o + 10], g[o + 11]
-            rho = wx * vx + wy * vy + 0.5 * (sxx * wx * wx + 2.0 * sxy * wx * wy + syy * wy * wy - tr)
+            vx, vy, sxx, sxy, syy = g[o + 6], g[o + 7], g[o + 8], g[o + 9], g[o + 10]
+            rho = relative_rate(g, o, wx, wy)
             ux = vx + sxx * wx + sxy * wy
             uy = vy + sxy * wx + syy * wy
             rx = axx * ux + axy * uy
@@ -365,25 +372,24 @@ def reduction_kernels(real) -> dict:
         against its raw moments (:func:`jet_polygon`); into block b's slot."""
         a2 = raw[0]
         if a2 > 0.0:
-            area = 0.5 * a2
-            ccx = raw[1] / (3.0 * a2)
-            ccy = raw[2] / (3.0 * a2)
-            jxx = raw[3] / 12.0 - area * ccx * ccx
-            jyy = raw[4] / 12.0 - area * ccy * ccy
-            jxy = raw[5] / 24.0 - area * ccx * ccy
-            # central third moments from the raw ones (∫x², ∫xy, ∫y² from the sums above)
-            ixx_, iyy_, ixy_ = raw[3] / 12.0, raw[4] / 12.0, raw[5] / 24.0
-            k30 = raw[6] / 20.0 - 3.0 * ccx * ixx_ + 2.0 * area * ccx * ccx * ccx
-            k03 = raw[7] / 20.0 - 3.0 * ccy * iyy_ + 2.0 * area * ccy * ccy * ccy
-            k21 = raw[8] / 60.0 - 2.0 * ccx * ixy_ - ccy * ixx_ + 2.0 * area * ccx * ccx * ccy
-            k12 = raw[9] / 60.0 - 2.0 * ccy * ixy_ - ccx * iyy_ + 2.0 * area * ccx * ccy * ccy
-            cx = x + ccx
-            cy = y + ccy
             vals = ti.Vector([0.0, 0.0, 0.0, 0.0, 0.0], dt=real)
             if g[0] > 0.0 and jet[16] <= JET_SPREAD_MAX:  # Gaussians: the pixel's shared Taylor data (eq. 8.2)
                 vals = jet_polygon(jet, raw, x, y, pos[2 * a], pos[2 * a + 1])
-            else:
-                vals = target_region(g, area, cx, cy, jxx, jxy, jyy, k30, k21, k12, k03, pos[2 * a], pos[2 * a + 1])
+            else:  # about the polygon's centroid, from its central moments
+                area = 0.5 * a2
+                ccx = raw[1] / (3.0 * a2)
+                ccy = raw[2] / (3.0 * a2)
+                jxx = raw[3] / 12.0 - area * ccx * ccx
+                jyy = raw[4] / 12.0 - area * ccy * ccy
+                jxy = raw[5] / 24.0 - area * ccx * ccy
+                # central third moments from the raw ones (∫x², ∫xy, ∫y² from the sums above)
+                ixx_, iyy_, ixy_ = raw[3] / 12.0, raw[4] / 12.0, raw[5] / 24.0
+                k30 = raw[6] / 20.0 - 3.0 * ccx * ixx_ + 2.0 * area * ccx * ccx * ccx
+                k03 = raw[7] / 20.0 - 3.0 * ccy * iyy_ + 2.0 * area * ccy * ccy * ccy
+                k21 = raw[8] / 60.0 - 2.0 * ccx * ixy_ - ccy * ixx_ + 2.0 * area * ccx * ccx * ccy
+                k12 = raw[9] / 60.0 - 2.0 * ccy * ixy_ - ccx * iyy_ + 2.0 * area * ccx * ccy * ccy
+                vals = target_region(g, area, x + ccx, y + ccy, jxx, jxy, jyy, k30, k21, k12, k03, pos[2 * a],
+                                     pos[2 * a + 1])
             add_slot(sums, stamps, b * n + a, stamp, vals)
             # the block range only narrows, so a plain read that already covers b stays true; the
             # atomics are needed only for a cell that has no labelled pixel in this block (a sliver)
@@ -987,8 +993,7 @@ def reduction_kernels(real) -> dict:
                 ey = y - g[o + 1]
                 wx = g[o + 2] * ex + g[o + 3] * ey
                 wy = g[o + 3] * ex + g[o + 4] * ey
-                rho = wx * g[o + 6] + wy * g[o + 7] + 0.5 * (g[o + 8] * wx * wx + 2.0 * g[o + 9] * wx * wy
-                                                            + g[o + 10] * wy * wy - g[o + 11])
+                rho = relative_rate(g, o, wx, wy)
                 phi += f
                 rate += f * rho
         else:
