@@ -160,3 +160,20 @@ def test_thesis_run_agrees_with_exact_polygon_cells():
     gap = np.abs(grid_run.positions - exact_run.positions).max()
     assert len(grid_run.positions) == 26 and gap <= 1e-6, gap
     np.testing.assert_allclose(grid_run.J, exact_run.J, rtol=1e-8)
+
+
+@pytest.mark.engine
+def test_erfcx_matches_scipy():
+    """The kernels' erfcx (the strips' J₀, docs/model.md §2.1) against SciPy's, across its seven polynomial
+    pieces, their joins, the switch to the asymptotic form at z = 14 and far into the tail: its fit is
+    1.1e-15 relative, so 4e-15 leaves room for rounding only."""
+    from scipy.special import erfcx
+
+    from kltaichi.cells.reduce import reduction_kernels
+
+    joins = [2.0 / (k / 8.0) - 2.0 for k in range(1, 8)]
+    z = np.concatenate([np.linspace(0.0, 30.0, 30001), np.geomspace(1e-9, 1e7, 2001), joins,
+                        np.nextafter(joins, 0.0), [14.0, np.nextafter(14.0, 0.0)]])
+    out = np.empty_like(z)
+    reduction_kernels(kltaichi.backend.current().real)["erfcx_values"](z, out)
+    assert np.max(np.abs(out / erfcx(z) - 1.0)) <= 4e-15

@@ -16,6 +16,8 @@ float atomics are involved, so the output is bit-identical for a fixed input, wh
 """
 
 
+import numpy as np
+
 from .common import CHUNK, COMPONENTS, IMAGE, TARGET_PARAMETERS, TEXTURE, kernel_types
 
 #: Longest rival list kept per agent (see rival_lists_body); a cell with more rivals (a large cell among many
@@ -23,9 +25,20 @@ from .common import CHUNK, COMPONENTS, IMAGE, TARGET_PARAMETERS, TEXTURE, kernel
 RIVALS_MAX = 32
 #: Most candidate agents per cut pixel (beyond: counted in ``CellIntegrals.quadrature_overflow``).
 CANDIDATES = 16
-#: Chebyshev coefficients of erfcx(z)/t in 2t − 1, t = 2/(2 + z), z ≥ 0 (fitted to scipy.special.erfcx at 4000
-#: Chebyshev nodes; max relative error of erfcx 2.1e-15 on [0, 1e6]; no exp() needed).
-ERFCX_CHEBYSHEV = (0.5770337386164697, 0.35543692127049853, 0.06509515882878648, 0.0036711423958365515, -0.0011128447433526704, -0.0001607582991537442, 3.2780315741695974e-05, 5.4424416454739555e-06, -1.5154665553332599e-06, -1.429760818589115e-07, 8.234608822934222e-08, -1.2962846775463124e-09, -4.154721663981244e-09, 6.347058147199236e-10, 1.4320821165015445e-10, -6.160386741266871e-11, 2.0611720733937253e-12, 3.5714831240347507e-12, -8.586135624696243e-13, -6.1397559664248e-14, 7.41219910518682e-14, -1.286898203657032e-14, -2.4195906152499622e-15, 1.5763013319208427e-15, -2.3922897933970215e-16, -7.622387440578961e-17, 3.362718319375984e-18, 2.8927566709562134e-17, -5.930233855931484e-17)
+#: erfcx(z) = exp(z²) erfc(z), z ≥ 0, in two forms (see erfcx in reduction_kernels): for z < 14, t = 2/(2 + z) in
+#: one of seven intervals [k/8, (k + 1)/8], k = 1..7, and erfcx(z)/t a degree-9 polynomial (monomial coefficients,
+#: lowest first) in s = 16t − (2k + 1) ∈ [−1, 1]; for z ≥ 14, z·erfcx(z) a degree-6 polynomial in
+#: s = 2·196/z² − 1. Fitted at Chebyshev nodes against 40-digit values; max relative error 1.1e-15 on [0, 1e6].
+ERFCX_PIECES = (
+    (0.34492707690405633, 0.024708662682065743, 0.001414385607105581, 5.565262612226899e-05, 5.932550642188469e-07, -9.440559548868747e-08, -5.5877347004429e-09, 9.739116071850394e-11, 2.3459260993061104e-11, 2.1917399155307168e-13),
+    (0.4004532977220636, 0.031044463337481284, 0.001753753673131087, 5.582496393640106e-05, -6.327873246740274e-07, -1.4306920822197502e-07, -1.7764270225949715e-09, 4.0809728767982434e-10, 9.498320629228636e-12, -1.51889976443803e-12),
+    (0.4699890761785198, 0.0386975307944618, 0.002061928824215291, 4.499290135230462e-05, -2.051406840886797e-06, -1.2896883146767372e-07, 3.969638678977936e-09, 3.4451694968800606e-10, -1.5162616451593204e-11, -8.58354786326332e-13),
+    (0.5559551406336152, 0.047410097604746716, 0.0022734886089859382, 2.421999342091978e-05, -3.0261117269274067e-06, -6.040993964326412e-08, 6.7412009014887515e-09, 4.425816707551643e-11, -1.817773215163563e-11, 3.998250570496973e-13),
+    (0.660013131992185, 0.05669432014038292, 0.002342966248453996, -1.3319742536408744e-06, -3.2317501909936917e-06, 1.707597000141403e-08, 5.680674325392281e-09, -1.6573185125297217e-10, -7.330529919103374e-12, 6.408694759263621e-13),
+    (0.7827121606967979, 0.06594916189693804, 0.002260020204900225, -2.5696650319543183e-05, -2.772301579726558e-06, 6.924892049085169e-08, 2.9320916124786482e-09, -2.0281910531615316e-10, 1.6285799443244174e-12, 3.1876794698905065e-13),
+    (0.923403013514943, 0.07459818363914908, 0.0020454166730998835, -4.474507406753701e-05, -1.9577220617645576e-06, 8.866626206937322e-08, 4.427659655925677e-10, -1.448229012700591e-10, 4.691912516775361e-12, 4.035309649393898e-14),
+)
+ERFCX_ASYMPTOTIC = (0.5634726902547491, -0.0007141742686244386, 2.701922469385261e-06, -1.695206685851683e-08, 1.4816635176320588e-10, -1.6576533608920577e-12, 2.2317561654838486e-14)
 #: Vertex capacity of a clipped polygon: the square's 4 plus one per clipping half-plane.
 POLYGON_VERTICES = CANDIDATES + 4
 #: Raw moment sums kept per polygon (see polygon_edge): area, first, second and third moments.
@@ -47,6 +60,8 @@ def reduction_kernels(real) -> dict:
         return _KERNELS[real]
     t = kernel_types(real)
     ti, ivec, rvec, big, tiny, dist2, bucket_span = t.ti, t.ivec, t.rvec, t.big, t.tiny, t.dist2, t.bucket_span
+    erfcx_pieces = ti.field(real, shape=(len(ERFCX_PIECES), len(ERFCX_PIECES[0])))
+    erfcx_pieces.from_numpy(np.array(ERFCX_PIECES, dtype=np.float64 if real == ti.f64 else np.float32))
 
     @ti.func
     def flush_run(sums: ti.template(), stamps: ti.template(), count: ti.template(), rows: ti.template(),
@@ -748,15 +763,23 @@ def reduction_kernels(real) -> dict:
 
     @ti.func
     def erfcx(z: real) -> real:
-        """exp(z²) erfc(z) for z ≥ 0, to ~2e-15 relative: t·Σ c_k T_k(2t − 1) with t = 2/(2 + z) (a Chebyshev
-        fit of erfcx(z)/t, see ERFCX_CHEBYSHEV), by Clenshaw's recurrence."""
-        t = 2.0 / (2.0 + z)
-        s = 2.0 * t - 1.0
-        b1 = real(0.0)
-        b2 = real(0.0)
-        for k in ti.static(range(len(ERFCX_CHEBYSHEV) - 1, 0, -1)):
-            b1, b2 = 2.0 * s * b1 - b2 + ERFCX_CHEBYSHEV[k], b1
-        return t * (s * b1 - b2 + ERFCX_CHEBYSHEV[0])
+        """exp(z²) erfc(z) for z ≥ 0, to 1.1e-15 relative, with no exp(): piecewise polynomials by Horner's
+        rule (ERFCX_PIECES, ERFCX_ASYMPTOTIC), one division."""
+        v = real(0.0)
+        if z < 14.0:
+            t = 2.0 / (2.0 + z)
+            k = ti.min(ti.max(ti.cast(8.0 * t, ti.i32), 1), 7)
+            s = 16.0 * t - (2 * k + 1)
+            for d in ti.static(range(len(ERFCX_PIECES[0]) - 1, -1, -1)):
+                v = v * s + erfcx_pieces[k - 1, d]
+            v *= t
+        else:
+            r = 1.0 / z
+            s = 392.0 * r * r - 1.0
+            for d in ti.static(range(len(ERFCX_ASYMPTOTIC) - 1, -1, -1)):
+                v = v * s + ERFCX_ASYMPTOTIC[d]
+            v *= r
+        return v
 
     @ti.func
     def strip_integrals(g: ti.template(), o: ti.i32, xa: real, xb: real, y: real, h: real, px: real, py: real):
@@ -1245,6 +1268,13 @@ def reduction_kernels(real) -> dict:
                         ostart, overt, ofree, obstacles)
         combine_blocks_body(sums, stamps, count, rows, radius2, neighbour2, out, n, stamp, nblocks)
 
-    kernels = dict(midpoint_integrals=midpoint_integrals, subpixel_integrals=subpixel_integrals)
+    @ti.kernel
+    def erfcx_values(z: rvec, out: rvec):
+        """:func:`erfcx` at each z ≥ 0 (for its accuracy test)."""
+        for k in range(z.shape[0]):
+            out[k] = erfcx(z[k])
+
+    kernels = dict(midpoint_integrals=midpoint_integrals, subpixel_integrals=subpixel_integrals,
+                   erfcx_values=erfcx_values)
     _KERNELS[real] = kernels
     return kernels
