@@ -99,7 +99,7 @@ class VoronoiGrid(LabellingMixin, MethodChoiceMixin):
         self.quadrature = quadrature
         self._overflow = np.zeros(1, dtype=np.int32)
         self._cuts = None  # sub-pixel rule: pixels listed for the cut pass (allocated on first use)
-        self._k = {**labelling_kernels(self.backend.real), **reduction_kernels(self.backend.real)}
+        self._k = labelling_kernels(self.backend.real)
         pixels = self.ny * self.nx
         self._labels = [ti.ndarray(ti.i32, pixels), ti.ndarray(ti.i32, pixels)]  # double buffer, flat j·nx + i
         self._cur = 0
@@ -259,7 +259,8 @@ class VoronoiGrid(LabellingMixin, MethodChoiceMixin):
         ti.sync()
         t1 = time.perf_counter()
 
-        k = self._k
+        k = reduction_kernels(self.backend.real, image=getattr(density, "kind", None) == "image",
+                              obstacles=self.obstacles is not None)
         self._stamp += 1
         shared = (self._labels[self._cur], kpos, g, self._sums, self._stamps, self._count, self._rows, self._cell_r2,
                   self._neighbour2, self._stamp, self._rows_per_block, n, self.nx, self.ny, self.extent[0],

@@ -54,10 +54,18 @@ CLIP_VERTICES = POLYGON_VERTICES + 16
 _KERNELS: dict = {}
 
 
-def reduction_kernels(real) -> dict:
-    """Build (once per precision) the reduction kernels; everything that changes is an argument."""
-    if real in _KERNELS:
-        return _KERNELS[real]
+def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dict:
+    """Build (once per precision and variant) the reduction kernels; everything that changes is an argument.
+
+    The variant fixes what code is compiled: Gaussian targets (one or a mixture, any number of components) or
+    an image (``image``), and with or without obstacle handling (``obstacles``). The default, one Gaussian in
+    an empty box, then carries none of the image's or the obstacles' code: less to compile (the first call of
+    a process JIT-compiles the kernels even from Taichi's offline cache) and a smaller loop body.
+    """
+    key = (real, bool(image), bool(obstacles))
+    if key in _KERNELS:
+        return _KERNELS[key]
+    IMAGE_CODE, OBSTACLE_CODE = bool(image), bool(obstacles)
     t = kernel_types(real)
     ti, ivec, rvec, big, tiny, dist2, bucket_span = t.ti, t.ivec, t.rvec, t.big, t.tiny, t.dist2, t.bucket_span
     erfcx_pieces = ti.field(real, shape=(len(ERFCX_PIECES), len(ERFCX_PIECES[0])))
@@ -185,7 +193,7 @@ def reduction_kernels(real) -> dict:
                     dy = y - py
                     r2 = dx * dx + dy * dy
                     free = real(1.0)
-                    if obstacles:
+                    if ti.static(OBSTACLE_CODE):
                         free = ofree[row + i]
                     pf = phi * free
                     w = pf * r2
@@ -388,23 +396,12 @@ def reduction_kernels(real) -> dict:
         a2 = raw[0]
         if a2 > 0.0:
             vals = ti.Vector([0.0, 0.0, 0.0, 0.0, 0.0], dt=real)
-            if g[0] > 0.0 and jet[16] <= JET_SPREAD_MAX:  # Gaussians: the pixel's shared Taylor data (eq. 8.2)
+            if ti.static(IMAGE_CODE):
+                vals = centroid_polygon(g, raw, x, y, pos[2 * a], pos[2 * a + 1])
+            elif jet[16] <= JET_SPREAD_MAX:  # Gaussians: the pixel's shared Taylor data (eq. 8.2)
                 vals = jet_polygon(jet, raw, x, y, pos[2 * a], pos[2 * a + 1])
-            else:  # about the polygon's centroid, from its central moments
-                area = 0.5 * a2
-                ccx = raw[1] / (3.0 * a2)
-                ccy = raw[2] / (3.0 * a2)
-                jxx = raw[3] / 12.0 - area * ccx * ccx
-                jyy = raw[4] / 12.0 - area * ccy * ccy
-                jxy = raw[5] / 24.0 - area * ccx * ccy
-                # central third moments from the raw ones (∫x², ∫xy, ∫y² from the sums above)
-                ixx_, iyy_, ixy_ = raw[3] / 12.0, raw[4] / 12.0, raw[5] / 24.0
-                k30 = raw[6] / 20.0 - 3.0 * ccx * ixx_ + 2.0 * area * ccx * ccx * ccx
-                k03 = raw[7] / 20.0 - 3.0 * ccy * iyy_ + 2.0 * area * ccy * ccy * ccy
-                k21 = raw[8] / 60.0 - 2.0 * ccx * ixy_ - ccy * ixx_ + 2.0 * area * ccx * ccx * ccy
-                k12 = raw[9] / 60.0 - 2.0 * ccy * ixy_ - ccx * iyy_ + 2.0 * area * ccx * ccy * ccy
-                vals = target_region(g, area, x + ccx, y + ccy, jxx, jxy, jyy, k30, k21, k12, k03, pos[2 * a],
-                                     pos[2 * a + 1])
+            else:
+                vals = centroid_polygon(g, raw, x, y, pos[2 * a], pos[2 * a + 1])
             add_slot(sums, stamps, b * n + a, stamp, vals)
             # the block range only narrows, so a plain read that already covers b stays true; the
             # atomics are needed only for a cell that has no labelled pixel in this block (a sliver)
@@ -412,6 +409,25 @@ def reduction_kernels(real) -> dict:
                 ti.atomic_min(rows[2 * a], b)
             if rows[2 * a + 1] < b:
                 ti.atomic_max(rows[2 * a + 1], b)
+
+    @ti.func
+    def centroid_polygon(g: ti.template(), raw: ti.template(), x: real, y: real, px: real, py: real):
+        """The five integrals over the polygon with raw moment sums ``raw`` (about the pixel centre (x, y)),
+        expanded about its centroid from its area, central second and third moments (:func:`target_region`)."""
+        a2 = raw[0]
+        area = 0.5 * a2
+        ccx = raw[1] / (3.0 * a2)
+        ccy = raw[2] / (3.0 * a2)
+        jxx = raw[3] / 12.0 - area * ccx * ccx
+        jyy = raw[4] / 12.0 - area * ccy * ccy
+        jxy = raw[5] / 24.0 - area * ccx * ccy
+        # central third moments from the raw ones (∫x², ∫xy, ∫y² from the sums above)
+        ixx_, iyy_, ixy_ = raw[3] / 12.0, raw[4] / 12.0, raw[5] / 24.0
+        k30 = raw[6] / 20.0 - 3.0 * ccx * ixx_ + 2.0 * area * ccx * ccx * ccx
+        k03 = raw[7] / 20.0 - 3.0 * ccy * iyy_ + 2.0 * area * ccy * ccy * ccy
+        k21 = raw[8] / 60.0 - 2.0 * ccx * ixy_ - ccy * ixx_ + 2.0 * area * ccx * ccx * ccy
+        k12 = raw[9] / 60.0 - 2.0 * ccy * ixy_ - ccx * iyy_ + 2.0 * area * ccx * ccy * ccy
+        return target_region(g, area, x + ccx, y + ccy, jxx, jxy, jyy, k30, k21, k12, k03, px, py)
 
     @ti.func
     def reaches_square(pos: ti.template(), a: ti.i32, c: ti.i32, da: real, dc: real, h: real) -> ti.i32:
@@ -596,10 +612,15 @@ def reduction_kernels(real) -> dict:
                         else:
                             ti.atomic_add(overflow[0], 1)
         jet = ti.Vector([0.0] * 21, dt=real)
-        if g[0] > 0.0 and (nc > 1 or ol >= 0):
-            jet = mixture_jet(g, x, y, h)
-        if nc == 2 and ol < 0 and g[0] > 0.0:
-            # one boundary line: both polygons in one streamed pass over the square's edges, no vertex lists
+        general = nc > 1 or ol >= 0  # clip every candidate's polygon (below)
+        if ti.static(not IMAGE_CODE):
+            if general:
+                jet = mixture_jet(g, x, y, h)
+        two = False  # one boundary line: both polygons in one streamed pass over the square's edges
+        if ti.static(not IMAGE_CODE):
+            two = nc == 2 and ol < 0
+        if two:
+            general = False
             a, o = cand[0], cand[1]
             ax = pos[2 * a] - x
             ay = pos[2 * a + 1] - y
@@ -666,7 +687,7 @@ def reduction_kernels(real) -> dict:
                     raw = raw_o
                     agent = o
                 add_polygon(g, pos, sums, stamps, rows, stamp, b, n, agent, x, y, raw, jet)
-        elif nc > 2 or ol >= 0 or (nc == 2 and g[0] == 0.0):  # (an image's pieces: split at its texel lines)
+        if general:  # (an image's pieces: split at its texel lines)
             vx = ti.Vector([0.0] * POLYGON_VERTICES, dt=real)
             vy = ti.Vector([0.0] * POLYGON_VERTICES, dt=real)
             wx = ti.Vector([0.0] * POLYGON_VERTICES, dt=real)
@@ -699,7 +720,7 @@ def reduction_kernels(real) -> dict:
                     # that cross the pixel (at most two per axis), each piece integrated on its own (eq. 8.4)
                     lx0, lx1, ncx = real(0.0), real(0.0), 0
                     ly0, ly1, ncy = real(0.0), real(0.0), 0
-                    if g[0] == 0.0:
+                    if ti.static(IMAGE_CODE):
                         lx0, lx1, ncx = texel_lines(x - hh, x + hh, g[IMAGE + 0], g[IMAGE + 2])
                         ly0, ly1, ncy = texel_lines(y - hh, y + hh, g[IMAGE + 1], g[IMAGE + 3])
                     xs = ti.Vector([-hh, lx0 - x, lx1 - x, hh], dt=real)
@@ -717,11 +738,12 @@ def reduction_kernels(real) -> dict:
                             for v in range(nv):
                                 ux[v], uy[v] = vx[v], vy[v]
                             m = nv
-                            if ncx + ncy > 0:
-                                m = clip_polygon(ux, uy, tx, ty, m, 1.0, 0.0, xs[r + 1])
-                                m = clip_polygon(ux, uy, tx, ty, m, -1.0, 0.0, -xs[r])
-                                m = clip_polygon(ux, uy, tx, ty, m, 0.0, 1.0, ys[q + 1])
-                                m = clip_polygon(ux, uy, tx, ty, m, 0.0, -1.0, -ys[q])
+                            if ti.static(IMAGE_CODE):
+                                if ncx + ncy > 0:
+                                    m = clip_polygon(ux, uy, tx, ty, m, 1.0, 0.0, xs[r + 1])
+                                    m = clip_polygon(ux, uy, tx, ty, m, -1.0, 0.0, -xs[r])
+                                    m = clip_polygon(ux, uy, tx, ty, m, 0.0, 1.0, ys[q + 1])
+                                    m = clip_polygon(ux, uy, tx, ty, m, 0.0, -1.0, -ys[q])
                             if m >= 3:
                                 raw = ti.Vector([0.0] * RAW_MOMENTS, dt=real)
                                 for v in range(m):
@@ -729,8 +751,9 @@ def reduction_kernels(real) -> dict:
                                     if w == m:
                                         w = 0
                                     raw = polygon_edge(raw, ux[v], uy[v], ux[w], uy[w])
-                                if ol >= 0:
-                                    raw -= obstacle_raw(olists, ostart, overt, ol, ux, uy, m, x, y)
+                                if ti.static(OBSTACLE_CODE):
+                                    if ol >= 0:
+                                        raw -= obstacle_raw(olists, ostart, overt, ol, ux, uy, m, x, y)
                                 add_polygon(g, pos, sums, stamps, rows, stamp, b, n, a, x, y, raw, jet)
         return nc
 
@@ -975,10 +998,9 @@ def reduction_kernels(real) -> dict:
         """The five integrals over a region (area, centroid, central second and third moments) for the
         target in ``g`` (docs/model.md §2.1, §8): a sum over its Gaussian components (:func:`region_integrals`,
         the weights folded into each one's constant), or the image's jet (:func:`jet_integrals`)."""
-        k = ti.cast(g[0], ti.i32)
         vals = ti.Vector([0.0, 0.0, 0.0, 0.0, 0.0], dt=real)
-        if k > 0:
-            for c in range(k):
+        if ti.static(not IMAGE_CODE):
+            for c in range(ti.cast(g[0], ti.i32)):
                 o = COMPONENTS + TARGET_PARAMETERS * c
                 vals += region_integrals(g, o, gaussian_at(g, o, cx, cy), area, cx, cy, jxx, jxy, jyy, k30, k21,
                                          k12, k03, px, py)
@@ -991,10 +1013,9 @@ def reduction_kernels(real) -> dict:
     def target_strip(g: ti.template(), xa: real, xb: real, y: real, h: real, px: real, py: real):
         """The five integrals over a strip [xa, xb] × [y − h/2, y + h/2] of uncut pixels (docs/model.md §2.1):
         :func:`strip_integrals` per Gaussian component, or, for an image, :func:`image_rectangle` per pixel."""
-        k = ti.cast(g[0], ti.i32)
         vals = ti.Vector([0.0, 0.0, 0.0, 0.0, 0.0], dt=real)
-        if k > 0:
-            for c in range(k):
+        if ti.static(not IMAGE_CODE):
+            for c in range(ti.cast(g[0], ti.i32)):
                 vals += strip_integrals(g, COMPONENTS + TARGET_PARAMETERS * c, xa, xb, y, h, px, py)
         else:
             count = ti.cast(ti.round((xb - xa) / h), ti.i32)
@@ -1005,11 +1026,10 @@ def reduction_kernels(real) -> dict:
     @ti.func
     def target_point(g: ti.template(), x: real, y: real):
         """φ_d and ∂φ_d/∂t at (x, y) for the target in ``g`` (eqs. 4.7, 4.34–4.35; docs/model.md §8)."""
-        k = ti.cast(g[0], ti.i32)
         phi = real(0.0)
         rate = real(0.0)
-        if k > 0:
-            for c in range(k):
+        if ti.static(not IMAGE_CODE):
+            for c in range(ti.cast(g[0], ti.i32)):
                 o = COMPONENTS + TARGET_PARAMETERS * c
                 f = gaussian_at(g, o, x, y)
                 ex = x - g[o + 0]
@@ -1099,11 +1119,12 @@ def reduction_kernels(real) -> dict:
                             uncut = has_rival(pos, lids, rivals, bstart, bids, c, guess, x0 + (i + 0.5) * h, y,
                                               h, nbx, nby, bx0, by0, bside) == 0
                     blocked = False  # wholly inside an obstacle: no density, neither a strip nor a cut
-                    if obstacles and i < nx:
-                        st = ostatus[row + i]
-                        if st != -1:
-                            uncut = False
-                            blocked = st == -2
+                    if ti.static(OBSTACLE_CODE):
+                        if i < nx:
+                            st = ostatus[row + i]
+                            if st != -1:
+                                uncut = False
+                                blocked = st == -2
                     if strip_start >= 0 and (not uncut or c != lab):  # a strip is one cell's
                         acc += target_strip(g, x0 + strip_start * h, x0 + i * h, y, h, pos[2 * lab],
                                                pos[2 * lab + 1])
@@ -1153,12 +1174,12 @@ def reduction_kernels(real) -> dict:
                 y = y0 + (j + 0.5) * h
                 c = labels[k]
                 ol = -1  # the pixel's entry in the obstacle lists, −1 for a free pixel
-                if obstacles:
+                if ti.static(OBSTACLE_CODE):
                     ol = ostatus[k]
                 if cut_pixel(g, pos, sums, stamps, rows, lids, rivals, bstart, bids, overflow, stamp, b, n, c, x,
                              y, h, nbx, nby, bx0, by0, bside, olists, ostart, overt, ol) == 1 and ol < 0:
                     vals = ti.Vector([0.0, 0.0, 0.0, 0.0, 0.0], dt=real)
-                    if g[0] > 0.0:
+                    if ti.static(not IMAGE_CODE):
                         vals = target_region(g, h * h, x, y, moment, 0.0, moment, 0.0, 0.0, 0.0, 0.0, pos[2 * c],
                                              pos[2 * c + 1])
                     else:
@@ -1276,5 +1297,5 @@ def reduction_kernels(real) -> dict:
 
     kernels = dict(midpoint_integrals=midpoint_integrals, subpixel_integrals=subpixel_integrals,
                    erfcx_values=erfcx_values)
-    _KERNELS[real] = kernels
+    _KERNELS[key] = kernels
     return kernels
