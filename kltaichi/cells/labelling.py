@@ -81,7 +81,8 @@ def labelling_kernels(real) -> dict:
             start = 0
             lab = labels[j * nx]
             for i in range(1, nx + 1):
-                if i == nx or labels[j * nx + i] != lab:
+                # (Taichi's `or` reads both operands: the index is clamped to stay in the image)
+                if i == nx or labels[j * nx + ti.min(i, nx - 1)] != lab:
                     note_radius(cell_r2, pos, lab, x0 + (start + 0.5) * h, x0 + (i - 0.5) * h, y)
                     if i < nx:
                         lab = labels[j * nx + i]
@@ -302,7 +303,7 @@ def labelling_kernels(real) -> dict:
                         reach2 = ti.max(xend * xend, (x - bx) * (x - bx)) + (y - by) * (y - by)
                         for s in range(count[best]):
                             c = nbr[best * k + s]
-                            if c >= 0 and pos[2 * c] <= bx:
+                            if c >= 0 and pos[2 * ti.max(c, 0)] <= bx:  # (`and` reads both operands)
                                 dc = dist2(pos, c, x, y)
                                 if dc - bd <= rounding * (dc + bd + 2.0 * reach2):
                                     tie = 1

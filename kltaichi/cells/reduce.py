@@ -1093,9 +1093,17 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
                     if strip_start >= 0 and col_prev == lab and col_here == lab:
                         # inside an open strip: skip every pixel whose right-hand column is lab's too (its
                         # 3×3 window is then uniform, it starts no run and meets no other label below)
-                        while i + 1 < nx and labels[row + i + 1] == lab and labels[row - nx + i + 1] == lab \
-                                and labels[row + nx + i + 1] == lab and (obstacles == 0 or ostatus[row + i] == -1):
-                            i += 1
+                        # (Taichi's and/or read every operand: at the row's end the column index is clamped)
+                        if ti.static(OBSTACLE_CODE):
+                            while i + 1 < nx and labels[row + ti.min(i + 1, nx - 1)] == lab \
+                                    and labels[row - nx + ti.min(i + 1, nx - 1)] == lab \
+                                    and labels[row + nx + ti.min(i + 1, nx - 1)] == lab and ostatus[row + i] == -1:
+                                i += 1
+                        else:
+                            while i + 1 < nx and labels[row + ti.min(i + 1, nx - 1)] == lab \
+                                    and labels[row - nx + ti.min(i + 1, nx - 1)] == lab \
+                                    and labels[row + nx + ti.min(i + 1, nx - 1)] == lab:
+                                i += 1
                     c = -1
                     uncut = False
                     if i < nx:
@@ -1107,15 +1115,21 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
                         col_prev = col_here
                         col_here = col_next
                         if not uncut:  # the window does not prove it: look for a cell that reaches the pixel
-                            guess = -1  # a label next to the pixel other than c, tried first
-                            if i + 1 < nx and labels[row + i + 1] != c:
-                                guess = labels[row + i + 1]
-                            elif i > 0 and labels[row + i - 1] != c:
-                                guess = labels[row + i - 1]
-                            elif j + 1 < ny and labels[row + nx + i] != c:
-                                guess = labels[row + nx + i]
-                            elif j > 0 and labels[row - nx + i] != c:
-                                guess = labels[row - nx + i]
+                            # a label next to the pixel other than c, tried first (nested ifs: Taichi's
+                            # `and` reads both operands, and the neighbour may lie off the image)
+                            guess = -1
+                            if i + 1 < nx:
+                                if labels[row + i + 1] != c:
+                                    guess = labels[row + i + 1]
+                            if guess < 0 and i > 0:
+                                if labels[row + i - 1] != c:
+                                    guess = labels[row + i - 1]
+                            if guess < 0 and j + 1 < ny:
+                                if labels[row + nx + i] != c:
+                                    guess = labels[row + nx + i]
+                            if guess < 0 and j > 0:
+                                if labels[row - nx + i] != c:
+                                    guess = labels[row - nx + i]
                             uncut = has_rival(pos, lids, rivals, bstart, bids, c, guess, x0 + (i + 0.5) * h, y,
                                               h, nbx, nby, bx0, by0, bside) == 0
                     blocked = False  # wholly inside an obstacle: no density, neither a strip nor a cut
