@@ -53,6 +53,82 @@ CLIP_VERTICES = POLYGON_VERTICES + 16
 
 _KERNELS: dict = {}
 
+# Polynomials in u for strip_integrals: lists of coefficients, lowest degree first, each a Taichi value or a
+# Python number. The helpers below are plain Python that runs while Taichi builds the kernel (macros, in effect):
+# they emit only the products and sums of non-zero terms, and cost the compiler far less than the same algebra
+# as ti.func calls with static loops (every ti.func call site is transformed anew). A product's coefficients and
+# the moments are stored in fresh kernel variables (expr_init, as a Taichi assignment does), so that the trees
+# they head are emitted once; sums stay expressions (storing them too made the strips ~5% slower).
+# ``_is_taichi_function = False`` tells Taichi that calling them from a kernel is intended (no warning; Taichi
+# checks only that the attribute exists).
+
+
+def _compile_time(fn):
+    fn._is_taichi_function = False
+    return fn
+
+
+def _zero(c) -> bool:
+    return isinstance(c, (int, float)) and c == 0
+
+
+def _stored(c):
+    """A Taichi value in a variable of its own (Python numbers stay constants)."""
+    from taichi.lang.impl import expr_init
+
+    return c if isinstance(c, (int, float)) else expr_init(c)
+
+
+@_compile_time
+def padd(*polys):
+    """Σ of polynomials."""
+    out = [0.0] * max(len(q) for q in polys)
+    for q in polys:
+        for k, c in enumerate(q):
+            if not _zero(c):
+                out[k] = c if _zero(out[k]) else out[k] + c
+    return out
+
+
+@_compile_time
+def pscale(s, a):
+    """s·a for a scalar s."""
+    return [0.0 if _zero(c) else s * c for c in a]
+
+
+@_compile_time
+def pmul(a, b):
+    """a·b."""
+    out = [0.0] * (len(a) + len(b) - 1)
+    for i, x in enumerate(a):
+        for k, y in enumerate(b):
+            if not (_zero(x) or _zero(y)):
+                out[i + k] = x * y if _zero(out[i + k]) else out[i + k] + x * y
+    return [_stored(c) for c in out]
+
+
+@_compile_time
+def pdot(a, moments):
+    """Σ_k a_k M_k: the polynomial a integrated against the moments M_k (of the row's Gaussian)."""
+    total = 0.0
+    for c, m in zip(a, moments):
+        if not _zero(c):
+            total = c * m if _zero(total) else total + c * m
+    return total
+
+
+@_compile_time
+def incomplete_moments(j0, j1, fa, fb, ua, ub, ixx, order: int):
+    """J_0..J_order by J_k = ((k − 1)J_{k−2} − [u^(k−1) φ]_a^b)/(Σ⁻¹)xx (see strip_integrals)."""
+    moments = [_stored(j0), _stored(j1)]
+    pa = _stored(fa * ua)  # u^(k−1) φ at the ends
+    pb = _stored(fb * ub)
+    for k in range(2, order + 1):
+        moments.append(_stored(((k - 1) * moments[k - 2] - (pb - pa)) / ixx))
+        pa = _stored(pa * ua)
+        pb = _stored(pb * ub)
+    return moments
+
 
 def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dict:
     """Build (once per precision and variant) the reduction kernels; everything that changes is an argument.
@@ -758,33 +834,6 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
         return nc
 
     @ti.func
-    def pmul(a: ti.template(), b: ti.template()):
-        """Product of two polynomials given by their coefficients (lowest degree first)."""
-        c = ti.Vector([0.0] * (a.n + b.n - 1), dt=real)
-        for i in ti.static(range(a.n)):
-            for k in ti.static(range(b.n)):
-                c[i + k] += a[i] * b[k]
-        return c
-
-    @ti.func
-    def padd(a: ti.template(), b: ti.template()):
-        """Sum of two polynomials given by their coefficients (lowest degree first)."""
-        c = ti.Vector([0.0] * ti.static(max(a.n, b.n)), dt=real)
-        for k in ti.static(range(a.n)):
-            c[k] += a[k]
-        for k in ti.static(range(b.n)):
-            c[k] += b[k]
-        return c
-
-    @ti.func
-    def pdot(a: ti.template(), sums: ti.template()) -> real:
-        """Σ_k a_k M_k: the polynomial a integrated against the moments M_k (of the row's Gaussian)."""
-        v = real(0.0)
-        for k in ti.static(range(a.n)):
-            v += a[k] * sums[k]
-        return v
-
-    @ti.func
     def erfcx(z: real) -> real:
         """exp(z²) erfc(z) for z ≥ 0, to 1.1e-15 relative, with no exp(): piecewise polynomials by Horner's
         rule (ERFCX_PIECES, ERFCX_ASYMPTOTIC), one division."""
@@ -836,50 +885,42 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
             d = eb - ea
         else:
             d = 2.0 * gaussian_at(g, o, m, y) - ea - eb
-        moments = ti.Vector([0.0] * 9, dt=real)
-        moments[0] = ti.sqrt(0.5 * 3.141592653589793 / ixx) * d
-        moments[1] = (fa - fb) / ixx
-        pa_ = fa * ua  # u^(k−1) φ at the ends
-        pb_ = fb * ub
-        for k in ti.static(range(2, 9)):
-            moments[k] = ((k - 1) * moments[k - 2] - (pb_ - pa_)) / ixx
-            pa_ *= ua
-            pb_ *= ub
+        # the Python lists below are built while the kernel compiles (see padd, pmul)
+        moments = incomplete_moments(ti.sqrt(0.5 * 3.141592653589793 / ixx) * d, (fa - fb) / ixx, fa, fb, ua, ub,
+                                     ixx, 8)
         vx, vy, sxx, sxy, syy, tr = g[o + 6], g[o + 7], g[o + 8], g[o + 9], g[o + 10], g[o + 11]
-        wx = ti.Vector([0.0, ixx], dt=real)
-        wy = ti.Vector([(iyy - ixy * ixy / ixx) * ey, ixy], dt=real)
+        wx = [0.0, ixx]
+        wy = [(iyy - ixy * ixy / ixx) * ey, ixy]
         wy2 = pmul(wy, wy)
-        h1 = -wy
-        h2 = padd(wy2, ti.Vector([-iyy], dt=real))
-        h3 = padd(-pmul(wy2, wy), 3.0 * iyy * wy)
-        h4 = padd(pmul(wy2, wy2), padd(-6.0 * iyy * wy2, ti.Vector([3.0 * iyy * iyy], dt=real)))
-        xpoly = ti.Vector([m, 1.0], dt=real)
-        dx = ti.Vector([m - px, 1.0], dt=real)
+        h1 = pscale(-1.0, wy)
+        h2 = padd(wy2, [-iyy])
+        h3 = padd(pscale(-1.0, pmul(wy2, wy)), pscale(3.0 * iyy, wy))
+        h4 = padd(pmul(wy2, wy2), pscale(-6.0 * iyy, wy2), [3.0 * iyy * iyy])
+        xpoly = [m, 1.0]
+        dx = [m - px, 1.0]
         dy = y - py
-        r2 = padd(pmul(dx, dx), ti.Vector([dy * dy], dt=real))
-        rho = padd(padd(0.5 * (sxx * pmul(wx, wx) + 2.0 * sxy * pmul(wx, wy) + syy * wy2),
-                        ti.Vector([-0.5 * tr], dt=real)), padd(vx * wx, vy * wy))
-        ux = padd(padd(sxx * wx, sxy * wy), ti.Vector([vx], dt=real))  # μ̇ + Σ̇w
-        uy = padd(padd(sxy * wx, syy * wy), ti.Vector([vy], dt=real))
-        ry = ixy * ux + iyy * uy  # ∂ρ/∂y
+        r2 = padd(pmul(dx, dx), [dy * dy])
+        rho = padd(pscale(0.5 * sxx, pmul(wx, wx)), pscale(sxy, pmul(wx, wy)), pscale(0.5 * syy, wy2),
+                   [-0.5 * tr], pscale(vx, wx), pscale(vy, wy))
+        ux = padd(pscale(sxx, wx), pscale(sxy, wy), [vx])  # μ̇ + Σ̇w
+        uy = padd(pscale(sxy, wx), pscale(syy, wy), [vy])
+        ry = padd(pscale(ixy, ux), pscale(iyy, uy))  # ∂ρ/∂y
         kyy = g[o + 14]  # ∂²ρ/∂y² = (Σ⁻¹Σ̇Σ⁻¹)yy
         c3 = h * h * h / 24.0
         c5 = h * h * h * h * h / 1920.0
-        one = ti.Vector([1.0], dt=real)
         # s, ∂_y s, ..., ∂_y⁴ s for s = 1, x, y, ‖q − p‖², ‖q − p‖²ρ; only the non-zero terms are written
-        mass = pdot(padd(padd(h * one, c3 * h2), c5 * h4), moments)
-        fx = pdot(padd(padd(h * xpoly, c3 * pmul(xpoly, h2)), c5 * pmul(xpoly, h4)), moments)
-        fy = y * mass + pdot(padd(2.0 * c3 * h1, 4.0 * c5 * h3), moments)
-        coverage = pdot(padd(padd(h * r2, c3 * padd(pmul(r2, h2), 4.0 * dy * h1 + ti.Vector([2.0, 0.0], dt=real))),
-                             c5 * padd(padd(pmul(r2, h4), 8.0 * dy * h3), 12.0 * h2)), moments)
+        mass = pdot(padd([h], pscale(c3, h2), pscale(c5, h4)), moments)
+        fx = pdot(padd(pscale(h, xpoly), pscale(c3, pmul(xpoly, h2)), pscale(c5, pmul(xpoly, h4))), moments)
+        fy = y * mass + pdot(padd(pscale(2.0 * c3, h1), pscale(4.0 * c5, h3)), moments)
+        coverage = pdot(padd(pscale(h, r2), pscale(c3, padd(pmul(r2, h2), pscale(4.0 * dy, h1), [2.0])),
+                             pscale(c5, padd(pmul(r2, h4), pscale(8.0 * dy, h3), pscale(12.0, h2)))), moments)
         s0 = pmul(r2, rho)
-        s1 = padd(pmul(r2, ry), 2.0 * dy * rho)
-        s2 = padd(padd(2.0 * rho, kyy * r2), 4.0 * dy * ry)
-        s3 = padd(6.0 * ry, ti.Vector([6.0 * dy * kyy], dt=real))
-        s4 = 12.0 * kyy
-        term3 = padd(padd(pmul(s0, h2), 2.0 * pmul(s1, h1)), s2)
-        term5 = padd(padd(padd(pmul(s0, h4), 4.0 * pmul(s1, h3)), 6.0 * pmul(s2, h2)),
-                     padd(4.0 * pmul(s3, h1), ti.Vector([s4], dt=real)))
+        s1 = padd(pmul(r2, ry), pscale(2.0 * dy, rho))
+        s2 = padd(pscale(2.0, rho), pscale(kyy, r2), pscale(4.0 * dy, ry))
+        s3 = padd(pscale(6.0, ry), [6.0 * dy * kyy])
+        term3 = padd(pmul(s0, h2), pscale(2.0, pmul(s1, h1)), s2)
+        term5 = padd(pmul(s0, h4), pscale(4.0, pmul(s1, h3)), pscale(6.0, pmul(s2, h2)), pscale(4.0, pmul(s3, h1)),
+                     [12.0 * kyy])
         rate = h * pdot(s0, moments) + c3 * pdot(term3, moments) + c5 * pdot(term5, moments)
         return ti.Vector([mass, fx, fy, coverage, rate], dt=real)
 
