@@ -52,14 +52,15 @@ def _arch_name(ti_arch) -> str:
 
 
 def _memoise_source_positions() -> None:
-    """Cache the source-position text that Taichi's frontend formats for every AST node it compiles.
+    """Cheapen the source-position text that Taichi's frontend formats for every AST node it compiles.
 
     Taichi 1.7 builds a caret-annotated source excerpt (with ``textwrap``) for each statement and
     expression of a kernel, on every compilation, even when nothing fails. A ``ti.func`` is
-    re-transformed at each call site, so the same excerpts are formatted again and again: that is
+    re-transformed at each call site, so the same excerpts are formatted again and again: that was
     about 60% of the sub-pixel kernels' first-call build. The text depends only on the node's place in
-    its source, so it is memoised by that place; every message stays exactly as Taichi writes it.
-    Skipped (and harmless) if this Taichi has no such method.
+    its source, so it is memoised by that place, and it is Taichi's own first line (file, line,
+    function) and the source line, without the wrapped caret lines (another ~10% of a process's first
+    call). Skipped (and harmless) if this Taichi has no such method.
     """
     try:
         from taichi.lang.ast.ast_transformer_utils import ASTTransformerContext
@@ -77,7 +78,13 @@ def _memoise_source_positions() -> None:
                body[0].lineno if isinstance(body, list) and body else None)
         text = cache.get(key)
         if text is None:
-            text = cache[key] = original(self, node)
+            try:
+                line = self.src[node.lineno - 1].rstrip()
+                text = (f'File "{self.file}", line {node.lineno + self.lineno_offset}, in '
+                        f"{self.func.func.__name__}:\n{line}\n")
+            except (AttributeError, IndexError, TypeError):  # another layout of the context: Taichi's own text
+                text = original(self, node)
+            cache[key] = text
         return text
 
     get_pos_info._kltaichi_memoised = True

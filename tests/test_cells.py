@@ -882,3 +882,23 @@ def test_reuse_with_changing_number_of_agents(labelling, quadrature):
         fresh = VoronoiGrid(EXTENT, res, labelling=labelling,
                             quadrature=quadrature).integrate(p, MEAN, COV, MEAN_RATE, COV_RATE)
         assert_bit_identical(got, fresh)
+
+
+@pytest.mark.engine
+def test_kernel_compile_errors_still_name_the_source_line():
+    """kltaichi.backend shortens the source-position text Taichi formats for every compiled node (a
+    process's first call costs ~30% less); a kernel that fails to compile must still say where."""
+    import taichi as ti
+
+    @ti.func
+    def broken(x):
+        return x + undefined_name  # noqa: F821 - the error under test
+
+    @ti.kernel
+    def calls_broken():
+        broken(1.0)
+
+    with pytest.raises(Exception) as info:
+        calls_broken()
+    text = str(info.value)
+    assert "test_cells.py" in text and "undefined_name" in text and "line" in text
