@@ -52,6 +52,16 @@ JET_SPREAD_MAX = 0.02
 CLIP_VERTICES = POLYGON_VERTICES + 16
 
 _KERNELS: dict = {}
+_ERFCX_TABLES: dict = {}
+
+
+def _erfcx_table(ti, real):
+    """ERFCX_PIECES as a Taichi field, one per precision (shared by every kernel variant)."""
+    if real not in _ERFCX_TABLES:
+        table = ti.field(real, shape=(len(ERFCX_PIECES), len(ERFCX_PIECES[0])))
+        table.from_numpy(np.array(ERFCX_PIECES, dtype=np.float64 if real == ti.f64 else np.float32))
+        _ERFCX_TABLES[real] = table
+    return _ERFCX_TABLES[real]
 
 # Polynomials in u for strip_integrals: lists of coefficients, lowest degree first, each a Taichi value or a
 # Python number. The helpers below are plain Python that runs while Taichi builds the kernel (macros, in effect):
@@ -144,8 +154,7 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
     IMAGE_CODE, OBSTACLE_CODE = bool(image), bool(obstacles)
     t = kernel_types(real)
     ti, ivec, rvec, big, tiny, dist2, bucket_span = t.ti, t.ivec, t.rvec, t.big, t.tiny, t.dist2, t.bucket_span
-    erfcx_pieces = ti.field(real, shape=(len(ERFCX_PIECES), len(ERFCX_PIECES[0])))
-    erfcx_pieces.from_numpy(np.array(ERFCX_PIECES, dtype=np.float64 if real == ti.f64 else np.float32))
+    erfcx_pieces = _erfcx_table(ti, real)
 
     @ti.func
     def flush_run(sums: ti.template(), stamps: ti.template(), count: ti.template(), rows: ti.template(),
