@@ -66,9 +66,11 @@ def _erfcx_table(ti, real):
 # Polynomials in u for strip_integrals: lists of coefficients, lowest degree first, each a Taichi value or a
 # Python number. The helpers below are plain Python that runs while Taichi builds the kernel (macros, in effect):
 # they emit only the products and sums of non-zero terms, and cost the compiler far less than the same algebra
-# as ti.func calls with static loops (every ti.func call site is transformed anew). A product's coefficients and
-# the moments are stored in fresh kernel variables (expr_init, as a Taichi assignment does), so that the trees
-# they head are emitted once; sums stay expressions (storing them too made the strips ~5% slower).
+# as ti.func calls with static loops (every ti.func call site is transformed anew). They are called from
+# strip_algebra, itself plain Python, because a list assigned in a kernel becomes kernel variables (its zeros
+# too). A product's coefficients, the moments and a few reused terms are stored in fresh kernel variables
+# (expr_init, as a Taichi assignment does), so that the trees they head are emitted once; sums stay
+# expressions (storing them too made the strips ~5% slower).
 # ``_is_taichi_function = False`` tells Taichi that calling them from a kernel is intended (no warning; Taichi
 # checks only that the attribute exists).
 
@@ -138,6 +140,46 @@ def incomplete_moments(j0, j1, fa, fb, ua, ub, ixx, order: int):
         pa = _stored(pa * ua)
         pb = _stored(pb * ub)
     return moments
+
+
+@_compile_time
+def strip_algebra(moments, m, ey, ixx, ixy, iyy, vx, vy, sxx, sxy, syy, tr, kyy, y, h, px, py):
+    """The five strip integrals of strip_integrals from the moments J_k, as polynomial algebra in u run while
+    the kernel compiles (plain Python: its lists never become kernel variables, so structural zeros stay
+    Python zeros and emit nothing). kyy = ∂²ρ/∂y² = (Σ⁻¹Σ̇Σ⁻¹)yy."""
+    wx = [0.0, ixx]
+    wy = [_stored((iyy - ixy * ixy / ixx) * ey), ixy]
+    wy2 = pmul(wy, wy)
+    h1 = pscale(-1.0, wy)
+    h2 = padd(wy2, [-iyy])
+    h3 = padd(pscale(-1.0, pmul(wy2, wy)), pscale(3.0 * iyy, wy))
+    h4 = padd(pmul(wy2, wy2), pscale(-6.0 * iyy, wy2), [3.0 * iyy * iyy])
+    xpoly = [m, 1.0]
+    dx = [_stored(m - px), 1.0]
+    dy = _stored(y - py)
+    r2 = padd(pmul(dx, dx), [dy * dy])
+    rho = padd(pscale(0.5 * sxx, pmul(wx, wx)), pscale(sxy, pmul(wx, wy)), pscale(0.5 * syy, wy2),
+               [-0.5 * tr], pscale(vx, wx), pscale(vy, wy))
+    ux = padd(pscale(sxx, wx), pscale(sxy, wy), [vx])  # μ̇ + Σ̇w
+    uy = padd(pscale(sxy, wx), pscale(syy, wy), [vy])
+    ry = padd(pscale(ixy, ux), pscale(iyy, uy))  # ∂ρ/∂y
+    c3 = h * h * h / 24.0
+    c5 = h * h * h * h * h / 1920.0
+    # s, ∂_y s, ..., ∂_y⁴ s for s = 1, x, y, ‖q − p‖², ‖q − p‖²ρ; only the non-zero terms are written
+    mass = pdot(padd([h], pscale(c3, h2), pscale(c5, h4)), moments)
+    fx = pdot(padd(pscale(h, xpoly), pscale(c3, pmul(xpoly, h2)), pscale(c5, pmul(xpoly, h4))), moments)
+    fy = y * mass + pdot(padd(pscale(2.0 * c3, h1), pscale(4.0 * c5, h3)), moments)
+    coverage = pdot(padd(pscale(h, r2), pscale(c3, padd(pmul(r2, h2), pscale(4.0 * dy, h1), [2.0])),
+                         pscale(c5, padd(pmul(r2, h4), pscale(8.0 * dy, h3), pscale(12.0, h2)))), moments)
+    s0 = pmul(r2, rho)
+    s1 = padd(pmul(r2, ry), pscale(2.0 * dy, rho))
+    s2 = padd(pscale(2.0, rho), pscale(kyy, r2), pscale(4.0 * dy, ry))
+    s3 = padd(pscale(6.0, ry), [6.0 * dy * kyy])
+    term3 = padd(pmul(s0, h2), pscale(2.0, pmul(s1, h1)), s2)
+    term5 = padd(pmul(s0, h4), pscale(4.0, pmul(s1, h3)), pscale(6.0, pmul(s2, h2)), pscale(4.0, pmul(s3, h1)),
+                 [12.0 * kyy])
+    rate = h * pdot(s0, moments) + c3 * pdot(term3, moments) + c5 * pdot(term5, moments)
+    return mass, fx, fy, coverage, rate
 
 
 def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dict:
@@ -898,39 +940,8 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
         moments = incomplete_moments(ti.sqrt(0.5 * 3.141592653589793 / ixx) * d, (fa - fb) / ixx, fa, fb, ua, ub,
                                      ixx, 8)
         vx, vy, sxx, sxy, syy, tr = g[o + 6], g[o + 7], g[o + 8], g[o + 9], g[o + 10], g[o + 11]
-        wx = [0.0, ixx]
-        wy = [(iyy - ixy * ixy / ixx) * ey, ixy]
-        wy2 = pmul(wy, wy)
-        h1 = pscale(-1.0, wy)
-        h2 = padd(wy2, [-iyy])
-        h3 = padd(pscale(-1.0, pmul(wy2, wy)), pscale(3.0 * iyy, wy))
-        h4 = padd(pmul(wy2, wy2), pscale(-6.0 * iyy, wy2), [3.0 * iyy * iyy])
-        xpoly = [m, 1.0]
-        dx = [m - px, 1.0]
-        dy = y - py
-        r2 = padd(pmul(dx, dx), [dy * dy])
-        rho = padd(pscale(0.5 * sxx, pmul(wx, wx)), pscale(sxy, pmul(wx, wy)), pscale(0.5 * syy, wy2),
-                   [-0.5 * tr], pscale(vx, wx), pscale(vy, wy))
-        ux = padd(pscale(sxx, wx), pscale(sxy, wy), [vx])  # μ̇ + Σ̇w
-        uy = padd(pscale(sxy, wx), pscale(syy, wy), [vy])
-        ry = padd(pscale(ixy, ux), pscale(iyy, uy))  # ∂ρ/∂y
-        kyy = g[o + 14]  # ∂²ρ/∂y² = (Σ⁻¹Σ̇Σ⁻¹)yy
-        c3 = h * h * h / 24.0
-        c5 = h * h * h * h * h / 1920.0
-        # s, ∂_y s, ..., ∂_y⁴ s for s = 1, x, y, ‖q − p‖², ‖q − p‖²ρ; only the non-zero terms are written
-        mass = pdot(padd([h], pscale(c3, h2), pscale(c5, h4)), moments)
-        fx = pdot(padd(pscale(h, xpoly), pscale(c3, pmul(xpoly, h2)), pscale(c5, pmul(xpoly, h4))), moments)
-        fy = y * mass + pdot(padd(pscale(2.0 * c3, h1), pscale(4.0 * c5, h3)), moments)
-        coverage = pdot(padd(pscale(h, r2), pscale(c3, padd(pmul(r2, h2), pscale(4.0 * dy, h1), [2.0])),
-                             pscale(c5, padd(pmul(r2, h4), pscale(8.0 * dy, h3), pscale(12.0, h2)))), moments)
-        s0 = pmul(r2, rho)
-        s1 = padd(pmul(r2, ry), pscale(2.0 * dy, rho))
-        s2 = padd(pscale(2.0, rho), pscale(kyy, r2), pscale(4.0 * dy, ry))
-        s3 = padd(pscale(6.0, ry), [6.0 * dy * kyy])
-        term3 = padd(pmul(s0, h2), pscale(2.0, pmul(s1, h1)), s2)
-        term5 = padd(pmul(s0, h4), pscale(4.0, pmul(s1, h3)), pscale(6.0, pmul(s2, h2)), pscale(4.0, pmul(s3, h1)),
-                     [12.0 * kyy])
-        rate = h * pdot(s0, moments) + c3 * pdot(term3, moments) + c5 * pdot(term5, moments)
+        mass, fx, fy, coverage, rate = strip_algebra(moments, m, ey, ixx, ixy, iyy, vx, vy, sxx, sxy, syy, tr,
+                                                     g[o + 14], y, h, px, py)
         return ti.Vector([mass, fx, fy, coverage, rate], dt=real)
 
     @ti.func
