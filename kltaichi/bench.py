@@ -440,8 +440,8 @@ def bench_thesis(names, repeats: int, out=sys.stdout):
     used = backend.current()
     print(f"kltaichi bench thesis: `kltaichi run SCENARIO --no-video --no-figures` in a fresh process, arch="
           f"{used.arch}; median of {repeats} runs after a warm-up", file=out)
-    print(f"{'scenario':<24} {'rule':<9} {'wall s':>7} {'loop s':>7} {'ms/step':>8} {'H_end':>10} {'D_end':>11}",
-          file=out)
+    print(f"{'scenario':<24} {'rule':<9} {'wall s':>7} {'loop s':>7} {'first s':>7} {'ms/step':>8} "
+          f"{'later ms':>8} {'H_end':>10} {'D_end':>11}", file=out)
     rules = ("subpixel", "midpoint")
     with tempfile.TemporaryDirectory() as tmp:
         for name, path in zip(names, paths):
@@ -458,14 +458,16 @@ def bench_thesis(names, repeats: int, out=sys.stdout):
                         raise RuntimeError(f"kltaichi run {name} failed: {done.stderr.strip()[-400:]}")
                     summary = json.loads((target / "summary.json").read_text())
                     if rep > 0:  # the first run of each rule is the warm-up
-                        runs[rule].append((wall, summary["wall_s"], summary["ms_per_step"], summary["H"], summary["D"]))
+                        runs[rule].append((wall, summary["wall_s"], summary.get("first_step_s", float("nan")),
+                                           summary["ms_per_step"], summary.get("ms_per_later_step", float("nan")),
+                                           summary["H"], summary["D"]))
             medians = {}
             for rule in rules:
-                wall, loop, ms = (statistics.median(r[i] for r in runs[rule]) for i in range(3))
+                wall, loop, first, ms, later = (statistics.median(r[i] for r in runs[rule]) for i in range(5))
                 medians[rule] = wall, loop
-                H, D = runs[rule][-1][3:]
-                print(f"{Path(path).stem:<24} {rule:<9} {wall:>7.2f} {loop:>7.2f} {ms:>8.2f} {H:>10.5g} {D:>11.5g}",
-                      file=out)
+                H, D = runs[rule][-1][5:]
+                print(f"{Path(path).stem:<24} {rule:<9} {wall:>7.2f} {loop:>7.2f} {first:>7.2f} {ms:>8.2f} "
+                      f"{later:>8.2f} {H:>10.5g} {D:>11.5g}", file=out)
             (ws, ls), (wm, lm) = medians["subpixel"], medians["midpoint"]
             print(f"{Path(path).stem:<24} sub-pixel / midpoint: wall {ws / wm:.3f}×, loop {ls / lm:.3f}×", file=out)
 

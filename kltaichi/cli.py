@@ -190,7 +190,9 @@ def _summary_table(summary: dict) -> str:
         ("min distance between agents", f"{summary['min_pair_distance']:.4g}"),
         ("arch / precision / quadrature", f"{summary['arch']} / {summary['precision']} / "
                                            f"{summary.get('quadrature', 'midpoint')}"),
-        ("wall time", f"{summary['wall_s']:.2f} s, {summary['ms_per_step']:.2f} ms per step"),
+        ("wall time", f"{summary['wall_s']:.2f} s, {summary['ms_per_step']:.2f} ms per step"
+                      + (f" (first step {summary['first_step_s']:.2f} s with the kernel builds, then "
+                         f"{summary['ms_per_later_step']:.2f} ms)" if "ms_per_later_step" in summary else "")),
         ("per step: " + " / ".join(_SPLIT_NAMES.get(k, k) for k in summary["split_ms_per_step"]),
          " / ".join(f"{v:.2f}" for v in summary["split_ms_per_step"].values()) + " ms"),
     ]

@@ -425,6 +425,7 @@ class _Loop:
         self.rng = np.random.default_rng([scenario.agents.seed, 1])
         self.overflow = 0  # candidate agents the sub-pixel rule dropped (cells smaller than a pixel)
         self.host = 0.0
+        self.first_step_s: float | None = None  # wall time of this process's first step (see step)
         #: The robots' side (radius, filter, unicycles, noise; docs/model.md §9), None for the thesis's points.
         self.fleet = Fleet(scenario) if scenario.robots is not None or scenario.safety is not None else None
         self.filter_time = 0.0
@@ -537,7 +538,16 @@ class _Loop:
 
     def step(self, k: int, state: np.ndarray):
         """(row, next state, divergence reason or None) at step k from the state (positions, or the robots'
-        state [n, 2 or 3], see :class:`kltaichi.robots.Fleet`)."""
+        state [n, 2 or 3], see :class:`kltaichi.robots.Fleet`). The first call's wall time is kept in
+        ``first_step_s``: it includes building the kernels (once per process), which later steps do not pay."""
+        if self.first_step_s is not None:
+            return self._step(k, state)
+        t0 = time.perf_counter()
+        out = self._step(k, state)
+        self.first_step_s = time.perf_counter() - t0
+        return out
+
+    def _step(self, k: int, state: np.ndarray):
         if self._pending is not None and self._pending[0] == k:  # a sub-step towards this step diverged
             return None, None, self._pending[1]
         t = k * self.scenario.time.dt
@@ -614,6 +624,10 @@ def _info(loop: _Loop, wall: float, rows: int, grid_time: dict, status: str, div
             "quadrature": getattr(loop.grid, "quadrature", loop.scenario.workspace.quadrature),
             "quadrature_overflow": loop.overflow, "wall_s": wall, "ms_per_step": 1e3 * wall / max(rows, 1),
             "split_ms_per_step": split, "versions": record.versions()}
+    if loop.first_step_s is not None:  # this process's first step, kernel builds included
+        info["first_step_s"] = loop.first_step_s
+        if rows > 1:
+            info["ms_per_later_step"] = 1e3 * max(wall - loop.first_step_s, 0.0) / (rows - 1)
     if diverged is not None:
         info["diverged_step"], info["diverged_reason"] = diverged
     return info

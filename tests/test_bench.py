@@ -97,8 +97,8 @@ def test_bench_thesis_runs(tmp_path):
     rows = [line.split() for line in res.stdout.splitlines() if line.startswith("small_multi")]
     assert [r[1] for r in rows[:2]] == ["subpixel", "midpoint"]
     for r in rows[:2]:
-        wall, loop, ms = map(float, r[2:5])
-        assert wall > loop > 0 and ms > 0
+        wall, loop, first, ms, later = map(float, r[2:7])
+        assert wall > loop > first > 0 and ms > later > 0  # the first step (kernel builds) costs most
     assert "sub-pixel / midpoint: wall" in " ".join(rows[2])
     bad = subprocess.run([sys.executable, "-m", "kltaichi.bench", "thesis", "--scenarios", "no_such_scenario"],
                          capture_output=True, text=True, timeout=600)

@@ -97,6 +97,11 @@ def test_streamed_record_equals_the_in_memory_run(reference):
     summary = json.loads((directory / "summary.json").read_text())
     assert summary["status"] == "finished" and summary["steps"] == 150
     assert summary["J"] == memory.summary()["J"]
+    # the first step's time (kernel builds) and the later steps' rate add up to the wall time
+    assert 0 < summary["first_step_s"] < summary["wall_s"]
+    rows = 151
+    later = summary["first_step_s"] + (rows - 1) * 1e-3 * summary["ms_per_later_step"]
+    assert later == pytest.approx(summary["wall_s"], rel=1e-9)
     with h5py.File(directory / "trajectory.h5", "r") as f:
         assert f.attrs["format"] == "kltaichi-record" and f.attrs["rows"] == 151
         assert f["positions"].chunks[0] >= 1 and f["positions"].maxshape == (None, 8, 2)
