@@ -623,6 +623,8 @@ def _check_method_choice(grid, integrate, states, picks, out, repeats: int = 3) 
 
 def _targets_cases(res: int):
     """The cases of ``bench targets``: (name, target density or None for the Gaussian, obstacles or None)."""
+    from pathlib import Path
+
     from .obstacles import Obstacles, disc, polygon
     from .scenario import load_density_image
     from .targets import ImageTarget, MixtureTarget, StaticTarget, covariance
@@ -634,7 +636,7 @@ def _targets_cases(res: int):
     shelves = [polygon([(x, y), (x + 30, y), (x + 30, y + 6), (x, y + 6)]) for x in (15, 60, 105)
                for y in (35, 65, 95, 125)] + [disc((75, 15), 6.0)]
     obstacles = Obstacles(shelves, (EXTENT[1] - EXTENT[0]) / res)
-    root = __import__("pathlib").Path(__file__).resolve().parents[1] / "scenarios" / "data" / "letter_k.png"
+    root = Path(__file__).resolve().parents[1] / "scenarios" / "data" / "letter_k.png"
     cases = [("one Gaussian", None, None)]
     cases += [(f"mixture of {k}", MixtureTarget(tuple(weights[:k]), tuple(comps[:k])).density(0.0), None)
               for k in (2, 4, 8, 16)]
@@ -663,12 +665,9 @@ def bench_targets(size, repeats: int, out=sys.stdout):
             grids[key] = VoronoiGrid(EXTENT, res, obstacles=obstacles)
     base = rng.multivariate_normal(MEAN, COV, n)
     base = np.clip(base, 1.0, 149.0)
-    for _, _, obstacles in cases:
-        if obstacles is not None:
-            inside = obstacles.contains(base)
+    for grid in grids.values():  # agents start in free space
+        while grid.obstacles is not None and np.any(inside := grid.obstacles.contains(base)):
             base[inside] = rng.uniform(1, 149, (int(inside.sum()), 2))
-            while np.any(inside := obstacles.contains(base)):
-                base[inside] = rng.uniform(1, 149, (int(inside.sum()), 2))
     times = {name: [] for name, _, _ in cases}
     for r in range(repeats + 1):
         p = base + rng.normal(0, 0.01, base.shape)

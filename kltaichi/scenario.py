@@ -1138,10 +1138,9 @@ def scenario_from_dict(data: dict, name: str = "scenario", base: Path | None = N
                         output=output, description=description, geometry=geometry, robots=robots, safety=safety,
                         obstacles=obstacles)
     _check_obstacles(scenario)
-    if obstacles and agents.positions is None:
-        scenario.initial_positions()  # a region the obstacles cover is refused here, with one line
-    if robots is not None and robots.radius > 0 and agents.positions is None:
-        scenario.initial_positions()  # a placement that cannot fit the robots is refused here, with one line
+    if agents.positions is None and (obstacles or (robots is not None and robots.radius > 0)):
+        # a region the obstacles cover, or a placement that cannot fit the robots, is refused here, with one line
+        scenario.initial_positions()
     return scenario
 
 

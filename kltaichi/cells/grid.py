@@ -226,7 +226,8 @@ class VoronoiGrid(LabellingMixin, MethodChoiceMixin):
             if mean is None or cov is None:
                 raise GridInputError("integrate needs the target: mean and cov, or density=")
             density = gaussian_parameters(mean, cov, mean_rate, cov_rate)
-        if getattr(density, "kind", None) == "image" and max(density.params[2], density.params[3]) * 0.5 * self.h > 1.0:
+        image = getattr(density, "kind", None) == "image"
+        if image and max(density.params[2], density.params[3]) * 0.5 * self.h > 1.0:
             raise GridInputError(f"the image target's texels (1/{max(density.params[2], density.params[3]):.3g} wide) "
                                  f"are smaller than half a pixel (h = {self.h:.3g}); use a coarser image or a finer "
                                  f"grid")  # the kernels split a pixel at no more than two texel lines per axis
@@ -259,8 +260,7 @@ class VoronoiGrid(LabellingMixin, MethodChoiceMixin):
         ti.sync()
         t1 = time.perf_counter()
 
-        k = reduction_kernels(self.backend.real, image=getattr(density, "kind", None) == "image",
-                              obstacles=self.obstacles is not None)
+        k = reduction_kernels(self.backend.real, image=image, obstacles=self.obstacles is not None)
         self._stamp += 1
         shared = (self._labels[self._cur], kpos, g, self._sums, self._stamps, self._count, self._rows, self._cell_r2,
                   self._neighbour2, self._stamp, self._rows_per_block, n, self.nx, self.ny, self.extent[0],

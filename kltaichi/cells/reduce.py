@@ -63,6 +63,7 @@ def _erfcx_table(ti, real):
         _ERFCX_TABLES[real] = table
     return _ERFCX_TABLES[real]
 
+
 # Polynomials in u for strip_integrals: lists of coefficients, lowest degree first, each a Taichi value or a
 # Python number. The helpers below are plain Python that runs while Taichi builds the kernel (macros, in effect):
 # they emit only the products and sums of non-zero terms, and cost the compiler far less than the same algebra
@@ -144,9 +145,9 @@ def incomplete_moments(j0, j1, fa, fb, ua, ub, ixx, order: int):
 
 @_compile_time
 def strip_algebra(moments, m, ey, ixx, ixy, iyy, vx, vy, sxx, sxy, syy, tr, kyy, y, h, px, py):
-    """The five strip integrals of strip_integrals from the moments J_k, as polynomial algebra in u run while
-    the kernel compiles (plain Python: its lists never become kernel variables, so structural zeros stay
-    Python zeros and emit nothing). kyy = ∂²ρ/∂y² = (Σ⁻¹Σ̇Σ⁻¹)yy."""
+    """The five strip integrals of strip_integrals (docs/model.md §2.1) from the moments J_k, as polynomial
+    algebra in u run while the kernel compiles (plain Python: its lists never become kernel variables, so
+    structural zeros stay Python zeros and emit nothing). kyy = ∂²ρ/∂y² = (Σ⁻¹Σ̇Σ⁻¹)yy."""
     wx = [0.0, ixx]
     wy = [_stored((iyy - ixy * ixy / ixx) * ey), ixy]
     wy2 = pmul(wy, wy)
@@ -457,27 +458,22 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
             uy = vy + sxy * wx + syy * wy
             rx = axx * ux + axy * uy
             ry = axy * ux + ayy * uy
-            jet += f * ti.Vector([1.0, -wx, -wy, hxx, hxy, hyy,
-                                  -wx * wx * wx + 3.0 * axx * wx,
-                                  -wx * wx * wy + axx * wy + 2.0 * axy * wx,
-                                  -wx * wy * wy + ayy * wx + 2.0 * axy * wy,
-                                  -wy * wy * wy + 3.0 * ayy * wy,
-                                  rho, rx - rho * wx, ry - rho * wy,
-                                  g[o + 12] - 2.0 * rx * wx + rho * hxx,
-                                  g[o + 13] - rx * wy - ry * wx + rho * hxy,
-                                  g[o + 14] - 2.0 * ry * wy + rho * hyy, 0.0,
-                                  0.0, 0.0, 0.0, 0.0], dt=real)
-            # third derivatives of ψ = ρφ (ρ is quadratic, ∂³ρ = 0), with K = ∇²ρ:
+            kxx, kxy, kyy = g[o + 12], g[o + 13], g[o + 14]  # K = ∇²ρ
+            # ∂³φ/φ, and the third derivatives of ψ = ρφ (ρ is quadratic, ∂³ρ = 0):
             # ψ_ijk = Σ_cyc K_ij φ_k + Σ_cyc ρ_i φ_jk + ρ φ_ijk
-            kxx, kxy, kyy = g[o + 12], g[o + 13], g[o + 14]
             pxxx = -wx * wx * wx + 3.0 * axx * wx
             pxxy = -wx * wx * wy + axx * wy + 2.0 * axy * wx
             pxyy = -wx * wy * wy + ayy * wx + 2.0 * axy * wy
             pyyy = -wy * wy * wy + 3.0 * ayy * wy
-            jet[17] += f * (-3.0 * kxx * wx + 3.0 * rx * hxx + rho * pxxx)
-            jet[18] += f * (-(kxx * wy + 2.0 * kxy * wx) + ry * hxx + 2.0 * rx * hxy + rho * pxxy)
-            jet[19] += f * (-(kyy * wx + 2.0 * kxy * wy) + rx * hyy + 2.0 * ry * hxy + rho * pxyy)
-            jet[20] += f * (-3.0 * kyy * wy + 3.0 * ry * hyy + rho * pyyy)
+            jet += f * ti.Vector([1.0, -wx, -wy, hxx, hxy, hyy, pxxx, pxxy, pxyy, pyyy,
+                                  rho, rx - rho * wx, ry - rho * wy,
+                                  kxx - 2.0 * rx * wx + rho * hxx,
+                                  kxy - rx * wy - ry * wx + rho * hxy,
+                                  kyy - 2.0 * ry * wy + rho * hyy, 0.0,
+                                  -3.0 * kxx * wx + 3.0 * rx * hxx + rho * pxxx,
+                                  -(kxx * wy + 2.0 * kxy * wx) + ry * hxx + 2.0 * rx * hxy + rho * pxxy,
+                                  -(kyy * wx + 2.0 * kxy * wy) + rx * hyy + 2.0 * ry * hxy + rho * pxyy,
+                                  -3.0 * kyy * wy + 3.0 * ry * hyy + rho * pyyy], dt=real)
             jet[16] = ti.max(jet[16], h * h * (wx * wx + wy * wy + axx + ayy))
         return jet
 
@@ -540,7 +536,8 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
     @ti.func
     def centroid_polygon(g: ti.template(), raw: ti.template(), x: real, y: real, px: real, py: real):
         """The five integrals over the polygon with raw moment sums ``raw`` (about the pixel centre (x, y)),
-        expanded about its centroid from its area, central second and third moments (:func:`target_region`)."""
+        expanded about its centroid from its area, central second and third moments (:func:`target_region`,
+        docs/model.md §2.1)."""
         a2 = raw[0]
         area = 0.5 * a2
         ccx = raw[1] / (3.0 * a2)
@@ -740,11 +737,10 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
                             ti.atomic_add(overflow[0], 1)
         jet = ti.Vector([0.0] * 21, dt=real)
         general = nc > 1 or ol >= 0  # clip every candidate's polygon (below)
+        two = False  # one boundary line: both polygons in one streamed pass over the square's edges
         if ti.static(not IMAGE_CODE):
             if general:
                 jet = mixture_jet(g, x, y, h)
-        two = False  # one boundary line: both polygons in one streamed pass over the square's edges
-        if ti.static(not IMAGE_CODE):
             two = nc == 2 and ol < 0
         if two:
             general = False
@@ -1154,17 +1150,15 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
                     if strip_start >= 0 and col_prev == lab and col_here == lab:
                         # inside an open strip: skip every pixel whose right-hand column is lab's too (its
                         # 3×3 window is then uniform, it starts no run and meets no other label below)
-                        # (Taichi's and/or read every operand: at the row's end the column index is clamped)
-                        if ti.static(OBSTACLE_CODE):
-                            while i + 1 < nx and labels[row + ti.min(i + 1, nx - 1)] == lab \
-                                    and labels[row - nx + ti.min(i + 1, nx - 1)] == lab \
-                                    and labels[row + nx + ti.min(i + 1, nx - 1)] == lab and ostatus[row + i] == -1:
-                                i += 1
-                        else:
-                            while i + 1 < nx and labels[row + ti.min(i + 1, nx - 1)] == lab \
-                                    and labels[row - nx + ti.min(i + 1, nx - 1)] == lab \
-                                    and labels[row + nx + ti.min(i + 1, nx - 1)] == lab:
-                                i += 1
+                        # (the reads sit inside the loop: Taichi's and/or evaluate every operand)
+                        while i + 1 < nx:
+                            nxt = row + i + 1
+                            if labels[nxt] != lab or labels[nxt - nx] != lab or labels[nxt + nx] != lab:
+                                break
+                            if ti.static(OBSTACLE_CODE):
+                                if ostatus[row + i] != -1:
+                                    break
+                            i += 1
                     c = -1
                     uncut = False
                     if i < nx:
