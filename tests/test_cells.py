@@ -902,3 +902,40 @@ def test_kernel_compile_errors_still_name_the_source_line():
         calls_broken()
     text = str(info.value)
     assert "test_cells.py" in text and "undefined_name" in text and "line" in text
+
+
+@pytest.mark.engine
+@pytest.mark.parametrize("quadrature", QUADRATURES)
+@pytest.mark.parametrize("labelling", ["jfa", "brute"])
+def test_fast_launch_gives_taichi_calls_results(labelling, quadrature):
+    """The engine's kernels are called through kltaichi.backend.Launcher, which reuses the compiled
+    kernel and sets the arguments itself after each signature's first call: bit for bit what Taichi's own
+    call gives, over calls whose array sizes and scalars change."""
+    from kltaichi.backend import Launcher
+    from kltaichi.cells import labelling as labelling_stage
+    from kltaichi.cells import reduce as reduce_stage
+
+    runs = {}
+    for mode in ("fast", "taichi"):
+        saved = []
+        if mode == "taichi":  # every kernel called through Taichi's own __call__
+            for table in (*labelling_stage._KERNELS.values(), *reduce_stage._KERNELS.values()):
+                for name, k in table.items():
+                    saved.append((table, name, k))
+                    table[name] = k.kernel
+        try:
+            out = []
+            for res, n in ((128, 40), (96, 7), (128, 40)):
+                grid = VoronoiGrid(EXTENT, res, labelling=labelling, quadrature=quadrature)
+                p = make_agents("clustered", n, res, seed_of("launcher-agents", res, n))
+                for step in range(3):  # small moves: warm starts too
+                    out.append(grid.integrate(np.clip(p + 0.01 * step, 0.0, 150.0), MEAN, COV, MEAN_RATE, COV_RATE))
+            runs[mode] = out
+        finally:
+            for table, name, k in saved:
+                table[name] = k
+    launchers = [k for t in (*labelling_stage._KERNELS.values(), *reduce_stage._KERNELS.values()) for k in t.values()]
+    assert all(isinstance(k, Launcher) for k in launchers)
+    assert any(entry for k in launchers for entry in k._cache.values())  # the fast path ran
+    for fast, slow in zip(runs["fast"], runs["taichi"]):
+        assert_bit_identical(fast, slow)

@@ -172,7 +172,6 @@ class VoronoiGrid(LabellingMixin, MethodChoiceMixin):
         self._neighbour2 = ti.ndarray(real, n)
         self._neighbour2.from_numpy(np.full(n, _BIG[self._real_np], dtype=self._real_np))
         self._out = np.zeros(9 * n, dtype=self._real_np)
-        self._cut_count = ti.ndarray(ti.i32, self._nblocks)  # listed pixels per block
         self._labelled_n = 0  # agents in the current label image (0: none)
         self._labelled_positions = None  # and where they were
         self._nbr = ti.ndarray(ti.i32, NEIGHBOUR_SLOTS * n)  # per-agent neighbour lists for the repair sweep
@@ -271,7 +270,7 @@ class VoronoiGrid(LabellingMixin, MethodChoiceMixin):
         else:
             if self._cuts is None:
                 self._cuts = ti.ndarray(ti.i32, self.nx * self.ny)
-            k["subpixel_integrals"](*shared, self._cuts, self._cut_count, self._lids, self._rivals,
+            k["subpixel_integrals"](*shared, self._cuts, self._lids, self._rivals,
                                     *buckets, self._overflow, self._out, self._nblocks, *self._obstacle_args)
             overflow = int(self._overflow[0])
         ti.sync()

@@ -16,6 +16,7 @@ import math
 
 import numpy as np
 
+from .. import backend
 from .choice import REPAIR_NS
 from .common import kernel_types
 
@@ -550,6 +551,7 @@ def labelling_kernels(real) -> dict:
                    fill_labels=fill_labels, seed_keys=seed_keys,
                    merge_seeds=merge_seeds, clear_keys=clear_keys, jfa_pass=jfa_pass, brute_labels=brute_labels,
                    find_neighbours=find_neighbours, repair_labels=repair_labels, adopt_seeds=adopt_seeds)
+    kernels = {name: backend.Launcher(k) for name, k in kernels.items()}
     _KERNELS[real] = kernels
     return kernels
 

@@ -2,7 +2,7 @@
 
 * **midpoint** (:func:`reduce_blocks`): each pixel wholly to the agent nearest its centre, φ_d at the
   centre (an exact row recurrence instead of an exp() per pixel);
-* **sub-pixel** (:func:`reduce_subpixel_blocks`, then :func:`cut_blocks`): pixels that lie wholly in one
+* **sub-pixel** (:func:`subpixel_block`, then :func:`cut_block`): pixels that lie wholly in one
   cell (proved by a uniform 3×3 neighbourhood, or by the candidate test of :func:`has_rival`) are
   integrated a row strip at a time, exactly along the row (incomplete Gaussian moments from erfc) and to
   O(h⁶) across it (:func:`strip_integrals`); a pixel a cell boundary cuts is clipped into one convex
@@ -18,6 +18,7 @@ float atomics are involved, so the output is bit-identical for a fixed input, wh
 
 import numpy as np
 
+from .. import backend
 from .common import CHUNK, COMPONENTS, IMAGE, TARGET_PARAMETERS, TEXTURE, kernel_types
 
 #: Longest rival list kept per agent (see rival_lists_body); a cell with more rivals (a large cell among many
@@ -195,6 +196,10 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
     if key in _KERNELS:
         return _KERNELS[key]
     IMAGE_CODE, OBSTACLE_CODE = bool(image), bool(obstacles)
+    # On the CPU the loops over the n cells (rival lists, combining the blocks) run in the launching thread:
+    # each parallel loop costs a dispatch to the thread pool (about 0.1 ms here, even when empty), more than
+    # these loops' work up to 10⁴ agents. On a GPU they stay parallel (one thread per cell).
+    SERIAL_CELL_LOOPS = backend.current().arch == "cpu"
     t = kernel_types(real)
     ti, ivec, rvec, big, tiny, dist2, bucket_span = t.ti, t.ivec, t.rvec, t.big, t.tiny, t.dist2, t.bucket_span
     erfcx_pieces = _erfcx_table(ti, real)
@@ -263,6 +268,7 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
         vx, vy, sxx, sxy, syy, tr = g[o + 6], g[o + 7], g[o + 8], g[o + 9], g[o + 10], g[o + 11]
         area = h * h
         ratio_step = ti.exp(-ixx * h * h)
+        ti.loop_config(block_dim=1)  # threads take one block at a time (see subpixel_integrals)
         for b in range(nblocks):
             for j in range(b * rows_per_block, ti.min((b + 1) * rows_per_block, ny)):
                 row = j * nx
@@ -1112,12 +1118,13 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
         return lab
 
     @ti.func
-    def reduce_subpixel_blocks_body(labels: ti.template(), pos: ti.template(), g: ti.template(), sums: ti.template(), stamps: ti.template(), count: ti.template(), rows: ti.template(),
-                               neighbour2: ti.template(), stamp: ti.i32, rows_per_block: ti.i32, n: ti.i32,
-                               nx: ti.i32, ny: ti.i32, x0: real, y0: real, h: real, cuts: ti.template(), cut_count: ti.template(),
-                               lids: ti.template(), rivals: ti.template(), bstart: ti.template(),
-                               bids: ti.template(), nbx: ti.i32, nby: ti.i32, bx0: real, by0: real, bside: real,
-                               ostatus: ti.template(), olists: ti.template(), ostart: ti.template(), overt: ti.template(), ofree: ti.template(), obstacles: ti.i32):
+    def subpixel_block(labels: ti.template(), pos: ti.template(), g: ti.template(), sums: ti.template(),
+                       stamps: ti.template(), count: ti.template(), rows: ti.template(),
+                       neighbour2: ti.template(), stamp: ti.i32, rows_per_block: ti.i32, n: ti.i32,
+                       nx: ti.i32, ny: ti.i32, x0: real, y0: real, h: real, cuts: ti.template(),
+                       lids: ti.template(), rivals: ti.template(), bstart: ti.template(),
+                       bids: ti.template(), nbx: ti.i32, nby: ti.i32, bx0: real, by0: real, bside: real,
+                       ostatus: ti.template(), b: ti.i32) -> ti.i32:
         """Per-cell sums of φ_d, qφ_d, ‖q−p_i‖²φ_d, ‖q−p_i‖²∂φ_d/∂t (eqs. 4.7, 4.8, 4.33, 4.34–4.35) by the
         sub-pixel rule (docs/model.md §2.1). With obstacles (docs/model.md §8) a pixel they cover wholly adds
         nothing and one they cover in part is listed for the cut pass.
@@ -1126,135 +1133,133 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
         holds the nine centres, whose hull covers the pixel); so is any other pixel (a border pixel, or one
         next to a boundary) that :func:`has_rival` clears. Each row's consecutive uncut pixels form a strip
         integrated at once by :func:`strip_integrals`; the pixels a boundary does cut are listed for
-        :func:`cut_blocks`. Pixel counts, run counts and neighbour distances
+        :func:`cut_block`. Pixel counts, run counts and neighbour distances
         are those of the labels, as in the midpoint kernel.
         """
-        nblocks = (ny + rows_per_block - 1) // rows_per_block
-        for b in range(nblocks):
-            ncut = 0
-            for j in range(b * rows_per_block, ti.min((b + 1) * rows_per_block, ny)):
-                row = j * nx
-                y = y0 + (j + 0.5) * h
-                lab = labels[row]
-                run_start = 0
-                acc = ti.Vector([0.0, 0.0, 0.0, 0.0, 0.0], dt=real)
-                seen_a, seen_c = -1, -1
-                inner_row = 0 < j < ny - 1
-                # sliding 3×3 window: column_label(k) is the label of column k of rows j−1..j+1 when the
-                # three agree, else −1 (also off the grid and on the border rows)
-                col_prev = -1
-                col_here = column_label(labels, row, nx, 0, inner_row)
-                strip_start = -1  # first pixel of the open strip of uncut pixels, −1 when none is open
-                i = 0
-                while i <= nx:  # i = nx: past the row's end, to close the last strip and run
-                    if strip_start >= 0 and col_prev == lab and col_here == lab:
-                        # inside an open strip: skip every pixel whose right-hand column is lab's too (its
-                        # 3×3 window is then uniform, it starts no run and meets no other label below)
-                        # (the reads sit inside the loop: Taichi's and/or evaluate every operand)
-                        while i + 1 < nx:
-                            nxt = row + i + 1
-                            if labels[nxt] != lab or labels[nxt - nx] != lab or labels[nxt + nx] != lab:
+        ncut = 0
+        for j in range(b * rows_per_block, ti.min((b + 1) * rows_per_block, ny)):
+            row = j * nx
+            y = y0 + (j + 0.5) * h
+            lab = labels[row]
+            run_start = 0
+            acc = ti.Vector([0.0, 0.0, 0.0, 0.0, 0.0], dt=real)
+            seen_a, seen_c = -1, -1
+            inner_row = 0 < j < ny - 1
+            # sliding 3×3 window: column_label(k) is the label of column k of rows j−1..j+1 when the
+            # three agree, else −1 (also off the grid and on the border rows)
+            col_prev = -1
+            col_here = column_label(labels, row, nx, 0, inner_row)
+            strip_start = -1  # first pixel of the open strip of uncut pixels, −1 when none is open
+            i = 0
+            while i <= nx:  # i = nx: past the row's end, to close the last strip and run
+                if strip_start >= 0 and col_prev == lab and col_here == lab:
+                    # inside an open strip: skip every pixel whose right-hand column is lab's too (its
+                    # 3×3 window is then uniform, it starts no run and meets no other label below)
+                    # (the reads sit inside the loop: Taichi's and/or evaluate every operand)
+                    while i + 1 < nx:
+                        nxt = row + i + 1
+                        if labels[nxt] != lab or labels[nxt - nx] != lab or labels[nxt + nx] != lab:
+                            break
+                        if ti.static(OBSTACLE_CODE):
+                            if ostatus[row + i] != -1:
                                 break
-                            if ti.static(OBSTACLE_CODE):
-                                if ostatus[row + i] != -1:
-                                    break
-                            i += 1
-                    c = -1
-                    uncut = False
-                    if i < nx:
-                        c = labels[row + i]
-                        col_next = -1
+                        i += 1
+                c = -1
+                uncut = False
+                if i < nx:
+                    c = labels[row + i]
+                    col_next = -1
+                    if i + 1 < nx:
+                        col_next = column_label(labels, row, nx, i + 1, inner_row)
+                    uncut = col_prev == c and col_here == c and col_next == c
+                    col_prev = col_here
+                    col_here = col_next
+                    if not uncut:  # the window does not prove it: look for a cell that reaches the pixel
+                        # a label next to the pixel other than c, tried first (nested ifs: Taichi's
+                        # `and` reads both operands, and the neighbour may lie off the image)
+                        guess = -1
                         if i + 1 < nx:
-                            col_next = column_label(labels, row, nx, i + 1, inner_row)
-                        uncut = col_prev == c and col_here == c and col_next == c
-                        col_prev = col_here
-                        col_here = col_next
-                        if not uncut:  # the window does not prove it: look for a cell that reaches the pixel
-                            # a label next to the pixel other than c, tried first (nested ifs: Taichi's
-                            # `and` reads both operands, and the neighbour may lie off the image)
-                            guess = -1
-                            if i + 1 < nx:
-                                if labels[row + i + 1] != c:
-                                    guess = labels[row + i + 1]
-                            if guess < 0 and i > 0:
-                                if labels[row + i - 1] != c:
-                                    guess = labels[row + i - 1]
-                            if guess < 0 and j + 1 < ny:
-                                if labels[row + nx + i] != c:
-                                    guess = labels[row + nx + i]
-                            if guess < 0 and j > 0:
-                                if labels[row - nx + i] != c:
-                                    guess = labels[row - nx + i]
-                            uncut = has_rival(pos, lids, rivals, bstart, bids, c, guess, x0 + (i + 0.5) * h, y,
-                                              h, nbx, nby, bx0, by0, bside) == 0
-                    blocked = False  # wholly inside an obstacle: no density, neither a strip nor a cut
-                    if ti.static(OBSTACLE_CODE):
-                        if i < nx:
-                            st = ostatus[row + i]
-                            if st != -1:
-                                uncut = False
-                                blocked = st == -2
-                    if strip_start >= 0 and (not uncut or c != lab):  # a strip is one cell's
-                        acc += target_strip(g, x0 + strip_start * h, x0 + i * h, y, h, pos[2 * lab],
-                                               pos[2 * lab + 1])
-                        strip_start = -1
-                    if i == nx:
-                        flush_cell_run(sums, stamps, count, rows, b * n + lab, lab, b, stamp, run_start, nx, acc)
-                    elif c != lab:
-                        flush_cell_run(sums, stamps, count, rows, b * n + lab, lab, b, stamp, run_start, i, acc)
-                        if lab != seen_a or c != seen_c:
-                            note_neighbours(neighbour2, pos, lab, c)
-                            seen_a, seen_c = lab, c
-                        lab = c
-                        run_start = i
-                        acc = ti.Vector([0.0, 0.0, 0.0, 0.0, 0.0], dt=real)
-                    if j > 0 and i < nx:
-                        below = labels[row - nx + i]
-                        if below != c and (below != seen_a or c != seen_c):
-                            note_neighbours(neighbour2, pos, c, below)
-                            seen_a, seen_c = below, c
-                    if uncut:
-                        if strip_start < 0:
-                            strip_start = i
-                    elif i < nx and not blocked:  # for cut_blocks, in this block's own stretch of the list
-                        cuts[b * rows_per_block * nx + ncut] = row + i
-                        ncut += 1
-                    i += 1
-            cut_count[b] = ncut
+                            if labels[row + i + 1] != c:
+                                guess = labels[row + i + 1]
+                        if guess < 0 and i > 0:
+                            if labels[row + i - 1] != c:
+                                guess = labels[row + i - 1]
+                        if guess < 0 and j + 1 < ny:
+                            if labels[row + nx + i] != c:
+                                guess = labels[row + nx + i]
+                        if guess < 0 and j > 0:
+                            if labels[row - nx + i] != c:
+                                guess = labels[row - nx + i]
+                        uncut = has_rival(pos, lids, rivals, bstart, bids, c, guess, x0 + (i + 0.5) * h, y,
+                                          h, nbx, nby, bx0, by0, bside) == 0
+                blocked = False  # wholly inside an obstacle: no density, neither a strip nor a cut
+                if ti.static(OBSTACLE_CODE):
+                    if i < nx:
+                        st = ostatus[row + i]
+                        if st != -1:
+                            uncut = False
+                            blocked = st == -2
+                if strip_start >= 0 and (not uncut or c != lab):  # a strip is one cell's
+                    acc += target_strip(g, x0 + strip_start * h, x0 + i * h, y, h, pos[2 * lab],
+                                           pos[2 * lab + 1])
+                    strip_start = -1
+                if i == nx:
+                    flush_cell_run(sums, stamps, count, rows, b * n + lab, lab, b, stamp, run_start, nx, acc)
+                elif c != lab:
+                    flush_cell_run(sums, stamps, count, rows, b * n + lab, lab, b, stamp, run_start, i, acc)
+                    if lab != seen_a or c != seen_c:
+                        note_neighbours(neighbour2, pos, lab, c)
+                        seen_a, seen_c = lab, c
+                    lab = c
+                    run_start = i
+                    acc = ti.Vector([0.0, 0.0, 0.0, 0.0, 0.0], dt=real)
+                if j > 0 and i < nx:
+                    below = labels[row - nx + i]
+                    if below != c and (below != seen_a or c != seen_c):
+                        note_neighbours(neighbour2, pos, c, below)
+                        seen_a, seen_c = below, c
+                if uncut:
+                    if strip_start < 0:
+                        strip_start = i
+                elif i < nx and not blocked:  # for cut_block, in this block's own stretch of the list
+                    cuts[b * rows_per_block * nx + ncut] = row + i
+                    ncut += 1
+                i += 1
+        return ncut
 
     @ti.func
-    def cut_blocks_body(labels: ti.template(), pos: ti.template(), g: ti.template(), sums: ti.template(), stamps: ti.template(), rows: ti.template(), stamp: ti.i32,
-                   rows_per_block: ti.i32, n: ti.i32, nx: ti.i32, x0: real, y0: real, h: real,
-                   lids: ti.template(), rivals: ti.template(), bstart: ti.template(), bids: ti.template(), nbx: ti.i32,
-                   nby: ti.i32, bx0: real, by0: real, bside: real, overflow: ti.template(),
-                   cuts: ti.template(), cut_count: ti.template(), nblocks: ti.i32, ostatus: ti.template(), olists: ti.template(), ostart: ti.template(), overt: ti.template(), ofree: ti.template(), obstacles: ti.i32):
-        """The second pass of the sub-pixel rule: every pixel that :func:`reduce_subpixel_blocks` listed
-        as possibly cut, block by block in the order listed (so the sums stay deterministic), through
-        :func:`cut_pixel`; one that no boundary crosses gets h²g + (h⁴/24)Δg at its centre. A separate
-        pass keeps the first one's loop small and fast."""
+    def cut_block(labels: ti.template(), pos: ti.template(), g: ti.template(), sums: ti.template(),
+                  stamps: ti.template(), rows: ti.template(), stamp: ti.i32, rows_per_block: ti.i32, n: ti.i32,
+                  nx: ti.i32, x0: real, y0: real, h: real, lids: ti.template(), rivals: ti.template(),
+                  bstart: ti.template(), bids: ti.template(), nbx: ti.i32, nby: ti.i32, bx0: real, by0: real,
+                  bside: real, overflow: ti.template(), cuts: ti.template(), ostatus: ti.template(),
+                  olists: ti.template(), ostart: ti.template(), overt: ti.template(), b: ti.i32, ncut: ti.i32):
+        """The second pass of the sub-pixel rule over block b: the ``ncut`` pixels that :func:`subpixel_block`
+        listed as possibly cut, in the order listed (so the sums stay deterministic), through
+        :func:`cut_pixel`; one that no boundary crosses gets h²g + (h⁴/24)Δg at its centre. Listing them
+        first keeps the row loop small and fast."""
         moment = h * h * h * h / 12.0  # central second moment of the square, per axis
-        for b in range(nblocks):
-            base = b * rows_per_block * nx
-            for s in range(cut_count[b]):
-                k = cuts[base + s]
-                j = k // nx
-                i = k - j * nx
-                x = x0 + (i + 0.5) * h
-                y = y0 + (j + 0.5) * h
-                c = labels[k]
-                ol = -1  # the pixel's entry in the obstacle lists, −1 for a free pixel
-                if ti.static(OBSTACLE_CODE):
-                    ol = ostatus[k]
-                if cut_pixel(g, pos, sums, stamps, rows, lids, rivals, bstart, bids, overflow, stamp, b, n, c, x,
-                             y, h, nbx, nby, bx0, by0, bside, olists, ostart, overt, ol) == 1 and ol < 0:
-                    vals = ti.Vector([0.0, 0.0, 0.0, 0.0, 0.0], dt=real)
-                    if ti.static(not IMAGE_CODE):
-                        vals = target_region(g, h * h, x, y, moment, 0.0, moment, 0.0, 0.0, 0.0, 0.0, pos[2 * c],
-                                             pos[2 * c + 1])
-                    else:
-                        vals = image_rectangle(g, x - 0.5 * h, x + 0.5 * h, y - 0.5 * h, y + 0.5 * h, pos[2 * c],
-                                               pos[2 * c + 1])
-                    add_slot(sums, stamps, b * n + c, stamp, vals)
+        base = b * rows_per_block * nx
+        for s in range(ncut):
+            k = cuts[base + s]
+            j = k // nx
+            i = k - j * nx
+            x = x0 + (i + 0.5) * h
+            y = y0 + (j + 0.5) * h
+            c = labels[k]
+            ol = -1  # the pixel's entry in the obstacle lists, −1 for a free pixel
+            if ti.static(OBSTACLE_CODE):
+                ol = ostatus[k]
+            if cut_pixel(g, pos, sums, stamps, rows, lids, rivals, bstart, bids, overflow, stamp, b, n, c, x,
+                         y, h, nbx, nby, bx0, by0, bside, olists, ostart, overt, ol) == 1 and ol < 0:
+                vals = ti.Vector([0.0, 0.0, 0.0, 0.0, 0.0], dt=real)
+                if ti.static(not IMAGE_CODE):
+                    vals = target_region(g, h * h, x, y, moment, 0.0, moment, 0.0, 0.0, 0.0, 0.0, pos[2 * c],
+                                         pos[2 * c + 1])
+                else:
+                    vals = image_rectangle(g, x - 0.5 * h, x + 0.5 * h, y - 0.5 * h, y + 0.5 * h, pos[2 * c],
+                                           pos[2 * c + 1])
+                add_slot(sums, stamps, b * n + c, stamp, vals)
 
     @ti.func
     def combine_blocks_body(sums: ti.template(), stamps: ti.template(), count: ti.template(), rows: ti.template(), radius2: ti.template(), neighbour2: ti.template(),
@@ -1263,6 +1268,7 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
 
         out[9a + k]: k = 0..4 the five sums, 5 pixel count, 6 run count, 7 max r², 8 min neighbour d².
         """
+        ti.loop_config(serialize=SERIAL_CELL_LOOPS)
         for a in range(n):
             t0, t1, t2, t3, t4 = real(0.0), real(0.0), real(0.0), real(0.0), real(0.0)
             for b in range(rows[2 * a], rows[2 * a + 1] + 1):
@@ -1303,6 +1309,7 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
         ‖q − p_b‖ ≤ ‖q − p_c‖ + √2 h ≤ R_c + √2 h, so ‖p_b − p_c‖ ≤ 2R_c + √2 h. In a centroidal
         tessellation that is the first ring of neighbours (about 6 agents), a shorter scan than the
         buckets around each pixel."""
+        ti.loop_config(serialize=SERIAL_CELL_LOOPS)
         for c in range(n):
             radius = (2.0 * ti.sqrt(cell_r2[c]) + 1.4142135623730951 * h) * (1.0 + 1e-6)
             r2max = radius * radius
@@ -1338,24 +1345,29 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
     @ti.kernel
     def subpixel_integrals(labels: ivec, pos: rvec, g: rvec, sums: rvec, stamps: ivec, count: ivec, rows: ivec,
                            radius2: rvec, neighbour2: rvec, stamp: ti.i32, rows_per_block: ti.i32, n: ti.i32,
-                           nx: ti.i32, ny: ti.i32, x0: real, y0: real, h: real, cuts: ivec, cut_count: ivec,
+                           nx: ti.i32, ny: ti.i32, x0: real, y0: real, h: real, cuts: ivec,
                            lids: ivec, rivals: ivec, bstart: ivec, bids: ivec, nbx: ti.i32, nby: ti.i32,
                            bx0: real, by0: real, bside: real,
                            overflow: ivec, out: rvec, nblocks: ti.i32,
                            ostatus: ivec, olists: ivec, ostart: ivec, overt: rvec, ofree: rvec, obstacles: ti.i32):
-        """The sub-pixel rule's cell integrals in one launch (one argument list to pass, docs/model.md §2.1):
-        the rival lists (:func:`rival_lists_body`), pass 1 (:func:`reduce_subpixel_blocks_body`), pass 2
-        (:func:`cut_blocks_body`), then
-        :func:`combine_blocks_body`, each a parallel loop over blocks or cells that starts when the one before
-        it is done."""
+        """The sub-pixel rule's cell integrals in one launch (docs/model.md §2.1): the rival lists
+        (:func:`rival_lists_body`); then, in one parallel loop over the blocks of rows, each block's pass 1
+        (:func:`subpixel_block`) followed by its cut pixels (:func:`cut_block`); then
+        :func:`combine_blocks_body`. Each stage starts when the one before it is done; a block's sums are
+        written by its own thread only."""
         overflow[0] = 0
         rival_lists_body(pos, radius2, bstart, bids, lids, rivals, n, h, nbx, nby, bx0, by0, bside)
-        reduce_subpixel_blocks_body(labels, pos, g, sums, stamps, count, rows, neighbour2, stamp,
-                                    rows_per_block, n, nx, ny, x0, y0, h, cuts, cut_count, lids, rivals, bstart,
-                                    bids, nbx, nby, bx0, by0, bside, ostatus, olists, ostart, overt, ofree, obstacles)
-        cut_blocks_body(labels, pos, g, sums, stamps, rows, stamp, rows_per_block, n, nx, x0, y0, h, lids, rivals,
-                        bstart, bids, nbx, nby, bx0, by0, bside, overflow, cuts, cut_count, nblocks, ostatus, olists,
-                        ostart, overt, ofree, obstacles)
+        # threads take one block at a time: blocks differ in cost (the cut pixels gather where the cells are
+        # small), and Taichi's default CPU chunks of 32 blocks left one of two threads idle for a third of
+        # the pass (2000 agents, 2048²: 55 → 50 ms against the passes unfused with default chunks)
+        ti.loop_config(block_dim=1)
+        for b in range(nblocks):
+            ncut = subpixel_block(labels, pos, g, sums, stamps, count, rows, neighbour2, stamp, rows_per_block, n,
+                                  nx, ny, x0, y0, h, cuts, lids, rivals, bstart, bids, nbx, nby, bx0, by0, bside,
+                                  ostatus, b)
+            cut_block(labels, pos, g, sums, stamps, rows, stamp, rows_per_block, n, nx, x0, y0, h, lids, rivals,
+                      bstart, bids, nbx, nby, bx0, by0, bside, overflow, cuts, ostatus, olists, ostart, overt, b,
+                      ncut)
         combine_blocks_body(sums, stamps, count, rows, radius2, neighbour2, out, n, stamp, nblocks)
 
     @ti.kernel
@@ -1366,5 +1378,6 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
 
     kernels = dict(midpoint_integrals=midpoint_integrals, subpixel_integrals=subpixel_integrals,
                    erfcx_values=erfcx_values)
+    kernels = {name: backend.Launcher(k) for name, k in kernels.items()}
     _KERNELS[key] = kernels
     return kernels
