@@ -221,3 +221,33 @@ def test_sweep_labels_follow_the_float_comparison_at_rounding_level(case, labell
         grid = engine.VoronoiGrid(extent, res, labelling=labelling, warm_start=False, quadrature="midpoint")
         labels = grid.integrate(p, MEAN, COV).labels if how == "integrate" else grid.label(p)
         assert_exact_labels(labels, p, extent, res, tol, f"{case}, {how}")
+
+
+def test_sweep_lists_each_rows_runs(scale_run_states):
+    """The row sweep lists every row's runs of equal labels (the first pixel of each, for the sub-pixel
+    rule's pass 1): they are exactly the label image's, and a row with more runs than slots is marked
+    unlisted (−1) rather than listed in part."""
+    scenario, states = scale_run_states
+    ws = scenario.workspace
+    grid = engine.VoronoiGrid(ws.extent, ws.resolution, labelling="brute")
+    for slots in (grid._run_slots, 12):
+        if slots != grid._run_slots:  # few slots: the clustered rows overflow
+            import taichi as ti
+
+            grid._run_slots = slots
+            grid._runs = ti.ndarray(ti.i32, grid.ny * slots)
+        seen = {"listed": 0, "unlisted": 0}
+        for k, p in states[::4]:
+            labels = grid.integrate(p, MEAN, COV).labels
+            runs = grid._runs.to_numpy().reshape(grid.ny, slots)
+            nruns = grid._nruns.to_numpy()
+            for j in range(grid.ny):
+                starts = np.flatnonzero(np.r_[True, labels[j, 1:] != labels[j, :-1]])
+                if len(starts) > slots:
+                    assert nruns[j] == -1, f"step {k}, row {j}: {len(starts)} runs > {slots} slots, yet listed"
+                    seen["unlisted"] += 1
+                else:
+                    assert nruns[j] == len(starts) and np.array_equal(runs[j, :len(starts)], starts), \
+                        f"step {k}, row {j}"
+                    seen["listed"] += 1
+        assert seen["listed"] > 0 and (slots == grid._run_slots or seen["unlisted"] > 0), seen

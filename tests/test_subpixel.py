@@ -177,3 +177,28 @@ def test_erfcx_matches_scipy():
     out = np.empty_like(z)
     reduction_kernels(kltaichi.backend.current().real)["erfcx_values"](z, out)
     assert np.max(np.abs(out / erfcx(z) - 1.0)) <= 4e-15
+
+
+def test_pass_one_with_and_without_the_run_lists():
+    """Pass 1 jumps over a strip's inside using the row sweep's run lists, and scans pixel by pixel where
+    a row is not listed (more runs than slots, or labels made by JFA): the integrals are bit for bit the
+    same either way, on clustered agents with many runs per row."""
+    import taichi as ti
+
+    rng = np.random.default_rng(5)
+    p = np.vstack([np.clip(rng.normal(75.0, 6.0, (400, 2)), 0.0, 150.0), rng.uniform(0.0, 150.0, (100, 2))])
+    mean, cov = np.array([70.0, 80.0]), np.array([[300.0, 40.0], [40.0, 200.0]])
+    rate, cov_rate = np.array([0.5, -0.2]), np.array([[1.0, 0.2], [0.2, -0.5]])
+    out = []
+    for slots in (None, 16, 1):  # all rows listed; the clustered rows not; no row (every row has ≥ 2 runs)
+        grid = kltaichi.VoronoiGrid((0.0, 150.0, 0.0, 150.0), 400, labelling="brute")
+        if slots is not None:
+            grid._run_slots = slots
+            grid._runs = ti.ndarray(ti.i32, grid.ny * slots)
+        cells = grid.integrate(p, mean, cov, rate, cov_rate)
+        listed = grid._nruns.to_numpy() >= 0
+        assert listed.all() if slots is None else (not listed.all() and (slots == 1) != listed.any())
+        out.append(cells)
+    for other in out[1:]:
+        for field in ("mass", "first_moment", "coverage", "coverage_rate", "pixel_count", "neighbour_distance"):
+            assert np.array_equal(getattr(out[0], field), getattr(other, field)), field

@@ -109,6 +109,12 @@ class VoronoiGrid(LabellingMixin, MethodChoiceMixin):
         self._big = _BIG[self._real_np]
         self._owner = ti.ndarray(ti.i32, pixels)  # seeding: lowest index at the smallest distance
         self._owner.from_numpy(np.full(pixels, np.iinfo(np.int32).max, dtype=np.int32))
+        # each row's runs of equal labels, listed by the row sweep (see brute_labels), for the sub-pixel
+        # rule's pass 1; a row with more than _run_slots runs is not listed and is scanned pixel by pixel
+        self._run_slots = min(self.nx, max(64, self.nx // 8))
+        self._runs = ti.ndarray(ti.i32, self.ny * self._run_slots)
+        self._nruns = ti.ndarray(ti.i32, self.ny)
+        self._runs_valid = 0  # whether the current labels' runs are listed (the row sweep made them)
         self._n = 0
         self._stamp = 0
         self._prev_positions: np.ndarray | None = None
@@ -270,8 +276,9 @@ class VoronoiGrid(LabellingMixin, MethodChoiceMixin):
         else:
             if self._cuts is None:
                 self._cuts = ti.ndarray(ti.i32, self.nx * self.ny)
-            k["subpixel_integrals"](*shared, self._cuts, self._lids, self._rivals,
-                                    *buckets, self._overflow, self._out, self._nblocks, *self._obstacle_args)
+            k["subpixel_integrals"](*shared, self._cuts, self._lids, self._rivals, *buckets, self._overflow,
+                                    self._out, self._nblocks, self._runs, self._nruns, self._run_slots,
+                                    self._runs_valid, *self._obstacle_args)
             overflow = int(self._overflow[0])
         ti.sync()
         self.timings["labelling"] += t1 - t0

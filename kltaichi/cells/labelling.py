@@ -449,7 +449,7 @@ def labelling_kernels(real) -> dict:
     @ti.kernel
     def brute_labels(labels: ivec, pos: rvec, cell_r2: rvec, bstart: ivec, bids: ivec, nbx: ti.i32, nby: ti.i32,
                      bx0: real, by0: real, bside: real, nx: ti.i32, ny: ti.i32, x0: real, y0: real, h: real,
-                     margin: real):
+                     margin: real, runs: ivec, nruns: ivec, run_slots: ti.i32):
         """Exact nearest-agent labels by a sweep along each row, over a uniform bucket grid of the agents
         (docs/model.md §2).
 
@@ -481,6 +481,10 @@ def labelling_kernels(real) -> dict:
         box; 2 to 3 per non-empty bucket in the clusters of a scale run). The x-sorted strip this replaces
         scanned ~√n agents per change, 6× (2000 agents) to 19× (10⁴) slower on real runs.
 
+        It also lists each row's runs of equal labels, for the sub-pixel rule's pass 1 (see
+        :func:`kltaichi.cells.reduce` ``subpixel_block``): the first pixel of run r of row j in
+        runs[j·run_slots + r], and their number in nruns[j] (−1 for a row with more than ``run_slots``).
+
         Parallel structure: one thread per row here (ny threads, enough for the CPU's cores). On CUDA,
         one thread per row segment of ~64 pixels, each starting with a ring seed, gives the tens of
         thousands of threads a GPU needs; the threads of a warp read neighbouring buckets.
@@ -490,6 +494,8 @@ def labelling_kernels(real) -> dict:
             y = y0 + (j + 0.5) * h
             next_scan = -big
             best = -1
+            last = -1  # the label of the row's last run so far
+            r = 0  # runs of the row so far
             # the agent proved nearest on (known_lo, known_hi) by the last crossing search (see below)
             known = -1
             known_lo = big
@@ -544,8 +550,16 @@ def labelling_kernels(real) -> dict:
                         stop += 1
                 for k in range(j * nx + i, j * nx + stop):
                     labels[k] = best
+                if best != last:  # a new run of equal labels starts at pixel i
+                    if r < run_slots:
+                        runs[j * run_slots + r] = i
+                    r += 1
+                    last = best
                 note_radius(cell_r2, pos, best, x, x0 + (stop - 0.5) * h, y)
                 i = stop
+            if r > run_slots:
+                r = -1  # more runs than slots: the row is not listed
+            nruns[j] = r
 
     kernels = dict(fill_ints=fill_ints, fill_reals=fill_reals, cell_radii=cell_radii, copy_labels=copy_labels,
                    fill_labels=fill_labels, seed_keys=seed_keys,
@@ -621,8 +635,11 @@ class LabellingMixin:
         if mode == "brute":
             if buckets is None:
                 buckets = self._buckets(pos.reshape(-1, 2))
-            k["brute_labels"](self._labels[self._cur], pos, self._cell_r2, *buckets, nx, ny, x0, y0, h, 1e-9 * self.h)
+            k["brute_labels"](self._labels[self._cur], pos, self._cell_r2, *buckets, nx, ny, x0, y0, h, 1e-9 * self.h,
+                              self._runs, self._nruns, self._run_slots)
+            self._runs_valid = 1
             return
+        self._runs_valid = 0  # only the row sweep lists the runs
         if mode == "jfa-full":
             k["fill_labels"](self._labels[self._cur], -1, nx, ny)
         for stage in (0, 1):

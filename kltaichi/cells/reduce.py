@@ -1124,7 +1124,8 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
                        nx: ti.i32, ny: ti.i32, x0: real, y0: real, h: real, cuts: ti.template(),
                        lids: ti.template(), rivals: ti.template(), bstart: ti.template(),
                        bids: ti.template(), nbx: ti.i32, nby: ti.i32, bx0: real, by0: real, bside: real,
-                       ostatus: ti.template(), b: ti.i32) -> ti.i32:
+                       ostatus: ti.template(), runs: ti.template(), nruns: ti.template(), run_slots: ti.i32,
+                       runs_valid: ti.i32, b: ti.i32) -> ti.i32:
         """Per-cell sums of φ_d, qφ_d, ‖q−p_i‖²φ_d, ‖q−p_i‖²∂φ_d/∂t (eqs. 4.7, 4.8, 4.33, 4.34–4.35) by the
         sub-pixel rule (docs/model.md §2.1). With obstacles (docs/model.md §8) a pixel they cover wholly adds
         nothing and one they cover in part is listed for the cut pass.
@@ -1133,7 +1134,9 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
         holds the nine centres, whose hull covers the pixel); so is any other pixel (a border pixel, or one
         next to a boundary) that :func:`has_rival` clears. Each row's consecutive uncut pixels form a strip
         integrated at once by :func:`strip_integrals`; the pixels a boundary does cut are listed for
-        :func:`cut_block`. Pixel counts, run counts and neighbour distances
+        :func:`cut_block`. Inside a strip, where the rows j−1, j, j+1 have their runs listed by the row
+        sweep (``runs``, ``nruns``; ``runs_valid`` = 1), the scan jumps to the next run start of the three
+        rows instead of reading every pixel's window. Pixel counts, run counts and neighbour distances
         are those of the labels, as in the midpoint kernel.
         """
         ncut = 0
@@ -1145,6 +1148,13 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
             acc = ti.Vector([0.0, 0.0, 0.0, 0.0, 0.0], dt=real)
             seen_a, seen_c = -1, -1
             inner_row = 0 < j < ny - 1
+            # the runs of rows j−1, j, j+1 (listed by the row sweep), to jump over a strip's inside: for
+            # each row, the slot of its next run start after the current pixel
+            listed = 0
+            if runs_valid == 1 and inner_row:
+                if nruns[j - 1] >= 0 and nruns[j] >= 0 and nruns[j + 1] >= 0:
+                    listed = 1
+            next_run = ti.Vector([1, 1, 1], dt=ti.i32)
             # sliding 3×3 window: column_label(k) is the label of column k of rows j−1..j+1 when the
             # three agree, else −1 (also off the grid and on the border rows)
             col_prev = -1
@@ -1155,7 +1165,23 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
                 if strip_start >= 0 and col_prev == lab and col_here == lab:
                     # inside an open strip: skip every pixel whose right-hand column is lab's too (its
                     # 3×3 window is then uniform, it starts no run and meets no other label below)
-                    # (the reads sit inside the loop: Taichi's and/or evaluate every operand)
+                    if ti.static(not OBSTACLE_CODE):
+                        if listed == 1:
+                            # columns i..e−1 hold lab in all three rows, e being the first run start
+                            # after i among them: jump to e − 1 (runs are maximal, so column e is not
+                            # lab's in all three)
+                            e = nx
+                            for q in ti.static(range(3)):
+                                base = (j - 1 + q) * run_slots
+                                listed_runs = nruns[j - 1 + q]
+                                while next_run[q] < listed_runs:  # (nested: Taichi's and/or read every operand)
+                                    if runs[base + next_run[q]] > i:
+                                        break
+                                    next_run[q] += 1
+                                if next_run[q] < listed_runs:
+                                    e = ti.min(e, runs[base + next_run[q]])
+                            i = ti.max(i, e - 1)
+                    # pixel by pixel (the reads sit inside the loop: Taichi's and/or evaluate every operand)
                     while i + 1 < nx:
                         nxt = row + i + 1
                         if labels[nxt] != lab or labels[nxt - nx] != lab or labels[nxt + nx] != lab:
@@ -1348,7 +1374,8 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
                            nx: ti.i32, ny: ti.i32, x0: real, y0: real, h: real, cuts: ivec,
                            lids: ivec, rivals: ivec, bstart: ivec, bids: ivec, nbx: ti.i32, nby: ti.i32,
                            bx0: real, by0: real, bside: real,
-                           overflow: ivec, out: rvec, nblocks: ti.i32,
+                           overflow: ivec, out: rvec, nblocks: ti.i32, runs: ivec, nruns: ivec, run_slots: ti.i32,
+                           runs_valid: ti.i32,
                            ostatus: ivec, olists: ivec, ostart: ivec, overt: rvec, ofree: rvec, obstacles: ti.i32):
         """The sub-pixel rule's cell integrals in one launch (docs/model.md §2.1): the rival lists
         (:func:`rival_lists_body`); then, in one parallel loop over the blocks of rows, each block's pass 1
@@ -1364,7 +1391,7 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
         for b in range(nblocks):
             ncut = subpixel_block(labels, pos, g, sums, stamps, count, rows, neighbour2, stamp, rows_per_block, n,
                                   nx, ny, x0, y0, h, cuts, lids, rivals, bstart, bids, nbx, nby, bx0, by0, bside,
-                                  ostatus, b)
+                                  ostatus, runs, nruns, run_slots, runs_valid, b)
             cut_block(labels, pos, g, sums, stamps, rows, stamp, rows_per_block, n, nx, x0, y0, h, lids, rivals,
                       bstart, bids, nbx, nby, bx0, by0, bside, overflow, cuts, ostatus, olists, ostart, overt, b,
                       ncut)
