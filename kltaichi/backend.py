@@ -46,6 +46,51 @@ class Backend:
 _current: Backend | None = None
 
 
+def _memoise_function_sources() -> None:
+    """Read each Taichi function's source once per process instead of once per call site.
+
+    Taichi 1.7 transforms a ``ti.func`` anew at every call site, and each time it looks the function's
+    source up again (``inspect.getsourcelines``, which re-tokenises the file around it), re-wraps every line
+    and parses it: about 1.3 ms per call site, 0.14 s of a process's first sub-pixel ``integrate()`` (110
+    call sites). The source text of a function object does not change, so it is kept per function; the
+    tree is still parsed afresh for every call site (the transform annotates it), and the rest is
+    Taichi's own code. Skipped (and harmless) if this Taichi has another layout.
+    """
+    try:
+        from taichi.lang import kernel_impl
+    except ImportError:  # pragma: no cover - another Taichi layout
+        return
+    original = getattr(kernel_impl, "_get_tree_and_ctx", None)
+    needed = ("getsourcefile", "getsourcelines", "textwrap", "ast", "_get_global_vars", "ASTTransformerContext")
+    if original is None or getattr(original, "_kltaichi_memoised", False) or not all(
+            hasattr(kernel_impl, name) for name in needed):
+        return
+    sources: dict = {}
+
+    def _get_tree_and_ctx(self, excluded_parameters=(), is_kernel=True, arg_features=None, args=None,
+                          ast_builder=None, is_real_function=False):
+        entry = sources.get(self.func)
+        if entry is None:
+            file = kernel_impl.getsourcefile(self.func)
+            src, start_lineno = kernel_impl.getsourcelines(self.func)
+            src = [kernel_impl.textwrap.fill(line, tabsize=4, width=9999) for line in src]
+            entry = sources[self.func] = (file, src, start_lineno, kernel_impl.textwrap.dedent("\n".join(src)))
+        file, src, start_lineno, text = entry
+        tree = kernel_impl.ast.parse(text)
+        tree.body[0].decorator_list = []
+        global_vars = kernel_impl._get_global_vars(self.func)
+        if is_kernel or is_real_function:  # inject template parameters into globals (as Taichi does)
+            for i in self.template_slot_locations:
+                global_vars[self.arguments[i].name] = args[i]
+        return tree, kernel_impl.ASTTransformerContext(
+            excluded_parameters=excluded_parameters, is_kernel=is_kernel, func=self, arg_features=arg_features,
+            global_vars=global_vars, argument_data=args, src=list(src), start_lineno=start_lineno, file=file,
+            ast_builder=ast_builder, is_real_function=is_real_function)
+
+    _get_tree_and_ctx._kltaichi_memoised = True
+    kernel_impl._get_tree_and_ctx = _get_tree_and_ctx
+
+
 def _arch_name(ti_arch) -> str:
     name = str(ti_arch).split(".")[-1]
     return {"x64": "cpu", "arm64": "cpu"}.get(name, name)
@@ -131,6 +176,7 @@ def init(arch: str = "cpu", precision: str = "f64", threads: int | None = None) 
     import taichi as ti
 
     _memoise_source_positions()
+    _memoise_function_sources()
     candidates = (*AUTO_ORDER, "cpu") if arch == "auto" else (arch,)
     for name in candidates:
         prec = "f32" if (arch == "auto" and name == "metal") else precision

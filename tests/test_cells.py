@@ -939,3 +939,32 @@ def test_fast_launch_gives_taichi_calls_results(labelling, quadrature):
     assert any(entry for k in launchers for entry in k._cache.values())  # the fast path ran
     for fast, slow in zip(runs["fast"], runs["taichi"]):
         assert_bit_identical(fast, slow)
+
+
+@pytest.mark.engine
+def test_memoised_function_sources_keep_each_closure():
+    """kltaichi.backend reads a ti.func's source once per function object (Taichi reads it again at every
+    call site); the globals and closure values are still taken at each build, so kernels made by one factory
+    with different constants, each calling its function at two sites, compute with their own."""
+    import taichi as ti
+    from taichi.lang import kernel_impl
+
+    assert getattr(kernel_impl._get_tree_and_ctx, "_kltaichi_memoised", False)
+
+    out = ti.field(ti.f64, shape=4)
+
+    def make(scale):
+        @ti.func
+        def scaled(x):
+            return scale * x
+
+        @ti.kernel
+        def apply():
+            for i in range(4):
+                out[i] = scaled(ti.cast(i, ti.f64)) + scaled(1.0)
+
+        return apply
+
+    for scale in (2.0, 3.0, -0.5):
+        make(scale)()
+        np.testing.assert_array_equal(out.to_numpy(), scale * np.arange(4) + scale)
