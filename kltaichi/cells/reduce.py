@@ -816,7 +816,7 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
                     raw = raw_o
                     agent = o
                 add_polygon(g, pos, sums, stamps, rows, stamp, b, n, agent, x, y, raw, jet)
-        if general:  # (an image's pieces: split at its texel lines)
+        if general:  # clip each candidate's polygon (an image's also at its texel lines)
             vx = ti.Vector([0.0] * POLYGON_VERTICES, dt=real)
             vy = ti.Vector([0.0] * POLYGON_VERTICES, dt=real)
             wx = ti.Vector([0.0] * POLYGON_VERTICES, dt=real)
@@ -845,45 +845,53 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
                             rhs = 0.5 * ((ox * ox + oy * oy) - (ax * ax + ay * ay))
                             nv = clip_polygon(vx, vy, wx, wy, nv, nxv, nyv, rhs)
                 if nv >= 3:
-                    # an image's φ_d is bilinear only between texel-centre lines: the polygon is split at those
-                    # that cross the pixel (at most two per axis), each piece integrated on its own (eq. 8.4)
-                    lx0, lx1, ncx = real(0.0), real(0.0), 0
-                    ly0, ly1, ncy = real(0.0), real(0.0), 0
-                    if ti.static(IMAGE_CODE):
+                    if ti.static(not IMAGE_CODE):  # Gaussians: the polygon's moments, less its part in obstacles
+                        raw = ti.Vector([0.0] * RAW_MOMENTS, dt=real)
+                        for v in range(nv):
+                            w = v + 1
+                            if w == nv:
+                                w = 0
+                            raw = polygon_edge(raw, vx[v], vy[v], vx[w], vy[w])
+                        if ti.static(OBSTACLE_CODE):
+                            if ol >= 0:
+                                raw -= obstacle_raw(olists, ostart, overt, ol, vx, vy, nv, x, y)
+                        add_polygon(g, pos, sums, stamps, rows, stamp, b, n, a, x, y, raw, jet)
+                    else:
+                        # an image's φ_d is bilinear only between texel-centre lines: the polygon is split at those
+                        # that cross the pixel (at most two per axis), each piece integrated on its own (eq. 8.4)
                         lx0, lx1, ncx = texel_lines(x - hh, x + hh, g[IMAGE + 0], g[IMAGE + 2])
                         ly0, ly1, ncy = texel_lines(y - hh, y + hh, g[IMAGE + 1], g[IMAGE + 3])
-                    xs = ti.Vector([-hh, lx0 - x, lx1 - x, hh], dt=real)
-                    ys = ti.Vector([-hh, ly0 - y, ly1 - y, hh], dt=real)
-                    if ncx < 2:
-                        xs[ncx + 1] = hh
-                    if ncy < 2:
-                        ys[ncy + 1] = hh
-                    ux = ti.Vector([0.0] * CLIP_VERTICES, dt=real)
-                    uy = ti.Vector([0.0] * CLIP_VERTICES, dt=real)
-                    tx = ti.Vector([0.0] * CLIP_VERTICES, dt=real)
-                    ty = ti.Vector([0.0] * CLIP_VERTICES, dt=real)
-                    for q in range(ncy + 1):
-                        for r in range(ncx + 1):
-                            for v in range(nv):
-                                ux[v], uy[v] = vx[v], vy[v]
-                            m = nv
-                            if ti.static(IMAGE_CODE):
+                        xs = ti.Vector([-hh, lx0 - x, lx1 - x, hh], dt=real)
+                        ys = ti.Vector([-hh, ly0 - y, ly1 - y, hh], dt=real)
+                        if ncx < 2:
+                            xs[ncx + 1] = hh
+                        if ncy < 2:
+                            ys[ncy + 1] = hh
+                        ux = ti.Vector([0.0] * CLIP_VERTICES, dt=real)
+                        uy = ti.Vector([0.0] * CLIP_VERTICES, dt=real)
+                        tx = ti.Vector([0.0] * CLIP_VERTICES, dt=real)
+                        ty = ti.Vector([0.0] * CLIP_VERTICES, dt=real)
+                        for q in range(ncy + 1):
+                            for r in range(ncx + 1):
+                                for v in range(nv):
+                                    ux[v], uy[v] = vx[v], vy[v]
+                                m = nv
                                 if ncx + ncy > 0:
                                     m = clip_polygon(ux, uy, tx, ty, m, 1.0, 0.0, xs[r + 1])
                                     m = clip_polygon(ux, uy, tx, ty, m, -1.0, 0.0, -xs[r])
                                     m = clip_polygon(ux, uy, tx, ty, m, 0.0, 1.0, ys[q + 1])
                                     m = clip_polygon(ux, uy, tx, ty, m, 0.0, -1.0, -ys[q])
-                            if m >= 3:
-                                raw = ti.Vector([0.0] * RAW_MOMENTS, dt=real)
-                                for v in range(m):
-                                    w = v + 1
-                                    if w == m:
-                                        w = 0
-                                    raw = polygon_edge(raw, ux[v], uy[v], ux[w], uy[w])
-                                if ti.static(OBSTACLE_CODE):
-                                    if ol >= 0:
-                                        raw -= obstacle_raw(olists, ostart, overt, ol, ux, uy, m, x, y)
-                                add_polygon(g, pos, sums, stamps, rows, stamp, b, n, a, x, y, raw, jet)
+                                if m >= 3:
+                                    raw = ti.Vector([0.0] * RAW_MOMENTS, dt=real)
+                                    for v in range(m):
+                                        w = v + 1
+                                        if w == m:
+                                            w = 0
+                                        raw = polygon_edge(raw, ux[v], uy[v], ux[w], uy[w])
+                                    if ti.static(OBSTACLE_CODE):
+                                        if ol >= 0:
+                                            raw -= obstacle_raw(olists, ostart, overt, ol, ux, uy, m, x, y)
+                                    add_polygon(g, pos, sums, stamps, rows, stamp, b, n, a, x, y, raw, jet)
         return nc
 
     @ti.func
