@@ -692,12 +692,32 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
                     ey = overt[2 * e1 + 1] - y - ay
                     # inside: cross(e, u − a) ≥ 0, i.e. (ey, −ex)·u ≤ ey·ax − ex·ay
                     m = clip_polygon(ux, uy, tx, ty, m, ey, -ex, ey * ax - ex * ay)
-            for v in range(m):
-                w = v + 1
-                if w == m:
-                    w = 0
-                total = polygon_edge(total, ux[v], uy[v], ux[w], uy[w])
+            total += polygon_raw(ux, uy, m)
         return total
+
+    @ti.func
+    def polygon_raw(vx: ti.template(), vy: ti.template(), nv: ti.i32):
+        """The raw moment sums (:func:`polygon_edge`) of the counter-clockwise polygon (vx, vy)[:nv]."""
+        raw = ti.Vector([0.0] * RAW_MOMENTS, dt=real)
+        for v in range(nv):
+            w = v + 1
+            if w == nv:
+                w = 0
+            raw = polygon_edge(raw, vx[v], vy[v], vx[w], vy[w])
+        return raw
+
+    @ti.func
+    def add_piece(g: ti.template(), pos: ti.template(), sums: ti.template(), stamps: ti.template(),
+                  rows: ti.template(), stamp: ti.i32, b: ti.i32, n: ti.i32, a: ti.i32, x: real, y: real,
+                  jet: ti.template(), vx: ti.template(), vy: ti.template(), nv: ti.i32, olists: ti.template(),
+                  ostart: ti.template(), overt: ti.template(), ol: ti.i32):
+        """:func:`add_polygon` for agent a of the polygon (vx, vy)[:nv] (relative to the pixel centre (x, y)),
+        less its part in the obstacles listed for the pixel at ``olists[ol]`` (``ol`` ≥ 0)."""
+        raw = polygon_raw(vx, vy, nv)
+        if ti.static(OBSTACLE_CODE):
+            if ol >= 0:
+                raw -= obstacle_raw(olists, ostart, overt, ol, vx, vy, nv, x, y)
+        add_polygon(g, pos, sums, stamps, rows, stamp, b, n, a, x, y, raw, jet)
 
     @ti.func
     def cut_pixel(g: ti.template(), pos: ti.template(), sums: ti.template(), stamps: ti.template(),
@@ -846,16 +866,8 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
                             nv = clip_polygon(vx, vy, wx, wy, nv, nxv, nyv, rhs)
                 if nv >= 3:
                     if ti.static(not IMAGE_CODE):  # Gaussians: the polygon's moments, less its part in obstacles
-                        raw = ti.Vector([0.0] * RAW_MOMENTS, dt=real)
-                        for v in range(nv):
-                            w = v + 1
-                            if w == nv:
-                                w = 0
-                            raw = polygon_edge(raw, vx[v], vy[v], vx[w], vy[w])
-                        if ti.static(OBSTACLE_CODE):
-                            if ol >= 0:
-                                raw -= obstacle_raw(olists, ostart, overt, ol, vx, vy, nv, x, y)
-                        add_polygon(g, pos, sums, stamps, rows, stamp, b, n, a, x, y, raw, jet)
+                        add_piece(g, pos, sums, stamps, rows, stamp, b, n, a, x, y, jet, vx, vy, nv, olists, ostart,
+                                  overt, ol)
                     else:
                         # an image's φ_d is bilinear only between texel-centre lines: the polygon is split at those
                         # that cross the pixel (at most two per axis), each piece integrated on its own (eq. 8.4)
@@ -882,16 +894,8 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
                                     m = clip_polygon(ux, uy, tx, ty, m, 0.0, 1.0, ys[q + 1])
                                     m = clip_polygon(ux, uy, tx, ty, m, 0.0, -1.0, -ys[q])
                                 if m >= 3:
-                                    raw = ti.Vector([0.0] * RAW_MOMENTS, dt=real)
-                                    for v in range(m):
-                                        w = v + 1
-                                        if w == m:
-                                            w = 0
-                                        raw = polygon_edge(raw, ux[v], uy[v], ux[w], uy[w])
-                                    if ti.static(OBSTACLE_CODE):
-                                        if ol >= 0:
-                                            raw -= obstacle_raw(olists, ostart, overt, ol, ux, uy, m, x, y)
-                                    add_polygon(g, pos, sums, stamps, rows, stamp, b, n, a, x, y, raw, jet)
+                                    add_piece(g, pos, sums, stamps, rows, stamp, b, n, a, x, y, jet, ux, uy, m, olists,
+                                              ostart, overt, ol)
         return nc
 
     @ti.func
