@@ -13,6 +13,8 @@ import io
 import os
 from dataclasses import dataclass
 
+import numpy as np
+
 ARCHS = ("cpu", "cuda", "vulkan", "metal", "auto")
 PRECISIONS = ("f64", "f32")
 #: GPU backends tried by ``arch="auto"``, in this order, before the CPU.
@@ -201,91 +203,92 @@ class Launcher:
     Taichi 1.7's ``Kernel.__call__`` re-derives, at every launch, the instance key from all arguments,
     looks the compiled kernel up, and sets each argument through a chain of type tests: about 0.15 ms for
     a kernel with 30 arguments, as much as the work of a small grid's step. The first call of each argument
-    signature (array kinds, dtypes and ndims) goes through Taichi unchanged, compiling and checking
-    everything; later calls with the same signature reuse that compiled kernel and set the arguments
-    directly (arrays by pointer and shape, scalars by the annotation's kind). Where this Taichi lacks one
-    of the internals used, every call goes through Taichi.
+    signature (each array's kind, dtype, ndim and layout) goes through Taichi unchanged, compiling and
+    checking everything; later calls with the same signature reuse that compiled kernel and set the
+    arguments directly (arrays by pointer and shape, scalars by their annotation's kind). So scalars are not
+    type-checked again after the first call: the engine, the only caller, passes the annotated types. Where
+    this Taichi lacks one of the internals used, every call goes through Taichi.
     """
 
-    __slots__ = ("kernel", "_primal", "_kinds", "_cache", "_ok")
+    __slots__ = ("kernel", "_primal", "_arrays", "_floats", "_ints", "_cache", "_ok")
 
     def __init__(self, kernel):
         self.kernel = kernel
         self._primal = getattr(kernel, "_primal", None)
         self._cache: dict = {}
-        self._kinds = None
-        self._ok = self._primal is not None
+        self._ok = False
+        try:
+            self._arrays, self._floats, self._ints = self._kinds(self._primal)
+            self._ok = True
+        except (ImportError, AttributeError, TypeError):  # another Taichi, or an argument kind not handled
+            pass
 
-    def _prepare(self, args):
-        """Resolve, after a normal first call, what later calls with this signature need."""
-        from taichi.lang import impl
+    @staticmethod
+    def _kinds(primal):
+        """Argument positions: (arrays, real scalars, signed integer scalars); TypeError for anything else."""
         from taichi.lang.util import cook_dtype
         from taichi.types import ndarray_type, primitive_types
         from taichi.types.utils import is_signed
 
+        arrays, floats, ints = [], [], []
+        for i, arg in enumerate(primal.arguments):
+            ann = arg.annotation
+            if isinstance(ann, ndarray_type.NdarrayType):
+                if not (ann.dtype is None or id(ann.dtype) in primitive_types.type_ids):
+                    raise TypeError(f"argument {arg.name}: no fast path for arrays of {ann.dtype}")
+                arrays.append(i)
+            elif id(ann) in primitive_types.real_type_ids:
+                floats.append(i)
+            elif id(ann) in primitive_types.integer_type_ids and is_signed(cook_dtype(ann)):
+                ints.append(i)
+            else:
+                raise TypeError(f"argument {arg.name}: no fast path for {ann}")
+        return tuple(arrays), tuple(floats), tuple(ints)
+
+    def _prepare(self, args, sig):
+        """After a normal first call: the compiled kernel and program, and for each array argument its
+        position and whether it is a NumPy array (None when some array cannot take the fast path)."""
+        from taichi.lang import impl
+
+        if any(key[0] == "np" and not key[3] for key in sig):  # not C-contiguous: Taichi copies it
+            return None
         primal = self._primal
-        if self._kinds is None:
-            kinds = []
-            for arg in primal.arguments:
-                ann = arg.annotation
-                if isinstance(ann, ndarray_type.NdarrayType):
-                    if not (ann.dtype is None or id(ann.dtype) in primitive_types.type_ids):
-                        raise TypeError(f"argument {arg.name}: no fast path for arrays of {ann.dtype}")
-                    kinds.append(2)
-                elif id(ann) in primitive_types.real_type_ids:
-                    kinds.append(1)
-                elif id(ann) in primitive_types.integer_type_ids and is_signed(cook_dtype(ann)):
-                    kinds.append(0)
-                else:
-                    raise TypeError(f"argument {arg.name}: no fast path for {ann}")
-            self._kinds = tuple(kinds)
-        key = primal.ensure_compiled(*args)
-        t_kernel = primal.compiled_kernels[key]
+        if primal.return_type is not None or primal.has_print:
+            return None
+        t_kernel = primal.compiled_kernels[primal.ensure_compiled(*args)]
         prog = impl.get_runtime().prog
         data = prog.compile_kernel(prog.config(), prog.get_device_caps(), t_kernel)
-        assert primal.return_type is None and not primal.has_print
-        return t_kernel, data, prog
+        return t_kernel, data, prog, tuple((i, key[0] == "np") for i, key in zip(self._arrays, sig))
 
     @staticmethod
-    def _signature(args):
-        import numpy as np
-
-        sig = []
-        for v in args:
-            if isinstance(v, np.ndarray):
-                sig.append((v.dtype.num, v.ndim, v.flags.c_contiguous))
-            elif hasattr(v, "arr"):
-                sig.append((id(v.dtype), len(v.shape)))
-            else:
-                sig.append(None)
-        return tuple(sig)
+    def _array_key(v):
+        if type(v) is np.ndarray:
+            return ("np", v.dtype.num, v.ndim, v.flags.c_contiguous)
+        return ("ti", v.dtype, len(v.shape))  # Taichi's primitive dtypes compare by value
 
     def __call__(self, *args):
         if not self._ok:
             return self.kernel(*args)
-        sig = self._signature(args)
-        entry = self._cache.get(sig)
-        if entry is None:
-            self.kernel(*args)  # compiles and checks every argument
-            try:
-                self._cache[sig] = self._prepare(args) if all(s is None or s[-1] is not False for s in sig) else False
-            except (ImportError, AttributeError, TypeError, AssertionError):  # pragma: no cover - another Taichi
-                self._ok = False
+        key = self._array_key
+        sig = tuple([key(args[i]) for i in self._arrays])
+        entry = self._cache.get(sig, False)
+        if entry is False:  # this signature's first call: Taichi compiles and checks everything
+            self.kernel(*args)
+            self._cache[sig] = self._prepare(args, sig)
             return None
-        if entry is False:
+        if entry is None:
             return self.kernel(*args)
-        t_kernel, data, prog = entry
+        t_kernel, data, prog, arrays = entry
         ctx = t_kernel.make_launch_context()
-        for i, (kind, v) in enumerate(zip(self._kinds, args)):
-            if kind == 2:
-                arr = getattr(v, "arr", None)
-                if arr is not None:
-                    ctx.set_arg_ndarray((i,), arr)
-                else:
-                    ctx.set_arg_external_array_with_shape((i,), v.ctypes.data, v.nbytes, v.shape, 0)
-            elif kind == 1:
-                ctx.set_arg_float((i,), float(v))
+        for i, numpy in arrays:
+            v = args[i]
+            if numpy:
+                ctx.set_arg_external_array_with_shape((i,), v.ctypes.data, v.nbytes, v.shape, 0)
             else:
-                ctx.set_arg_int((i,), int(v))
+                ctx.set_arg_ndarray((i,), v.arr)
+        for i in self._floats:
+            ctx.set_arg_float((i,), float(args[i]))
+        for i in self._ints:
+            ctx.set_arg_int((i,), int(args[i]))
         prog.launch_kernel(data, ctx)
         return None

@@ -1,0 +1,65 @@
+"""kltaichi.backend's fast kernel launch (:class:`kltaichi.backend.Launcher`) against Taichi's own call.
+
+No ``from __future__ import annotations`` here: Taichi reads the kernels' annotations as objects.
+"""
+
+import numpy as np
+import pytest
+import taichi as ti
+
+from kltaichi.backend import Launcher
+
+pytestmark = pytest.mark.engine
+
+
+def _kernel():
+    @ti.kernel
+    def axpy(x: ti.types.ndarray(dtype=ti.f64, ndim=1), y: ti.types.ndarray(dtype=ti.f64, ndim=1), a: ti.f64,
+             n: ti.i32):
+        for i in range(n):
+            y[i] = a * x[i] + y[i] + ti.cast(n, ti.f64)
+
+    return axpy
+
+
+def test_launcher_matches_taichi_calls_over_changing_arguments():
+    """Taichi ndarrays and NumPy arrays in any mix, sizes, scalars and a sign change: each call of the
+    launcher gives what Taichi's own call gives, and the fast path is taken after each signature's first
+    call."""
+    kernel = _kernel()
+    fast = Launcher(kernel)
+    rng = np.random.default_rng(3)
+    for size, a, mix in ((5, 2.0, "np"), (5, -1.5, "np"), (9, 0.25, "ti"), (3, 3.0, "mixed"), (9, 1.0, "ti"),
+                         (7, -2.0, "np")):
+        x = rng.normal(size=size)
+        y = rng.normal(size=size)
+        results = []
+        for call in (fast, kernel):
+            xs, ys = x.copy(), y.copy()
+            if mix in ("ti", "mixed"):
+                xt = ti.ndarray(ti.f64, size)
+                xt.from_numpy(xs)
+                xs = xt
+            if mix == "ti":
+                yt = ti.ndarray(ti.f64, size)
+                yt.from_numpy(ys)
+                ys = yt
+            call(xs, ys, a, size)
+            results.append(ys.to_numpy() if hasattr(ys, "to_numpy") else ys)
+        np.testing.assert_array_equal(results[0], results[1])
+        np.testing.assert_array_equal(results[0], a * x + y + size)
+    assert len(fast._cache) == 3 and all(entry is not None for entry in fast._cache.values())
+
+
+def test_launcher_leaves_strided_arrays_to_taichi():
+    """An array that is not C-contiguous goes through Taichi every time (which refuses a strided view with
+    its own message), never through the pointer path."""
+    kernel = _kernel()
+    fast = Launcher(kernel)
+    x = np.arange(10.0)[::2]
+    y = np.zeros(5)
+    with pytest.raises(ValueError, match="contiguous"):
+        fast(x, y, 1.0, 5)
+    with pytest.raises(ValueError, match="contiguous"):
+        fast(x, y, 1.0, 5)
+    assert not any(fast._cache.values())
