@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import io
 import os
+import weakref
 from dataclasses import dataclass
 
 import numpy as np
@@ -67,7 +68,7 @@ def _memoise_function_sources() -> None:
     if original is None or getattr(original, "_kltaichi_memoised", False) or not all(
             hasattr(kernel_impl, name) for name in needed):
         return
-    sources: dict = {}
+    sources = weakref.WeakKeyDictionary()  # a function's entry goes with it
 
     def _get_tree_and_ctx(self, excluded_parameters=(), is_kernel=True, arg_features=None, args=None,
                           ast_builder=None, is_real_function=False):
@@ -262,8 +263,8 @@ class Launcher:
 
     @staticmethod
     def _array_key(v):
-        if type(v) is np.ndarray:
-            return ("np", v.dtype.num, v.ndim, v.flags.c_contiguous)
+        if isinstance(v, np.ndarray):  # the dtype itself: its byte order too
+            return ("np", v.dtype, v.ndim, v.flags.c_contiguous)
         return ("ti", v.dtype, len(v.shape))  # Taichi's primitive dtypes compare by value
 
     def __call__(self, *args):
@@ -273,9 +274,9 @@ class Launcher:
         sig = tuple([key(args[i]) for i in self._arrays])
         entry = self._cache.get(sig, False)
         if entry is False:  # this signature's first call: Taichi compiles and checks everything
-            self.kernel(*args)
+            result = self.kernel(*args)
             self._cache[sig] = self._prepare(args, sig)
-            return None
+            return result
         if entry is None:
             return self.kernel(*args)
         t_kernel, data, prog, arrays = entry

@@ -63,3 +63,24 @@ def test_launcher_leaves_strided_arrays_to_taichi():
     with pytest.raises(ValueError, match="contiguous"):
         fast(x, y, 1.0, 5)
     assert not any(fast._cache.values())
+
+
+def test_launcher_keys_on_the_whole_numpy_dtype_and_takes_subclasses(tmp_path):
+    """A big-endian array after a native one is a new signature (Taichi's own call then decides, and refuses
+    it), and a NumPy subclass (a memory map) takes the array path: the same results as a plain array."""
+    kernel = _kernel()
+    fast = Launcher(kernel)
+    y = np.zeros(4)
+    fast(np.ones(4), y, 2.0, 4)
+    fast(np.ones(4), y, 2.0, 4)
+    np.testing.assert_array_equal(y, 12.0)
+    with pytest.raises(Exception):
+        kernel(np.ones(4, dtype=">f8"), np.zeros(4), 2.0, 4)  # Taichi's own call refuses it ...
+    with pytest.raises(Exception):
+        fast(np.ones(4, dtype=">f8"), np.zeros(4), 2.0, 4)  # ... and so does the launcher's
+    x = np.lib.format.open_memmap(str(tmp_path / "x.npy"), mode="w+", dtype=np.float64, shape=(4,))
+    x[:] = 1.0
+    for _ in range(2):
+        y = np.zeros(4)
+        fast(x, y, 2.0, 4)
+        np.testing.assert_array_equal(y, 6.0)

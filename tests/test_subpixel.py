@@ -202,3 +202,15 @@ def test_pass_one_with_and_without_the_run_lists():
     for other in out[1:]:
         for field in ("mass", "first_moment", "coverage", "coverage_rate", "pixel_count", "neighbour_distance"):
             assert np.array_equal(getattr(out[0], field), getattr(other, field)), field
+    # labels made by JFA after a row sweep on the same grid: the sweep's run lists (of other positions) are
+    # not used; the result is a fresh grid's
+    moved = np.clip(p + rng.normal(0.0, 0.5, p.shape), 0.0, 150.0)
+    fresh = kltaichi.VoronoiGrid((0.0, 150.0, 0.0, 150.0), 400, labelling="jfa").integrate(
+        moved, mean, cov, rate, cov_rate, method="jfa-full")
+    grid = kltaichi.VoronoiGrid((0.0, 150.0, 0.0, 150.0), 400, labelling="brute")
+    grid.integrate(p, mean, cov, rate, cov_rate)
+    after = grid.integrate(moved, mean, cov, rate, cov_rate, method="jfa-full")
+    assert np.array_equal(after.labels, fresh.labels)
+    for field in ("mass", "first_moment", "coverage", "coverage_rate"):
+        np.testing.assert_allclose(getattr(after, field), getattr(fresh, field), rtol=1e-12, atol=1e-300,
+                                   err_msg=field)

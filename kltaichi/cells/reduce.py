@@ -200,6 +200,8 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
     # each parallel loop costs a dispatch to the thread pool (about 0.1 ms here, even when empty), more than
     # these loops' work up to 10⁴ agents. On a GPU they stay parallel (one thread per cell).
     SERIAL_CELL_LOOPS = backend.current().arch == "cpu"
+    # CPU threads take one block of rows at a time (see subpixel_integrals); a GPU keeps Taichi's default
+    BLOCK_DIM = 1 if SERIAL_CELL_LOOPS else None
     t = kernel_types(real)
     ti, ivec, rvec, big, tiny, dist2, bucket_span = t.ti, t.ivec, t.rvec, t.big, t.tiny, t.dist2, t.bucket_span
     erfcx_pieces = _erfcx_table(ti, real)
@@ -268,7 +270,7 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
         vx, vy, sxx, sxy, syy, tr = g[o + 6], g[o + 7], g[o + 8], g[o + 9], g[o + 10], g[o + 11]
         area = h * h
         ratio_step = ti.exp(-ixx * h * h)
-        ti.loop_config(block_dim=1)  # threads take one block at a time (see subpixel_integrals)
+        ti.loop_config(block_dim=BLOCK_DIM)  # CPU threads take one block at a time (see subpixel_integrals)
         for b in range(nblocks):
             for j in range(b * rows_per_block, ti.min((b + 1) * rows_per_block, ny)):
                 row = j * nx
@@ -1399,7 +1401,7 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
         # threads take one block at a time: blocks differ in cost (the cut pixels gather where the cells are
         # small), and Taichi's default CPU chunks of 32 blocks left one of two threads idle for a third of
         # the pass (2000 agents, 2048²: 55 → 50 ms against the passes unfused with default chunks)
-        ti.loop_config(block_dim=1)
+        ti.loop_config(block_dim=BLOCK_DIM)
         for b in range(nblocks):
             ncut = subpixel_block(labels, pos, g, sums, stamps, count, rows, neighbour2, stamp, rows_per_block, n,
                                   nx, ny, x0, y0, h, cuts, lids, rivals, bstart, bids, nbx, nby, bx0, by0, bside,
