@@ -591,15 +591,18 @@ def test_properties_on_random_configurations(cfg, tol):
 
 
 # ----------------------------------------------------------------------------------- 6. determinism
+@pytest.mark.parametrize("serial", [False, True])
 @pytest.mark.parametrize("quadrature", QUADRATURES)
 @pytest.mark.parametrize("labelling", ["jfa", "brute"])
-def test_bit_identical_across_calls_and_grids(labelling, quadrature):
+def test_bit_identical_across_calls_and_grids(labelling, quadrature, serial):
     """The same input gives bit-identical outputs on repeated calls and on two grid objects (no float
-    atomics in the reduction), with and without copying the labels out."""
+    atomics in the reduction), with and without copying the labels out, with the loops on the thread pool
+    and in the launching thread (``VoronoiGrid.serial``, see ``choice.serial_loops``)."""
     res, n = 512, 300
     p = make_agents("clustered", n, res, seed_of("determinism", labelling))
     g1 = VoronoiGrid(EXTENT, res, labelling=labelling, warm_start=False, quadrature=quadrature)
     g2 = VoronoiGrid(EXTENT, res, labelling=labelling, warm_start=False, quadrature=quadrature)
+    g1.serial = g2.serial = serial
     first = g1.integrate(p, MEAN, COV, MEAN_RATE, COV_RATE)
     for _ in range(3):
         assert_bit_identical(first, g1.integrate(p, MEAN, COV, MEAN_RATE, COV_RATE))
@@ -968,3 +971,27 @@ def test_memoised_function_sources_keep_each_closure():
     for scale in (2.0, 3.0, -0.5):
         make(scale)()
         np.testing.assert_array_equal(out.to_numpy(), scale * np.arange(4) + scale)
+
+
+
+@pytest.mark.parametrize("quadrature", QUADRATURES)
+def test_serial_and_pooled_loops_agree(quadrature, taichi_backend):
+    """Grids small enough run their loops in the launching thread on a CPU with at most two threads
+    (``choice.serial_loops``); on the thread pool they give the same labels, pixel counts and neighbour
+    distances exactly and the same integrals to rounding (the two kernels are compiled separately, and
+    the compiler may order a sum's terms differently)."""
+    res, n = 384, 400
+    p = make_agents("clustered", n, res, seed_of("serial", quadrature))
+    out = []
+    for serial in (False, True):
+        grid = VoronoiGrid(EXTENT, res, quadrature=quadrature)
+        grid.serial = serial
+        out.append(grid.integrate(p, MEAN, COV, MEAN_RATE, COV_RATE))
+    pooled, serial = out
+    np.testing.assert_array_equal(pooled.labels, serial.labels)
+    np.testing.assert_array_equal(pooled.pixel_count, serial.pixel_count)
+    np.testing.assert_array_equal(pooled.neighbour_distance, serial.neighbour_distance)
+    for field in ("mass", "first_moment", "coverage", "coverage_rate"):
+        a, b = getattr(pooled, field), getattr(serial, field)
+        eps = np.finfo(taichi_backend.numpy_real).eps
+        np.testing.assert_allclose(b, a, rtol=0, atol=64 * eps * np.max(np.abs(a)), err_msg=field)

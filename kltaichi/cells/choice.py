@@ -19,6 +19,35 @@ REPAIR_NS = 5.0
 JFA_CALL_NS = 5e5
 
 
+#: With at most two CPU threads, grids up to this many pixels run the labelling and the reduction in the launching
+#: thread (see serial_loops).
+SERIAL_PIXELS = 1 << 21
+
+
+def serial_loops(arch: str, pixels: int) -> bool:
+    """Whether a grid of ``pixels`` pixels runs its kernels' loops in the launching thread rather than on
+    Taichi's CPU thread pool: on the CPU, with at most two threads, up to SERIAL_PIXELS pixels. The results are
+    the same bit for bit (each block of rows keeps its own partial sums).
+
+    Why: handing a parallel loop to the pool costs about 0.1 ms even when the loop is empty, and waking the
+    second thread more, while two threads run these branchy, memory-bound loops barely faster than one. On
+    the 2-core CPU, median ms per integrate() (sub-pixel rule, agents moved a little between calls), pool
+    against serial: 8 agents at 600², 2.4–3.0 against 1.7–1.8; at 1024², 4.4–5.3 against 2.9–3.2; 500 at
+    600², 18.4–21.4 against 15.9–16.7; 2000 at 1024², 55.6–66.2 against 51.1–56.9; 2000 at 2048², 90.7–97.8
+    against 93.6–93.7 (even); 10⁴ at 4096², 389.9–391.3 against 428.3–431.2 (the pool 10% faster). With more
+    threads the pool wins at every size.
+    """
+    if arch != "cpu" or pixels > SERIAL_PIXELS:
+        return False
+    try:
+        from taichi.lang import impl
+
+        threads = int(impl.current_cfg().cpu_max_num_threads)
+    except (ImportError, AttributeError):  # pragma: no cover - another Taichi layout
+        return False
+    return threads <= 2
+
+
 class MethodChoiceMixin:
     """The cost model of :class:`~kltaichi.cells.VoronoiGrid` (uses its shape, options and last call)."""
 

@@ -43,7 +43,7 @@ import time
 import numpy as np
 
 from .. import backend
-from .choice import MethodChoiceMixin
+from .choice import MethodChoiceMixin, serial_loops
 from .common import _BIG, PARTIAL_SLOTS, CellIntegrals, GridInputError, gaussian_parameters, target_vector
 from .labelling import NEIGHBOUR_SLOTS, LabellingMixin, labelling_kernels
 from .reduce import RIVALS_MAX, reduction_kernels
@@ -100,6 +100,8 @@ class VoronoiGrid(LabellingMixin, MethodChoiceMixin):
         self._overflow = np.zeros(1, dtype=np.int32)
         self._cuts = None  # sub-pixel rule: pixels listed for the cut pass (allocated on first use)
         self._k = labelling_kernels(self.backend.real)
+        #: whether this grid's kernels run their loops in the launching thread (see choice.serial_loops)
+        self.serial = serial_loops(self.backend.arch, self.nx * self.ny)
         pixels = self.ny * self.nx
         self._labels = [ti.ndarray(ti.i32, pixels), ti.ndarray(ti.i32, pixels)]  # double buffer, flat j·nx + i
         self._cur = 0
@@ -271,12 +273,13 @@ class VoronoiGrid(LabellingMixin, MethodChoiceMixin):
                   self._neighbour2, self._stamp, self._rows_per_block, n, self.nx, self.ny, self.extent[0],
                   self.extent[2], self.h)
         overflow = 0
+        tail = "_serial" if self.serial else ""
         if quadrature == "midpoint":
-            k["midpoint_integrals"](*shared, self._out, self._nblocks, *self._obstacle_args)
+            k["midpoint_integrals" + tail](*shared, self._out, self._nblocks, *self._obstacle_args)
         else:
             if self._cuts is None:
                 self._cuts = ti.ndarray(ti.i32, self.nx * self.ny)
-            k["subpixel_integrals"](*shared, self._cuts, self._lids, self._rivals, *buckets, self._overflow,
+            k["subpixel_integrals" + tail](*shared, self._cuts, self._lids, self._rivals, *buckets, self._overflow,
                                     self._out, self._nblocks, self._runs, self._nruns, self._run_slots,
                                     self._runs_valid, *self._obstacle_args)
             overflow = int(self._overflow[0])

@@ -446,124 +446,135 @@ def labelling_kernels(real) -> dict:
                 bj += 1 if side == 0 else -1
         return first, a1, second, xe, uncertain
 
-    @ti.kernel
-    def brute_labels(labels: ivec, pos: rvec, cell_r2: rvec, bstart: ivec, bids: ivec, nbx: ti.i32, nby: ti.i32,
-                     bx0: real, by0: real, bside: real, nx: ti.i32, ny: ti.i32, x0: real, y0: real, h: real,
-                     margin: real, runs: ivec, nruns: ivec, run_slots: ti.i32):
-        """Exact nearest-agent labels by a sweep along each row, over a uniform bucket grid of the agents
-        (docs/model.md §2).
+    def make_brute_labels(serial: bool):
+        """The row sweep as a kernel: its rows in parallel, or (``serial``) one after another in the
+        launching thread, with the same labels."""
 
-        At a rescan pixel q = (x, y) the nearest agent b is found exactly: from the previous pixel's agent
-        (or, at a row's start, the nearest agent of the first non-empty ring of buckets), every bucket
-        within the current best distance is scanned (:func:`nearest_agent`; ties to the lowest index).
-        Along the row, ‖q − p_a‖² − ‖q − p_b‖² is linear in x with slope −2(p_ax − p_bx), so only agents
-        with p_ax > p_bx can take over, at X_a = x + (d_a − d_b)/(2(p_ax − p_bx)). The first crossing is
-        searched over a guessed stretch [x, X_g], X_g = max(x, p_bx) + √d_b + h (about the cell's far
-        side): an agent that is nearer than b at some point z of it lies within ‖z − p_b‖ ≤ D_g =
-        ‖(X_g, y) − p_b‖ of z (‖z − p_b‖ is convex along the row, largest at an end), so the buckets
-        within D_g of the stretch hold it (:func:`first_crossing`, which narrows the band to a pixel past
-        each crossing found). If the first crossing found is before X_g, it is exact; otherwise b holds the whole
-        stretch. The next exact scan is at the first pixel with x ≥ X − margin (or ≥ X_g). There the owner
-        is known without a search when the pixel is past the first crossing X₁ (agent a₁) and before the
-        second X₂, both among every agent whose crossing lies in the searched stretch: an agent c nearer
-        than a₁ there would be nearer than b too, so its crossing would lie in [X₁, x], i.e. X₂ ≤ x. A pixel
-        within 10⁻⁶ h of a computed crossing is searched.
+        @ti.kernel
+        def brute_labels(labels: ivec, pos: rvec, cell_r2: rvec, bstart: ivec, bids: ivec, nbx: ti.i32, nby: ti.i32,
+                         bx0: real, by0: real, bside: real, nx: ti.i32, ny: ti.i32, x0: real, y0: real, h: real,
+                         margin: real, runs: ivec, nruns: ivec, run_slots: ti.i32):
+            """Exact nearest-agent labels by a sweep along each row, over a uniform bucket grid of the agents
+            (docs/model.md §2).
 
-        Rounding: a crossing is computed as x + (d_a − d_b)/(2 gap), whose error grows as the gap shrinks
-        (nearly vertically aligned agents); where its error bound exceeds half the margin, the earliest
-        crossing the bound allows is used and the next owner is searched, not taken as known. Where another
-        agent is within rounding of the nearest (agents with the same x, whose float distances may tie at
-        some pixels of the row and not at others), every pixel is searched until that is no longer so. So
-        the labels follow the float comparison, ties to the lowest index, except within the rounding of a
-        crossing that is itself within a few ulps of a pixel centre. Cost per row:
-        nx plus, per label change, the agents of a dozen buckets about a cell wide, whatever n and however
-        clustered the agents are (the buckets hold one agent each on average over the agents' bounding
-        box; 2 to 3 per non-empty bucket in the clusters of a scale run). The x-sorted strip this replaces
-        scanned ~√n agents per change, 6× (2000 agents) to 19× (10⁴) slower on real runs.
+            At a rescan pixel q = (x, y) the nearest agent b is found exactly: from the previous pixel's agent
+            (or, at a row's start, the nearest agent of the first non-empty ring of buckets), every bucket
+            within the current best distance is scanned (:func:`nearest_agent`; ties to the lowest index).
+            Along the row, ‖q − p_a‖² − ‖q − p_b‖² is linear in x with slope −2(p_ax − p_bx), so only agents
+            with p_ax > p_bx can take over, at X_a = x + (d_a − d_b)/(2(p_ax − p_bx)). The first crossing is
+            searched over a guessed stretch [x, X_g], X_g = max(x, p_bx) + √d_b + h (about the cell's far
+            side): an agent that is nearer than b at some point z of it lies within ‖z − p_b‖ ≤ D_g =
+            ‖(X_g, y) − p_b‖ of z (‖z − p_b‖ is convex along the row, largest at an end), so the buckets
+            within D_g of the stretch hold it (:func:`first_crossing`, which narrows the band to a pixel past
+            each crossing found). If the first crossing found is before X_g, it is exact; otherwise b holds the whole
+            stretch. The next exact scan is at the first pixel with x ≥ X − margin (or ≥ X_g). There the owner
+            is known without a search when the pixel is past the first crossing X₁ (agent a₁) and before the
+            second X₂, both among every agent whose crossing lies in the searched stretch: an agent c nearer
+            than a₁ there would be nearer than b too, so its crossing would lie in [X₁, x], i.e. X₂ ≤ x. A pixel
+            within 10⁻⁶ h of a computed crossing is searched.
 
-        It also lists each row's runs of equal labels, for the sub-pixel rule's pass 1 (see
-        :func:`kltaichi.cells.reduce` ``subpixel_block``): the first pixel of run r of row j in
-        runs[j·run_slots + r], and their number in nruns[j] (−1 for a row with more than ``run_slots``).
+            Rounding: a crossing is computed as x + (d_a − d_b)/(2 gap), whose error grows as the gap shrinks
+            (nearly vertically aligned agents); where its error bound exceeds half the margin, the earliest
+            crossing the bound allows is used and the next owner is searched, not taken as known. Where another
+            agent is within rounding of the nearest (agents with the same x, whose float distances may tie at
+            some pixels of the row and not at others), every pixel is searched until that is no longer so. So
+            the labels follow the float comparison, ties to the lowest index, except within the rounding of a
+            crossing that is itself within a few ulps of a pixel centre. Cost per row:
+            nx plus, per label change, the agents of a dozen buckets about a cell wide, whatever n and however
+            clustered the agents are (the buckets hold one agent each on average over the agents' bounding
+            box; 2 to 3 per non-empty bucket in the clusters of a scale run). The x-sorted strip this replaces
+            scanned ~√n agents per change, 6× (2000 agents) to 19× (10⁴) slower on real runs.
 
-        Parallel structure: one thread per row here (ny threads, enough for the CPU's cores). On CUDA,
-        one thread per row segment of ~64 pixels, each starting with a ring seed, gives the tens of
-        thousands of threads a GPU needs; the threads of a warp read neighbouring buckets.
-        """
-        safe = 1e-6 * h  # how far from every computed crossing a pixel must be to skip the nearest search
-        for j in range(ny):
-            y = y0 + (j + 0.5) * h
-            next_scan = -big
-            best = -1
-            last = -1  # the label of the row's last run so far
-            r = 0  # runs of the row so far
-            # the agent proved nearest on (known_lo, known_hi) by the last crossing search (see below)
-            known = -1
-            known_lo = big
-            known_hi = -big
-            i = 0
-            while i < nx:
-                x = x0 + (i + 0.5) * h
-                if x >= next_scan:
-                    bd = big
-                    tie = 0  # another agent within rounding of the nearest here
-                    if known >= 0 and known_lo <= x <= known_hi:
-                        best = known
-                        bd = dist2(pos, best, x, y)
-                    else:
-                        if best >= 0:
+            It also lists each row's runs of equal labels, for the sub-pixel rule's pass 1 (see
+            :func:`kltaichi.cells.reduce` ``subpixel_block``): the first pixel of run r of row j in
+            runs[j·run_slots + r], and their number in nruns[j] (−1 for a row with more than ``run_slots``).
+
+            Parallel structure: one thread per row here (ny threads, enough for the CPU's cores). On CUDA,
+            one thread per row segment of ~64 pixels, each starting with a ring seed, gives the tens of
+            thousands of threads a GPU needs; the threads of a warp read neighbouring buckets.
+            """
+            safe = 1e-6 * h  # how far from every computed crossing a pixel must be to skip the nearest search
+            ti.loop_config(serialize=serial)  # the whole sweep in the launching thread (see grid.serial_loops)
+            for j in range(ny):
+                y = y0 + (j + 0.5) * h
+                next_scan = -big
+                best = -1
+                last = -1  # the label of the row's last run so far
+                r = 0  # runs of the row so far
+                # the agent proved nearest on (known_lo, known_hi) by the last crossing search (see below)
+                known = -1
+                known_lo = big
+                known_hi = -big
+                i = 0
+                while i < nx:
+                    x = x0 + (i + 0.5) * h
+                    if x >= next_scan:
+                        bd = big
+                        tie = 0  # another agent within rounding of the nearest here
+                        if known >= 0 and known_lo <= x <= known_hi:
+                            best = known
                             bd = dist2(pos, best, x, y)
                         else:
-                            best, bd = ring_seed(pos, bstart, bids, x, y, nbx, nby, bx0, by0, bside)
-                        bd2 = big
-                        best, bd, bd2 = nearest_agent(pos, bstart, bids, x, y, best, bd, nbx, nby, bx0, by0, bside)
-                        # the rounding of the squared distances grows along the stretch to their largest there
-                        xr = ti.max(x, pos[2 * best]) + ti.sqrt(bd) + 2.0 * h - pos[2 * best]
-                        reach2 = xr * xr + (y - pos[2 * best + 1]) * (y - pos[2 * best + 1])
-                        if bd2 - bd <= rounding * (bd + bd2 + 2.0 * reach2):
-                            tie = 1
-                    known = -1
-                    if tie == 1:
-                        # a tie up to rounding (e.g. two agents with the same x, whose float distances may
-                        # tie at some pixels of the row and not at others): search again at the next pixel
-                        next_scan = x + 0.5 * h
-                    else:
-                        xg = ti.max(x, pos[2 * best]) + ti.sqrt(bd) + h  # about the cell's far side
-                        crossing, taker, second, xe, uncertain = first_crossing(pos, bstart, bids, best, bd, x, y,
-                                                                                xg + h, h, margin, nbx, nby, bx0,
-                                                                                by0, bside)
-                        if crossing > xg:  # b holds the stretch; beyond it, search again
-                            next_scan = xg
+                            if best >= 0:
+                                bd = dist2(pos, best, x, y)
+                            else:
+                                best, bd = ring_seed(pos, bstart, bids, x, y, nbx, nby, bx0, by0, bside)
+                            bd2 = big
+                            best, bd, bd2 = nearest_agent(pos, bstart, bids, x, y, best, bd, nbx, nby, bx0, by0, bside)
+                            # the rounding of the squared distances grows along the stretch to their largest there
+                            xr = ti.max(x, pos[2 * best]) + ti.sqrt(bd) + 2.0 * h - pos[2 * best]
+                            reach2 = xr * xr + (y - pos[2 * best + 1]) * (y - pos[2 * best + 1])
+                            if bd2 - bd <= rounding * (bd + bd2 + 2.0 * reach2):
+                                tie = 1
+                        known = -1
+                        if tie == 1:
+                            # a tie up to rounding (e.g. two agents with the same x, whose float distances may
+                            # tie at some pixels of the row and not at others): search again at the next pixel
+                            next_scan = x + 0.5 * h
                         else:
-                            next_scan = crossing - margin
-                            if uncertain == 0:
-                                known = taker
-                                known_lo = crossing + safe
-                                known_hi = ti.min(second, xe) - safe
-                # b holds every pixel up to the next one with x ≥ next_scan: find it (estimated, then
-                # checked with the same x as above) and fill the run in one tight loop
-                stop = nx
-                if next_scan <= x0 + (nx - 0.5) * h:
-                    stop = ti.cast(ti.max(ti.min((next_scan - x0) / h - 0.5, nx - 1.0), i + 1.0), ti.i32)
-                    while stop > i + 1 and x0 + (stop - 1 + 0.5) * h >= next_scan:
-                        stop -= 1
-                    while stop < nx and x0 + (stop + 0.5) * h < next_scan:
-                        stop += 1
-                for k in range(j * nx + i, j * nx + stop):
-                    labels[k] = best
-                if best != last:  # a new run of equal labels starts at pixel i
-                    if r < run_slots:
-                        runs[j * run_slots + r] = i
-                    r += 1
-                    last = best
-                note_radius(cell_r2, pos, best, x, x0 + (stop - 0.5) * h, y)
-                i = stop
-            if r > run_slots:
-                r = -1  # more runs than slots: the row is not listed
-            nruns[j] = r
+                            xg = ti.max(x, pos[2 * best]) + ti.sqrt(bd) + h  # about the cell's far side
+                            crossing, taker, second, xe, uncertain = first_crossing(pos, bstart, bids, best, bd, x, y,
+                                                                                    xg + h, h, margin, nbx, nby, bx0,
+                                                                                    by0, bside)
+                            if crossing > xg:  # b holds the stretch; beyond it, search again
+                                next_scan = xg
+                            else:
+                                next_scan = crossing - margin
+                                if uncertain == 0:
+                                    known = taker
+                                    known_lo = crossing + safe
+                                    known_hi = ti.min(second, xe) - safe
+                    # b holds every pixel up to the next one with x ≥ next_scan: find it (estimated, then
+                    # checked with the same x as above) and fill the run in one tight loop
+                    stop = nx
+                    if next_scan <= x0 + (nx - 0.5) * h:
+                        stop = ti.cast(ti.max(ti.min((next_scan - x0) / h - 0.5, nx - 1.0), i + 1.0), ti.i32)
+                        while stop > i + 1 and x0 + (stop - 1 + 0.5) * h >= next_scan:
+                            stop -= 1
+                        while stop < nx and x0 + (stop + 0.5) * h < next_scan:
+                            stop += 1
+                    for k in range(j * nx + i, j * nx + stop):
+                        labels[k] = best
+                    if best != last:  # a new run of equal labels starts at pixel i
+                        if r < run_slots:
+                            runs[j * run_slots + r] = i
+                        r += 1
+                        last = best
+                    note_radius(cell_r2, pos, best, x, x0 + (stop - 0.5) * h, y)
+                    i = stop
+                if r > run_slots:
+                    r = -1  # more runs than slots: the row is not listed
+                nruns[j] = r
+
+        return brute_labels
+
+    brute_labels = make_brute_labels(False)
+    brute_labels_serial = make_brute_labels(True)
 
     kernels = dict(fill_ints=fill_ints, fill_reals=fill_reals, cell_radii=cell_radii, copy_labels=copy_labels,
                    fill_labels=fill_labels, seed_keys=seed_keys,
                    merge_seeds=merge_seeds, clear_keys=clear_keys, jfa_pass=jfa_pass, brute_labels=brute_labels,
+                   brute_labels_serial=brute_labels_serial,
                    find_neighbours=find_neighbours, repair_labels=repair_labels, adopt_seeds=adopt_seeds)
     kernels = {name: backend.Launcher(k) for name, k in kernels.items()}
     _KERNELS[real] = kernels
@@ -635,8 +646,9 @@ class LabellingMixin:
         if mode == "brute":
             if buckets is None:
                 buckets = self._buckets(pos.reshape(-1, 2))
-            k["brute_labels"](self._labels[self._cur], pos, self._cell_r2, *buckets, nx, ny, x0, y0, h, 1e-9 * self.h,
-                              self._runs, self._nruns, self._run_slots)
+            k["brute_labels_serial" if self.serial else "brute_labels"](
+                self._labels[self._cur], pos, self._cell_r2, *buckets, nx, ny, x0, y0, h, 1e-9 * self.h, self._runs,
+                self._nruns, self._run_slots)
             self._runs_valid = 1
             return
         self._runs_valid = 0  # only the row sweep lists the runs

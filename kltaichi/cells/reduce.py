@@ -253,7 +253,8 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
     @ti.func
     def reduce_blocks_body(labels: ti.template(), pos: ti.template(), g: ti.template(), sums: ti.template(), stamps: ti.template(), count: ti.template(), rows: ti.template(),
                       neighbour2: ti.template(), stamp: ti.i32, rows_per_block: ti.i32, n: ti.i32,
-                      nx: ti.i32, ny: ti.i32, x0: real, y0: real, h: real, ofree: ti.template(), obstacles: ti.i32):
+                      nx: ti.i32, ny: ti.i32, x0: real, y0: real, h: real, ofree: ti.template(), obstacles: ti.i32,
+                      serial: ti.template()):
         """Fused per-cell sums of φ_d, qφ_d, ‖q−p_i‖²φ_d, ‖q−p_i‖²∂φ_d/∂t (docs/model.md §2; eqs. 4.7, 4.8, 4.33,
         4.34–4.35) by the midpoint rule. With obstacles each pixel's terms are weighted by its free fraction
         ``ofree`` (docs/model.md §8).
@@ -270,7 +271,8 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
         vx, vy, sxx, sxy, syy, tr = g[o + 6], g[o + 7], g[o + 8], g[o + 9], g[o + 10], g[o + 11]
         area = h * h
         ratio_step = ti.exp(-ixx * h * h)
-        ti.loop_config(block_dim=BLOCK_DIM)  # CPU threads take one block at a time (see subpixel_integrals)
+        # CPU threads take one block at a time (see subpixel_integrals), or (``serial``) the launching thread all
+        ti.loop_config(block_dim=BLOCK_DIM, serialize=serial)
         for b in range(nblocks):
             for j in range(b * rows_per_block, ti.min((b + 1) * rows_per_block, ny)):
                 row = j * nx
@@ -1371,45 +1373,54 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
                 bj += 1
             rivals[c] = k
 
-    @ti.kernel
-    def midpoint_integrals(labels: ivec, pos: rvec, g: rvec, sums: rvec, stamps: ivec, count: ivec, rows: ivec,
-                           radius2: rvec, neighbour2: rvec, stamp: ti.i32, rows_per_block: ti.i32, n: ti.i32,
-                           nx: ti.i32, ny: ti.i32, x0: real, y0: real, h: real, out: rvec, nblocks: ti.i32,
-                           ostatus: ivec, olists: ivec, ostart: ivec, overt: rvec, ofree: rvec, obstacles: ti.i32):
-        """The midpoint rule's cell integrals in one launch: :func:`reduce_blocks_body`, then
-        :func:`combine_blocks_body` (each a parallel loop; the second starts when the first is done)."""
-        reduce_blocks_body(labels, pos, g, sums, stamps, count, rows, neighbour2, stamp, rows_per_block, n,
-                           nx, ny, x0, y0, h, ofree, obstacles)
-        combine_blocks_body(sums, stamps, count, rows, radius2, neighbour2, out, n, stamp, nblocks)
+    def make_integrals(serial: bool):
+        """The two rules' kernels: their blocks of rows in parallel, or (``serial``) one after another in the
+        launching thread, with the same sums (a block's sums do not depend on which thread adds them)."""
 
-    @ti.kernel
-    def subpixel_integrals(labels: ivec, pos: rvec, g: rvec, sums: rvec, stamps: ivec, count: ivec, rows: ivec,
-                           radius2: rvec, neighbour2: rvec, stamp: ti.i32, rows_per_block: ti.i32, n: ti.i32,
-                           nx: ti.i32, ny: ti.i32, x0: real, y0: real, h: real, cuts: ivec,
-                           lids: ivec, rivals: ivec, bstart: ivec, bids: ivec, nbx: ti.i32, nby: ti.i32,
-                           bx0: real, by0: real, bside: real,
-                           overflow: ivec, out: rvec, nblocks: ti.i32, runs: ivec, nruns: ivec, run_slots: ti.i32,
-                           runs_valid: ti.i32,
-                           ostatus: ivec, olists: ivec, ostart: ivec, overt: rvec, ofree: rvec, obstacles: ti.i32):
-        """The sub-pixel rule's cell integrals in one launch (docs/model.md §2.1): the rival lists
-        (:func:`rival_lists_body`); then, in one parallel loop over the blocks of rows, each block's pass 1
-        (:func:`subpixel_block`) followed by its cut pixels (:func:`cut_block`); then
-        :func:`combine_blocks_body`. Each stage starts when the one before it is done; a block's sums are
-        written by its own thread only."""
-        overflow[0] = 0
-        rival_lists_body(pos, radius2, bstart, bids, lids, rivals, n, h, nbx, nby, bx0, by0, bside)
-        # threads take one block at a time: blocks differ in cost (the cut pixels gather where the cells are
-        # small), and Taichi's default CPU chunks of 32 blocks left one of two threads idle for a third of
-        # the pass (2000 agents, 2048²: 55 → 50 ms against the passes unfused with default chunks)
-        ti.loop_config(block_dim=BLOCK_DIM)
-        for b in range(nblocks):
-            ncut = subpixel_block(labels, pos, g, sums, stamps, count, rows, neighbour2, stamp, rows_per_block, n,
-                                  nx, ny, x0, y0, h, cuts, lids, rivals, bstart, bids, nbx, nby, bx0, by0, bside,
-                                  ostatus, runs, nruns, run_slots, runs_valid, b)
-            cut_block(labels, pos, g, sums, stamps, rows, stamp, rows_per_block, n, nx, x0, y0, h, lids, rivals,
-                      bstart, bids, nbx, nby, bx0, by0, bside, overflow, cuts, ostatus, olists, ostart, overt, b,
-                      ncut)
-        combine_blocks_body(sums, stamps, count, rows, radius2, neighbour2, out, n, stamp, nblocks)
+        @ti.kernel
+        def midpoint_integrals(labels: ivec, pos: rvec, g: rvec, sums: rvec, stamps: ivec, count: ivec, rows: ivec,
+                               radius2: rvec, neighbour2: rvec, stamp: ti.i32, rows_per_block: ti.i32, n: ti.i32,
+                               nx: ti.i32, ny: ti.i32, x0: real, y0: real, h: real, out: rvec, nblocks: ti.i32,
+                               ostatus: ivec, olists: ivec, ostart: ivec, overt: rvec, ofree: rvec, obstacles: ti.i32):
+            """The midpoint rule's cell integrals in one launch: :func:`reduce_blocks_body`, then
+            :func:`combine_blocks_body` (each a parallel loop; the second starts when the first is done)."""
+            reduce_blocks_body(labels, pos, g, sums, stamps, count, rows, neighbour2, stamp, rows_per_block, n,
+                               nx, ny, x0, y0, h, ofree, obstacles, serial)
+            combine_blocks_body(sums, stamps, count, rows, radius2, neighbour2, out, n, stamp, nblocks)
+
+        @ti.kernel
+        def subpixel_integrals(labels: ivec, pos: rvec, g: rvec, sums: rvec, stamps: ivec, count: ivec, rows: ivec,
+                               radius2: rvec, neighbour2: rvec, stamp: ti.i32, rows_per_block: ti.i32, n: ti.i32,
+                               nx: ti.i32, ny: ti.i32, x0: real, y0: real, h: real, cuts: ivec,
+                               lids: ivec, rivals: ivec, bstart: ivec, bids: ivec, nbx: ti.i32, nby: ti.i32,
+                               bx0: real, by0: real, bside: real,
+                               overflow: ivec, out: rvec, nblocks: ti.i32, runs: ivec, nruns: ivec, run_slots: ti.i32,
+                               runs_valid: ti.i32,
+                               ostatus: ivec, olists: ivec, ostart: ivec, overt: rvec, ofree: rvec, obstacles: ti.i32):
+            """The sub-pixel rule's cell integrals in one launch (docs/model.md §2.1): the rival lists
+            (:func:`rival_lists_body`); then, in one parallel loop over the blocks of rows, each block's pass 1
+            (:func:`subpixel_block`) followed by its cut pixels (:func:`cut_block`); then
+            :func:`combine_blocks_body`. Each stage starts when the one before it is done; a block's sums are
+            written by its own thread only."""
+            overflow[0] = 0
+            rival_lists_body(pos, radius2, bstart, bids, lids, rivals, n, h, nbx, nby, bx0, by0, bside)
+            # threads take one block at a time: blocks differ in cost (the cut pixels gather where the cells are
+            # small), and Taichi's default CPU chunks of 32 blocks left one of two threads idle for a third of
+            # the pass (2000 agents, 2048²: 55 → 50 ms against the passes unfused with default chunks)
+            ti.loop_config(block_dim=BLOCK_DIM, serialize=serial)
+            for b in range(nblocks):
+                ncut = subpixel_block(labels, pos, g, sums, stamps, count, rows, neighbour2, stamp, rows_per_block, n,
+                                      nx, ny, x0, y0, h, cuts, lids, rivals, bstart, bids, nbx, nby, bx0, by0, bside,
+                                      ostatus, runs, nruns, run_slots, runs_valid, b)
+                cut_block(labels, pos, g, sums, stamps, rows, stamp, rows_per_block, n, nx, x0, y0, h, lids, rivals,
+                          bstart, bids, nbx, nby, bx0, by0, bside, overflow, cuts, ostatus, olists, ostart, overt, b,
+                          ncut)
+            combine_blocks_body(sums, stamps, count, rows, radius2, neighbour2, out, n, stamp, nblocks)
+
+        return midpoint_integrals, subpixel_integrals
+
+    midpoint_integrals, subpixel_integrals = make_integrals(False)
+    midpoint_integrals_serial, subpixel_integrals_serial = make_integrals(True)
 
     @ti.kernel
     def erfcx_values(z: rvec, out: rvec):
@@ -1418,6 +1429,8 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
             out[k] = erfcx(z[k])
 
     kernels = dict(midpoint_integrals=midpoint_integrals, subpixel_integrals=subpixel_integrals,
+                   midpoint_integrals_serial=midpoint_integrals_serial,
+                   subpixel_integrals_serial=subpixel_integrals_serial,
                    erfcx_values=erfcx_values)
     kernels = {name: backend.Launcher(k) for name, k in kernels.items()}
     _KERNELS[key] = kernels
