@@ -26,8 +26,9 @@ SERIAL_PIXELS = 1 << 21
 
 def serial_loops(arch: str, pixels: int) -> bool:
     """Whether a grid of ``pixels`` pixels runs its kernels' loops in the launching thread rather than on
-    Taichi's CPU thread pool: on the CPU, with at most two threads, up to SERIAL_PIXELS pixels. The results are
-    the same bit for bit (each block of rows keeps its own partial sums).
+    Taichi's CPU thread pool: on the CPU, with at most two threads, up to SERIAL_PIXELS pixels. Each block of
+    rows keeps its own partial sums either way, so both are deterministic; the two variants are compiled
+    separately and their integrals agree to rounding (the compiler may order a sum's terms differently).
 
     Why: handing a parallel loop to the pool costs about 0.1 ms even when the loop is empty, and waking the
     second thread more, while two threads run these branchy, memory-bound loops barely faster than one. On

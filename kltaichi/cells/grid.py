@@ -280,8 +280,8 @@ class VoronoiGrid(LabellingMixin, MethodChoiceMixin):
             if self._cuts is None:
                 self._cuts = ti.ndarray(ti.i32, self.nx * self.ny)
             k["subpixel_integrals" + tail](*shared, self._cuts, self._lids, self._rivals, *buckets, self._overflow,
-                                    self._out, self._nblocks, self._runs, self._nruns, self._run_slots,
-                                    self._runs_valid, *self._obstacle_args)
+                                           self._out, self._nblocks, self._runs, self._nruns, self._run_slots,
+                                           self._runs_valid, *self._obstacle_args)
             overflow = int(self._overflow[0])
         ti.sync()
         self.timings["labelling"] += t1 - t0

@@ -448,7 +448,7 @@ def labelling_kernels(real) -> dict:
 
     def make_brute_labels(serial: bool):
         """The row sweep as a kernel: its rows in parallel, or (``serial``) one after another in the
-        launching thread, with the same labels."""
+        launching thread (see choice.serial_loops)."""
 
         @ti.kernel
         def brute_labels(labels: ivec, pos: rvec, cell_r2: rvec, bstart: ivec, bids: ivec, nbx: ti.i32, nby: ti.i32,
@@ -494,7 +494,7 @@ def labelling_kernels(real) -> dict:
             thousands of threads a GPU needs; the threads of a warp read neighbouring buckets.
             """
             safe = 1e-6 * h  # how far from every computed crossing a pixel must be to skip the nearest search
-            ti.loop_config(serialize=serial)  # the whole sweep in the launching thread (see grid.serial_loops)
+            ti.loop_config(serialize=serial)  # the whole sweep in the launching thread (see choice.serial_loops)
             for j in range(ny):
                 y = y0 + (j + 0.5) * h
                 next_scan = -big

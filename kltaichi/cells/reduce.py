@@ -271,7 +271,7 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
         vx, vy, sxx, sxy, syy, tr = g[o + 6], g[o + 7], g[o + 8], g[o + 9], g[o + 10], g[o + 11]
         area = h * h
         ratio_step = ti.exp(-ixx * h * h)
-        # CPU threads take one block at a time (see subpixel_integrals), or (``serial``) the launching thread all
+        # CPU threads take one block at a time (see subpixel_integrals); ``serial``: all in the launching thread
         ti.loop_config(block_dim=BLOCK_DIM, serialize=serial)
         for b in range(nblocks):
             for j in range(b * rows_per_block, ti.min((b + 1) * rows_per_block, ny)):
@@ -1375,7 +1375,8 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
 
     def make_integrals(serial: bool):
         """The two rules' kernels: their blocks of rows in parallel, or (``serial``) one after another in the
-        launching thread, with the same sums (a block's sums do not depend on which thread adds them)."""
+        launching thread (see choice.serial_loops). A block's sums do not depend on which thread adds them; the
+        two compilations agree to rounding."""
 
         @ti.kernel
         def midpoint_integrals(labels: ivec, pos: rvec, g: rvec, sums: rvec, stamps: ivec, count: ivec, rows: ivec,
@@ -1383,7 +1384,7 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
                                nx: ti.i32, ny: ti.i32, x0: real, y0: real, h: real, out: rvec, nblocks: ti.i32,
                                ostatus: ivec, olists: ivec, ostart: ivec, overt: rvec, ofree: rvec, obstacles: ti.i32):
             """The midpoint rule's cell integrals in one launch: :func:`reduce_blocks_body`, then
-            :func:`combine_blocks_body` (each a parallel loop; the second starts when the first is done)."""
+            :func:`combine_blocks_body` (the second starts when the first is done)."""
             reduce_blocks_body(labels, pos, g, sums, stamps, count, rows, neighbour2, stamp, rows_per_block, n,
                                nx, ny, x0, y0, h, ofree, obstacles, serial)
             combine_blocks_body(sums, stamps, count, rows, radius2, neighbour2, out, n, stamp, nblocks)
@@ -1398,7 +1399,7 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
                                runs_valid: ti.i32,
                                ostatus: ivec, olists: ivec, ostart: ivec, overt: rvec, ofree: rvec, obstacles: ti.i32):
             """The sub-pixel rule's cell integrals in one launch (docs/model.md §2.1): the rival lists
-            (:func:`rival_lists_body`); then, in one parallel loop over the blocks of rows, each block's pass 1
+            (:func:`rival_lists_body`); then, in one loop over the blocks of rows, each block's pass 1
             (:func:`subpixel_block`) followed by its cut pixels (:func:`cut_block`); then
             :func:`combine_blocks_body`. Each stage starts when the one before it is done; a block's sums are
             written by its own thread only."""
