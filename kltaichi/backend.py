@@ -144,6 +144,19 @@ def _try_init(ti, arch_name: str, precision: str, threads: int | None = None) ->
     real = ti.f64 if precision == "f64" else ti.f32
     target = ti.cpu if arch_name == "cpu" else getattr(ti, arch_name)
     extra = {"cpu_max_num_threads": int(threads)} if threads else {}
+    if arch_name == "cpu":
+        # Taichi's default CPU pass splits each parallel loop into one contiguous chunk per thread, at least
+        # 512 iterations each: a loop over 128 blocks of rows then ran in one thread, and a loop over rows got
+        # one static half per thread however unequal their cost. Without it the loop's iterations go to the
+        # pool in tasks of loop_config's block_dim (or Taichi's adaptive default), taken as threads free up.
+        extra["make_cpu_multithreading_loop"] = False
+        # Taichi's offline cache does not key its kernels on that setting, so kernels compiled without it would
+        # be loaded again: they get a directory of their own (unless the user chose the cache's place)
+        if not os.environ.get("TI_OFFLINE_CACHE_FILE_PATH"):
+            from taichi.lang import impl
+
+            extra["offline_cache_file_path"] = os.path.join(impl.default_cfg().offline_cache_file_path,
+                                                            "kltaichi-pooled-loops")
     try:
         with contextlib.redirect_stdout(io.StringIO()):  # Taichi prints its own banner; we report the arch
             ti.init(arch=target, default_fp=real, default_ip=ti.i32, enable_fallback=False,

@@ -3,11 +3,13 @@
 No ``from __future__ import annotations`` here: Taichi reads the kernels' annotations as objects.
 """
 
+import os
+
 import numpy as np
 import pytest
 import taichi as ti
 
-from kltaichi.backend import Launcher
+from kltaichi.backend import Launcher, _arch_name
 
 pytestmark = pytest.mark.engine
 
@@ -84,3 +86,40 @@ def test_launcher_keys_on_the_whole_numpy_dtype_and_takes_subclasses(tmp_path):
         y = np.zeros(4)
         fast(x, y, 2.0, 4)
         np.testing.assert_array_equal(y, 6.0)
+
+
+def test_cpu_loops_go_to_the_thread_pool_in_tasks(tmp_path):
+    """On the CPU, Taichi's pass that gives each thread one contiguous chunk of at least 512 iterations is off
+    (a loop over 128 blocks of rows would run in one thread), so a short parallel loop's iterations go to
+    the pool one task at a time; its kernels are cached apart from those compiled with that pass."""
+    from taichi.lang import impl
+
+    cfg = impl.current_cfg()
+    if _arch_name(cfg.arch) != "cpu":
+        pytest.skip("a CPU setting")
+    assert cfg.make_cpu_multithreading_loop is False
+    assert os.path.basename(cfg.offline_cache_file_path.rstrip("/")) == "kltaichi-pooled-loops" \
+        or os.environ.get("TI_OFFLINE_CACHE_FILE_PATH")
+
+    @ti.kernel
+    def owners(out: ti.types.ndarray(dtype=ti.i32, ndim=1), sink: ti.types.ndarray(dtype=ti.i32, ndim=1),
+               spin: ti.i32):
+        ti.loop_config(block_dim=1)
+        for b in range(out.shape[0]):
+            x = b
+            for _ in range(spin):  # a few milliseconds per iteration: long enough for the second thread to start
+                x = (x * 1103515245 + 12345) % 2147483647
+            sink[b] = x
+            out[b] = ti.global_thread_idx()
+
+    threads = int(cfg.cpu_max_num_threads)
+    if threads < 2:
+        pytest.skip("one CPU thread")
+    out, sink = np.full(8, -1, dtype=np.int32), np.zeros(8, dtype=np.int32)
+    owners(out, sink, 1)
+    # one thread per task: with the chunking pass all 8 iterations ran in thread 0 whatever their length
+    for _ in range(5):
+        owners(out, sink, 2_000_000)
+        if len(set(out.tolist())) > 1:
+            break
+    assert len(set(out.tolist())) > 1, out

@@ -19,26 +19,29 @@ REPAIR_NS = 5.0
 JFA_CALL_NS = 5e5
 
 
-#: With at most two CPU threads, grids up to this many pixels run the labelling and the reduction in the launching
-#: thread (see serial_loops).
+#: With at most two CPU threads, calls with up to SERIAL_AGENTS agents on grids of up to SERIAL_PIXELS pixels run the
+#: labelling and the reduction in the launching thread (see serial_loops).
 SERIAL_PIXELS = 1 << 21
+SERIAL_AGENTS = 200
 
 
-def serial_loops(arch: str, pixels: int) -> bool:
-    """Whether a grid of ``pixels`` pixels runs its kernels' loops in the launching thread rather than on
-    Taichi's CPU thread pool: on the CPU, with at most two threads, up to SERIAL_PIXELS pixels. Each block of
-    rows keeps its own partial sums either way, so both are deterministic; the two variants are compiled
-    separately and their integrals agree to rounding (the compiler may order a sum's terms differently).
+def serial_loops(arch: str, pixels: int, agents: int) -> bool:
+    """Whether a call with ``agents`` agents on a grid of ``pixels`` pixels runs its kernels' loops in the
+    launching thread rather than on Taichi's CPU thread pool: on the CPU, with at most two threads, up to
+    SERIAL_AGENTS agents and SERIAL_PIXELS pixels. Each block of rows keeps its own partial sums either way, so
+    both are deterministic; the two variants are compiled separately and their integrals agree to rounding (the
+    compiler may order a sum's terms differently).
 
-    Why: handing a parallel loop to the pool costs about 0.1 ms even when the loop is empty, and waking the
-    second thread more, while two threads run these branchy, memory-bound loops barely faster than one. On
-    the 2-core CPU, median ms per integrate() (sub-pixel rule, agents moved a little between calls), pool
-    against serial: 8 agents at 600², 2.4–3.0 against 1.7–1.8; at 1024², 4.4–5.3 against 2.9–3.2; 500 at
-    600², 18.4–21.4 against 15.9–16.7; 2000 at 1024², 55.6–66.2 against 51.1–56.9; 2000 at 2048², 90.7–97.8
-    against 93.6–93.7 (even); 10⁴ at 4096², 389.9–391.3 against 428.3–431.2 (the pool 10% faster). With more
-    threads the pool wins at every size.
+    Why: handing a parallel loop to the pool costs about 0.1 ms even when the loop is empty, and the second
+    thread's share arrives late and unevenly on this machine, so a small call gains nothing from it. On the
+    2-core CPU, median ms per integrate() (sub-pixel rule, agents moved a little between calls, both variants
+    alternated in one process), serial against pool: at 600², 8 agents 1.9–2.1 against 1.9–2.4; 32, 4.0
+    against 4.8; 100, 6.7 against 7.1; 200, 9.8 against 10.7; 300, 12.3 against 11.5; 500, 15.8–15.9
+    against 12.1–12.7; 1000, 22.6 against 18.6. At 1024², 8 agents 3.3–3.4 against 3.4–3.7; 100, 11.4
+    against 11.0; 300, 18.3 against 12.2. At 2048², 2000 agents, 97 against 65. With more threads the pool
+    wins at every size.
     """
-    if arch != "cpu" or pixels > SERIAL_PIXELS:
+    if arch != "cpu" or pixels > SERIAL_PIXELS or agents > SERIAL_AGENTS:
         return False
     try:
         from taichi.lang import impl

@@ -100,8 +100,9 @@ class VoronoiGrid(LabellingMixin, MethodChoiceMixin):
         self._overflow = np.zeros(1, dtype=np.int32)
         self._cuts = None  # sub-pixel rule: pixels listed for the cut pass (allocated on first use)
         self._k = labelling_kernels(self.backend.real)
-        #: whether this grid's kernels run their loops in the launching thread (see choice.serial_loops)
-        self.serial = serial_loops(self.backend.arch, self.nx * self.ny)
+        #: whether this grid's kernels run their loops in the launching thread: True or False, or None (the
+        #: default) to choose per call from the grid's and the call's size (see choice.serial_loops)
+        self.serial: bool | None = None
         pixels = self.ny * self.nx
         self._labels = [ti.ndarray(ti.i32, pixels), ti.ndarray(ti.i32, pixels)]  # double buffer, flat j·nx + i
         self._cur = 0
@@ -256,9 +257,10 @@ class VoronoiGrid(LabellingMixin, MethodChoiceMixin):
         else:
             raise GridInputError(f"method must be 'brute', 'jfa-full' or 'jfa-warm-<s>', got {method!r}")
         kpos = pos.astype(self._real_np, copy=False).reshape(-1)  # flat x0, y0, x1, y1, ...
+        serial = serial_loops(self.backend.arch, self.nx * self.ny, n) if self.serial is None else self.serial
         t0 = time.perf_counter()
         buckets = self._buckets(pos) if mode == "brute" or quadrature == "subpixel" else None
-        self._label(kpos, n, mode, first, buckets)
+        self._label(kpos, n, mode, first, buckets, serial)
         if mode != "brute":  # the row sweep measures the cells' radii as it labels; JFA's labels need a pass
             self._k["cell_radii"](self._labels[self._cur], kpos, self._cell_r2, self.nx, self.ny, self.extent[0],
                                   self.extent[2], self.h)
@@ -273,7 +275,7 @@ class VoronoiGrid(LabellingMixin, MethodChoiceMixin):
                   self._neighbour2, self._stamp, self._rows_per_block, n, self.nx, self.ny, self.extent[0],
                   self.extent[2], self.h)
         overflow = 0
-        tail = "_serial" if self.serial else ""
+        tail = "_serial" if serial else ""
         if quadrature == "midpoint":
             k["midpoint_integrals" + tail](*shared, self._out, self._nblocks, *self._obstacle_args)
         else:

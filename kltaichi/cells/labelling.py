@@ -638,15 +638,16 @@ class LabellingMixin:
         delta = float(np.sqrt(np.max(np.sum((positions - self._prev_positions) ** 2, axis=1))))
         return 2.0 * delta * self._prev_reach_factor / self.h + 1.0
 
-    def _label(self, pos: np.ndarray, n: int, mode: str, first: int, buckets=None) -> None:
+    def _label(self, pos: np.ndarray, n: int, mode: str, first: int, buckets=None, serial: bool = False) -> None:
         """Label the grid for the flat positions ``pos`` by ``mode`` ("brute", "jfa-full" or "jfa-warm"
-        with first step ``first``); ``buckets``: the grid's bucket grid of these agents, if already built."""
+        with first step ``first``); ``buckets``: the grid's bucket grid of these agents, if already built;
+        ``serial``: the row sweep in the launching thread (see choice.serial_loops)."""
         k = self._k
         x0, y0, h, nx, ny = self.extent[0], self.extent[2], self.h, self.nx, self.ny
         if mode == "brute":
             if buckets is None:
                 buckets = self._buckets(pos.reshape(-1, 2))
-            k["brute_labels_serial" if self.serial else "brute_labels"](
+            k["brute_labels_serial" if serial else "brute_labels"](
                 self._labels[self._cur], pos, self._cell_r2, *buckets, nx, ny, x0, y0, h, 1e-9 * self.h, self._runs,
                 self._nruns, self._run_slots)
             self._runs_valid = 1

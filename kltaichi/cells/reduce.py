@@ -1405,9 +1405,9 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
             written by its own thread only."""
             overflow[0] = 0
             rival_lists_body(pos, radius2, bstart, bids, lids, rivals, n, h, nbx, nby, bx0, by0, bside)
-            # threads take one block at a time: blocks differ in cost (the cut pixels gather where the cells are
-            # small), and Taichi's default CPU chunks of 32 blocks left one of two threads idle for a third of
-            # the pass (2000 agents, 2048²: 55 → 50 ms against the passes unfused with default chunks)
+            # threads take one block at a time, as they free up: blocks differ in cost (the cut pixels gather where
+            # the cells are small). (Taichi's own CPU pass would give each thread one contiguous chunk of at least
+            # 512 blocks, i.e. all of them to one thread; kltaichi.backend turns it off.)
             ti.loop_config(block_dim=BLOCK_DIM, serialize=serial)
             for b in range(nblocks):
                 ncut = subpixel_block(labels, pos, g, sums, stamps, count, rows, neighbour2, stamp, rows_per_block, n,
