@@ -84,6 +84,33 @@ def test_scale_500_states_match_exact_polygons(k):
     assert rate <= 1e-7
 
 
+def test_outer_cells_searched_on_the_bucket_grid_match_exact_polygons():
+    """A dense cluster with a ring of far agents (the late state of a scaling run): the outer cells have more
+    than RIVALS_MAX rivals, so their boundary pixels' candidates come from the buckets that meet the annulus
+    ‖q − p_c‖ ≤ ‖q − p_b‖ ≤ ‖q − p_c‖ + √2 h (reduce.annulus_columns). Their integrals match the exact
+    polygons as the listed cells' do: mass rel. err ≤ 1e-8 (a candidate missed at one cut pixel would
+    leave ~1e-4 of an outer cell's mass in its neighbour), centroid ≤ 1e-6."""
+    from kltaichi.cells.reduce import RIVALS_MAX
+
+    rng = np.random.default_rng(77)
+    cluster = rng.normal((72.0, 78.0), 6.0, size=(300, 2))
+    angle = np.linspace(0.0, 2.0 * np.pi, 10, endpoint=False) + 0.3
+    ring = np.column_stack([75.0 + 60.0 * np.cos(angle), 75.0 + 60.0 * np.sin(angle)])
+    p = np.vstack([cluster, ring])
+    mean, cov = np.array([75.0, 75.0]), np.diag([30.0 ** 2, 26.0 ** 2])
+    grid = kltaichi.VoronoiGrid(EXTENT, 600)
+    cells = grid.integrate(p, mean, cov, MEAN_RATE, COV_RATE)
+    ref = polygon_integrals(p, EXTENT, mean, cov, MEAN_RATE, COV_RATE)
+    outer = np.nonzero(grid._rivals.to_numpy() > RIVALS_MAX)[0]
+    assert len(outer) >= 10, outer  # the ring and the cluster's rim are searched on the bucket grid
+    assert cells.quadrature_overflow == 0
+    mass, centroid, coverage, rate = errors(cells, ref)
+    assert mass.max() <= 1e-8, mass.max()
+    assert centroid.max() <= 1e-6, centroid.max()
+    rel = np.abs(cells.mass[outer] - ref["mass"][outer]) / ref["mass"][outer]
+    assert rel.max() <= 1e-8, rel.max()
+
+
 def test_errors_fall_at_the_rules_orders():
     """Over the cells of 8 agents, from 150² to 300²: the total mass and H_i errors fall at observed order
     ≥ 4.5 (the cut pixels keep the third-order term, docs/model.md §2.1: O(h⁵)), the Ḣ_i error (second

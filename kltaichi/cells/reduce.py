@@ -196,12 +196,10 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
     if key in _KERNELS:
         return _KERNELS[key]
     IMAGE_CODE, OBSTACLE_CODE = bool(image), bool(obstacles)
-    # On the CPU the loops over the n cells (rival lists, combining the blocks) run in the launching thread:
-    # each parallel loop costs a dispatch to the thread pool (about 0.1 ms here, even when empty), more than
-    # these loops' work up to 10⁴ agents. On a GPU they stay parallel (one thread per cell).
-    SERIAL_CELL_LOOPS = backend.current().arch == "cpu"
-    # CPU threads take one block of rows at a time (see subpixel_integrals); a GPU keeps Taichi's default
-    BLOCK_DIM = 1 if SERIAL_CELL_LOOPS else None
+    # CPU threads take one block of rows at a time (see subpixel_integrals); a GPU keeps Taichi's default. The loops
+    # over the n cells (rival lists, combining the blocks) are parallel (one thread per cell on a GPU) except in
+    # the serial variant (see make_integrals): at 10⁴ agents two CPU threads take them from 4.6–6.0 to 2.7–3.5 ms.
+    BLOCK_DIM = 1 if backend.current().arch == "cpu" else None
     t = kernel_types(real)
     ti, ivec, rvec, big, tiny, dist2, bucket_span = t.ti, t.ivec, t.rvec, t.big, t.tiny, t.dist2, t.bucket_span
     erfcx_pieces = _erfcx_table(ti, real)
@@ -581,7 +579,8 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
         """Whether a cell other than V_c may meet the pixel of centre (x, y): some agent b within
         ‖centre − p_c‖ + √2 h whose half-plane {‖q − p_b‖ ≤ ‖q − p_c‖} holds a corner (the candidate test
         of :func:`cut_pixel`, stopping at the first such agent), among c's rivals (:func:`rival_lists_body`)
-        or, for a cell with more than RIVALS_MAX of them, the agents of the buckets around the pixel.
+        or, for a cell with more than RIVALS_MAX of them, the agents of the buckets that meet the annulus of
+        candidates around the pixel (:func:`annulus_columns`).
         False proves the pixel lies in V_c.
         ``guess`` (a neighbouring pixel's label other than c, or −1) is tried first: a pixel next to
         another label is usually cut, and then one test settles it (a "true" only sends the pixel to
@@ -592,53 +591,65 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
             found = reaches_square(pos, guess, c, dist2(pos, guess, x, y), dc, h)
         radius = ti.sqrt(dc) + 1.4142135623730951 * h * (1.0 + 1e-6)
         r2max = radius * radius
-        listed = rivals[c] <= RIVALS_MAX
-        qi0, qi1, qj0, qj1 = candidate_buckets(listed, x, y, radius, nbx, nby, bx0, by0, bside)
-        bj = qj0
-        while bj <= qj1 and found == 0:
-            bi = qi0
-            while bi <= qi1 and found == 0:
-                first, last = candidate_range(listed, lids, rivals, bstart, bids, c, bj * nbx + bi)
-                s = first
-                while s < last and found == 0:
-                    a = agent_at(listed, lids, bids, s)
-                    da = dist2(pos, a, x, y)
-                    if a != c and da <= r2max and reaches_square(pos, a, c, da, dc, h):
-                        found = 1
-                    s += 1
-                bi += 1
-            bj += 1
+        if rivals[c] <= RIVALS_MAX:  # c's rival list
+            s = c * RIVALS_MAX
+            last = s + rivals[c]
+            while s < last and found == 0:
+                a = lids[s]
+                da = dist2(pos, a, x, y)
+                if da <= r2max and reaches_square(pos, a, c, da, dc, h):
+                    found = 1
+                s += 1
+        else:  # the buckets that meet the annulus around the pixel (see annulus_columns)
+            qj0, qj1 = bucket_span(y, radius, by0, bside, nby)
+            bj = qj0
+            while bj <= qj1 and found == 0:
+                i0, i1, e0, e1 = annulus_columns(x, y, bj, r2max, dc, nbx, bx0, by0, bside)
+                bi = i0
+                while bi <= i1 and found == 0:
+                    if bi == e0:
+                        bi = e1 + 1  # buckets wholly nearer than p_c: empty
+                    if bi <= i1:
+                        bk = bj * nbx + bi
+                        s = bstart[bk]
+                        while s < bstart[bk + 1] and found == 0:
+                            a = bids[s]
+                            da = dist2(pos, a, x, y)
+                            if a != c and da <= r2max and reaches_square(pos, a, c, da, dc, h):
+                                found = 1
+                            s += 1
+                    bi += 1
+                bj += 1
         return found
 
     @ti.func
-    def candidate_buckets(listed: ti.i32, x: real, y: real, radius: real, nbx: ti.i32, nby: ti.i32, bx0: real,
-                          by0: real, bside: real):
-        """The buckets the candidate tests scan: those within ``radius`` of (x, y), or, for a cell whose rivals
-        are ``listed``, one pass (0, 0, 0, 0) over its rival list, as if it were the only bucket."""
-        qi0, qi1 = bucket_span(x, radius, bx0, bside, nbx)
-        qj0, qj1 = bucket_span(y, radius, by0, bside, nby)
-        if listed:
-            qi0, qi1, qj0, qj1 = 0, 0, 0, 0
-        return qi0, qi1, qj0, qj1
-
-    @ti.func
-    def agent_at(listed: ti.i32, lids: ti.template(), bids: ti.template(), s: ti.i32) -> ti.i32:
-        """The agent in slot s of the rival lists (``listed``) or of the bucket grid."""
-        a = 0
-        if listed:
-            a = lids[s]
-        else:
-            a = bids[s]
-        return a
-
-    @ti.func
-    def candidate_range(listed: ti.i32, lids: ti.template(), rivals: ti.template(), bstart: ti.template(),
-                        bids: ti.template(), c: ti.i32, bk: ti.i32):
-        """The slots [first, last) of bucket bk in ``bids``, or of c's rival list in ``lids``."""
-        first, last = bstart[bk], bstart[bk + 1]
-        if listed:
-            first, last = c * RIVALS_MAX, c * RIVALS_MAX + rivals[c]
-        return first, last
+    def annulus_columns(x: real, y: real, bj: ti.i32, r2max: real, dc: real, nbx: ti.i32, bx0: real, by0: real,
+                        bside: real):
+        """The bucket columns [i0, i1] of bucket row bj that meet the disc of squared radius ``r2max`` about
+        the pixel centre q = (x, y), and the stretch [e0, e1] of them (e0 = −1: none) that lies wholly inside
+        the disc of squared radius dc(1 − 10⁻⁹), dc being the squared distance from q to its nearest agent
+        p_c: no agent lies there, so only the buckets that meet the annulus of candidates
+        ‖q − p_c‖ ≤ ‖q − p_b‖ ≤ ‖q − p_c‖ + √2 h are read. For a pixel far from its agent (the boundary of a
+        large outer cell) the annulus is a thin ring and its buckets a small part of the disc's (10⁴ agents of a
+        scale run at 4096²: 167 buckets per test on the disc). It relies on p_c being the agent nearest q, as
+        both labellings guarantee (the row sweep exactly, JFA after its repair sweep)."""
+        ylo = by0 + bj * bside
+        yhi = ylo + bside
+        gy = ti.max(0.0, ti.max(ylo - y, y - yhi))  # nearest and farthest y-distance from q to the row
+        fy = ti.max(ti.abs(y - ylo), ti.abs(y - yhi))
+        half = ti.sqrt(ti.max(r2max - gy * gy, 0.0))
+        i0, i1 = bucket_span(x, half, bx0, bside, nbx)
+        if gy * gy > r2max:
+            i1 = i0 - 1
+        e0, e1 = -1, -2
+        rin2 = dc * (1.0 - 1e-9)
+        if fy * fy < rin2:
+            w = ti.sqrt(rin2 - fy * fy)  # columns within [x − w, x + w] lie wholly in the inner disc
+            a = ti.max(ti.cast(ti.ceil((x - w - bx0) / bside), ti.i32), i0)
+            b = ti.min(ti.cast(ti.floor((x + w - bx0) / bside), ti.i32) - 1, i1)
+            if a <= b:
+                e0, e1 = a, b
+        return i0, i1, e0, e1
 
     @ti.func
     def clip_polygon(vx: ti.template(), vy: ti.template(), wx: ti.template(), wy: ti.template(), nv: ti.i32,
@@ -737,8 +748,8 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
         integrated less its part in the obstacles (:func:`obstacle_raw`, docs/model.md §8).
 
         Candidates: every agent b whose half-plane {‖q − p_b‖ ≤ ‖q − p_c‖} holds a corner of the pixel,
-        among c's rivals within ‖centre − p_c‖ + √2 h of the centre (:func:`rival_lists_body`; the bucket grid
-        for a cell with more than RIVALS_MAX rivals). Every agent
+        among c's rivals within ‖centre − p_c‖ + √2 h of the centre (:func:`rival_lists_body`; for a cell with
+        more than RIVALS_MAX rivals, the buckets that meet the annulus of :func:`annulus_columns`). Every agent
         whose cell meets the pixel passes both tests: for z in the pixel and in V_b,
         ‖centre − p_b‖ ≤ ‖z − p_b‖ + h/√2 ≤ ‖z − p_c‖ + h/√2 ≤ ‖centre − p_c‖ + √2 h. Each candidate's
         polygon is the pixel clipped by its bisector half-planes with the other candidates (exactly
@@ -751,20 +762,36 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
         dc = dist2(pos, c, x, y)
         radius = ti.sqrt(dc) + 1.4142135623730951 * h * (1.0 + 1e-6)
         r2max = radius * radius
-        listed = rivals[c] <= RIVALS_MAX
-        qi0, qi1, qj0, qj1 = candidate_buckets(listed, x, y, radius, nbx, nby, bx0, by0, bside)
-        for bj in range(qj0, qj1 + 1):
-            for bi in range(qi0, qi1 + 1):
-                first, last = candidate_range(listed, lids, rivals, bstart, bids, c, bj * nbx + bi)
-                for s in range(first, last):
-                    a = agent_at(listed, lids, bids, s)
-                    da = dist2(pos, a, x, y)
-                    if a != c and da <= r2max and reaches_square(pos, a, c, da, dc, h):
-                        if nc < CANDIDATES:
-                            cand[nc] = a
-                            nc += 1
-                        else:
-                            ti.atomic_add(overflow[0], 1)
+        if rivals[c] <= RIVALS_MAX:  # c's rival list
+            for s in range(c * RIVALS_MAX, c * RIVALS_MAX + rivals[c]):
+                a = lids[s]
+                da = dist2(pos, a, x, y)
+                if da <= r2max and reaches_square(pos, a, c, da, dc, h):
+                    if nc < CANDIDATES:
+                        cand[nc] = a
+                        nc += 1
+                    else:
+                        ti.atomic_add(overflow[0], 1)
+        else:  # the buckets that meet the annulus around the pixel (see annulus_columns)
+            qj0, qj1 = bucket_span(y, radius, by0, bside, nby)
+            for bj in range(qj0, qj1 + 1):
+                i0, i1, e0, e1 = annulus_columns(x, y, bj, r2max, dc, nbx, bx0, by0, bside)
+                bi = i0
+                while bi <= i1:
+                    if bi == e0:
+                        bi = e1 + 1  # buckets wholly nearer than p_c: empty
+                    if bi <= i1:
+                        bk = bj * nbx + bi
+                        for s in range(bstart[bk], bstart[bk + 1]):
+                            a = bids[s]
+                            da = dist2(pos, a, x, y)
+                            if a != c and da <= r2max and reaches_square(pos, a, c, da, dc, h):
+                                if nc < CANDIDATES:
+                                    cand[nc] = a
+                                    nc += 1
+                                else:
+                                    ti.atomic_add(overflow[0], 1)
+                    bi += 1
         jet = ti.Vector([0.0] * 21, dt=real)
         general = nc > 1 or ol >= 0  # clip every candidate's polygon (below)
         two = False  # one boundary line: both polygons in one streamed pass over the square's edges
@@ -1305,12 +1332,12 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
 
     @ti.func
     def combine_blocks_body(sums: ti.template(), stamps: ti.template(), count: ti.template(), rows: ti.template(), radius2: ti.template(), neighbour2: ti.template(),
-                       out: ti.template(), n: ti.i32, stamp: ti.i32, nblocks: ti.i32):
+                       out: ti.template(), n: ti.i32, stamp: ti.i32, nblocks: ti.i32, serial: ti.template()):
         """Add each cell's block partials in increasing block order; reset the per-cell counters.
 
         out[9a + k]: k = 0..4 the five sums, 5 pixel count, 6 run count, 7 max r², 8 min neighbour d².
         """
-        ti.loop_config(serialize=SERIAL_CELL_LOOPS)
+        ti.loop_config(serialize=serial)
         for a in range(n):
             t0, t1, t2, t3, t4 = real(0.0), real(0.0), real(0.0), real(0.0), real(0.0)
             for b in range(rows[2 * a], rows[2 * a + 1] + 1):
@@ -1341,7 +1368,7 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
     @ti.func
     def rival_lists_body(pos: ti.template(), cell_r2: ti.template(), bstart: ti.template(), bids: ti.template(),
                          lids: ti.template(), rivals: ti.template(), n: ti.i32, h: real, nbx: ti.i32, nby: ti.i32,
-                         bx0: real, by0: real, bside: real):
+                         bx0: real, by0: real, bside: real, serial: ti.template()):
         """Each agent's rivals, for the sub-pixel rule's candidate tests: every agent b ≠ c within
         2R_c + √2 h of p_c, R_c being the distance from p_c to the farthest pixel centre labelled c
         (``cell_r2``, docs/model.md §2.1), in bucket order, into lids[c·RIVALS_MAX:], and their number
@@ -1351,7 +1378,7 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
         ‖q − p_b‖ ≤ ‖q − p_c‖ + √2 h ≤ R_c + √2 h, so ‖p_b − p_c‖ ≤ 2R_c + √2 h. In a centroidal
         tessellation that is the first ring of neighbours (about 6 agents), a shorter scan than the
         buckets around each pixel."""
-        ti.loop_config(serialize=SERIAL_CELL_LOOPS)
+        ti.loop_config(serialize=serial)
         for c in range(n):
             radius = (2.0 * ti.sqrt(cell_r2[c]) + 1.4142135623730951 * h) * (1.0 + 1e-6)
             r2max = radius * radius
@@ -1387,7 +1414,7 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
             :func:`combine_blocks_body` (the second starts when the first is done)."""
             reduce_blocks_body(labels, pos, g, sums, stamps, count, rows, neighbour2, stamp, rows_per_block, n,
                                nx, ny, x0, y0, h, ofree, obstacles, serial)
-            combine_blocks_body(sums, stamps, count, rows, radius2, neighbour2, out, n, stamp, nblocks)
+            combine_blocks_body(sums, stamps, count, rows, radius2, neighbour2, out, n, stamp, nblocks, serial)
 
         @ti.kernel
         def subpixel_integrals(labels: ivec, pos: rvec, g: rvec, sums: rvec, stamps: ivec, count: ivec, rows: ivec,
@@ -1404,7 +1431,7 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
             :func:`combine_blocks_body`. Each stage starts when the one before it is done; a block's sums are
             written by its own thread only."""
             overflow[0] = 0
-            rival_lists_body(pos, radius2, bstart, bids, lids, rivals, n, h, nbx, nby, bx0, by0, bside)
+            rival_lists_body(pos, radius2, bstart, bids, lids, rivals, n, h, nbx, nby, bx0, by0, bside, serial)
             # threads take one block at a time, as they free up: blocks differ in cost (the cut pixels gather where
             # the cells are small). (Taichi's own CPU pass would give each thread one contiguous chunk of at least
             # 512 blocks, i.e. all of them to one thread; kltaichi.backend turns it off.)
@@ -1416,7 +1443,7 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
                 cut_block(labels, pos, g, sums, stamps, rows, stamp, rows_per_block, n, nx, x0, y0, h, lids, rivals,
                           bstart, bids, nbx, nby, bx0, by0, bside, overflow, cuts, ostatus, olists, ostart, overt, b,
                           ncut)
-            combine_blocks_body(sums, stamps, count, rows, radius2, neighbour2, out, n, stamp, nblocks)
+            combine_blocks_body(sums, stamps, count, rows, radius2, neighbour2, out, n, stamp, nblocks, serial)
 
         return midpoint_integrals, subpixel_integrals
 
