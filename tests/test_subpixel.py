@@ -84,19 +84,25 @@ def test_scale_500_states_match_exact_polygons(k):
     assert rate <= 1e-7
 
 
-def test_outer_cells_searched_on_the_bucket_grid_match_exact_polygons():
-    """A dense cluster with a ring of far agents (the late state of a scaling run): the outer cells have more
-    than RIVALS_MAX rivals, so their boundary pixels' candidates come from the buckets that meet the annulus
-    ‖q − p_c‖ ≤ ‖q − p_b‖ ≤ ‖q − p_c‖ + √2 h (reduce.annulus_columns). Their integrals match the exact
-    polygons as the listed cells' do: mass rel. err ≤ 1e-8 (a candidate missed at one cut pixel would
-    leave ~1e-4 of an outer cell's mass in its neighbour), centroid ≤ 1e-6."""
+@pytest.mark.parametrize("layout", ["cluster-and-ring", "square"])
+def test_outer_cells_searched_on_the_bucket_grid_match_exact_polygons(layout):
+    """Large outer cells: a dense cluster with a ring of far agents (the late state of a scaling run), or
+    agents spread over a square in one corner of the box (its start, most pixels outside the agents' bounding
+    box). The outer cells have more than RIVALS_MAX rivals, so their boundary pixels' candidates come from the
+    buckets that meet the annulus ‖q − p_c‖ ≤ ‖q − p_b‖ ≤ ‖q − p_c‖ + √2 h (reduce.annulus_rows,
+    annulus_columns). Their integrals match the exact polygons as the listed cells' do: mass rel. err ≤ 1e-8
+    (a candidate missed at one cut pixel would leave ~1e-4 of an outer cell's mass in its neighbour),
+    centroid ≤ 1e-6."""
     from kltaichi.cells.reduce import RIVALS_MAX
 
     rng = np.random.default_rng(77)
-    cluster = rng.normal((72.0, 78.0), 6.0, size=(300, 2))
-    angle = np.linspace(0.0, 2.0 * np.pi, 10, endpoint=False) + 0.3
-    ring = np.column_stack([75.0 + 60.0 * np.cos(angle), 75.0 + 60.0 * np.sin(angle)])
-    p = np.vstack([cluster, ring])
+    if layout == "square":
+        p = rng.uniform(5.0, 70.0, size=(400, 2))
+    else:
+        cluster = rng.normal((72.0, 78.0), 6.0, size=(300, 2))
+        angle = np.linspace(0.0, 2.0 * np.pi, 10, endpoint=False) + 0.3
+        ring = np.column_stack([75.0 + 60.0 * np.cos(angle), 75.0 + 60.0 * np.sin(angle)])
+        p = np.vstack([cluster, ring])
     mean, cov = np.array([75.0, 75.0]), np.diag([30.0 ** 2, 26.0 ** 2])
     grid = kltaichi.VoronoiGrid(EXTENT, 600)
     cells = grid.integrate(p, mean, cov, MEAN_RATE, COV_RATE)

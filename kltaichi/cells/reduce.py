@@ -601,7 +601,7 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
                     found = 1
                 s += 1
         else:  # the buckets that meet the annulus around the pixel (see annulus_columns)
-            qj0, qj1 = bucket_span(y, radius, by0, bside, nby)
+            qj0, qj1 = annulus_rows(x, y, r2max, nbx, nby, bx0, by0, bside)
             bj = qj0
             while bj <= qj1 and found == 0:
                 i0, i1, e0, e1 = annulus_columns(x, y, bj, r2max, dc, nbx, bx0, by0, bside)
@@ -623,6 +623,17 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
         return found
 
     @ti.func
+    def annulus_rows(x: real, y: real, r2max: real, nbx: ti.i32, nby: ti.i32, bx0: real, by0: real, bside: real):
+        """The bucket rows [j0, j1] that the disc of squared radius ``r2max`` about (x, y) meets within the bucket
+        grid's columns: for a pixel beside the grid (outside the agents' bounding box in x, at gx from it) only the
+        rows within √(r2max − gx²) of y (j1 < j0: none)."""
+        gx = ti.max(0.0, ti.max(bx0 - x, x - (bx0 + nbx * bside)))
+        j0, j1 = bucket_span(y, ti.sqrt(ti.max(r2max - gx * gx, 0.0)), by0, bside, nby)
+        if gx * gx > r2max:
+            j1 = j0 - 1
+        return j0, j1
+
+    @ti.func
     def annulus_columns(x: real, y: real, bj: ti.i32, r2max: real, dc: real, nbx: ti.i32, bx0: real, by0: real,
                         bside: real):
         """The bucket columns [i0, i1] of bucket row bj that meet the disc of squared radius ``r2max`` about
@@ -638,7 +649,10 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
         gy = ti.max(0.0, ti.max(ylo - y, y - yhi))  # nearest and farthest y-distance from q to the row
         fy = ti.max(ti.abs(y - ylo), ti.abs(y - yhi))
         half = ti.sqrt(ti.max(r2max - gy * gy, 0.0))
-        i0, i1 = bucket_span(x, half, bx0, bside, nbx)
+        # the columns that meet the chord, unclamped first: a chord beside the bucket grid (a pixel outside the
+        # agents' bounding box) meets no bucket, where clamped indices would read the edge column
+        i0 = ti.max(ti.cast(ti.floor((x - half - bx0) / bside), ti.i32), 0)
+        i1 = ti.min(ti.cast(ti.floor((x + half - bx0) / bside), ti.i32), nbx - 1)
         if gy * gy > r2max:
             i1 = i0 - 1
         e0, e1 = -1, -2
@@ -773,7 +787,7 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
                     else:
                         ti.atomic_add(overflow[0], 1)
         else:  # the buckets that meet the annulus around the pixel (see annulus_columns)
-            qj0, qj1 = bucket_span(y, radius, by0, bside, nby)
+            qj0, qj1 = annulus_rows(x, y, r2max, nbx, nby, bx0, by0, bside)
             for bj in range(qj0, qj1 + 1):
                 i0, i1, e0, e1 = annulus_columns(x, y, bj, r2max, dc, nbx, bx0, by0, bside)
                 bi = i0
