@@ -373,14 +373,19 @@ def labelling_kernels(real) -> dict:
         squared distance of another agent in that disc (``big`` if none)."""
         bd2 = big
         cj = bucket_of(y, by0, bside, nby)
+        # a pixel beside the bucket grid (outside the agents' bounding box in x, at gx from it) reads only the
+        # buckets its disc meets: the columns unclamped first, the rows within √(bd − gx²)
+        gx = axis_gap(x, bx0, bx0 + nbx * bside)
         for side in range(2):  # rows cj, cj + 1, ... then cj − 1, cj − 2, ...
             bj = cj if side == 0 else cj - 1
             while 0 <= bj < nby:
                 gy = axis_gap(y, by0 + bj * bside, by0 + (bj + 1) * bside)
-                if gy * gy > bd * (1.0 + 2.0 * slack):
+                if gy * gy + gx * gx > bd * (1.0 + 2.0 * slack):
                     break
                 half = ti.sqrt(ti.max(bd - gy * gy, 0.0) + 2.0 * slack * bd)
-                for bi in range(bucket_of(x - half, bx0, bside, nbx), bucket_of(x + half, bx0, bside, nbx) + 1):
+                i0 = ti.max(ti.cast(ti.floor((x - half - bx0) / bside), ti.i32), 0)
+                i1 = ti.min(ti.cast(ti.floor((x + half - bx0) / bside), ti.i32), nbx - 1)
+                for bi in range(i0, i1 + 1):
                     best, bd, bd2 = nearest_in_bucket(pos, bstart, bids, bj * nbx + bi, x, y, best, bd, bd2)
                 bj += 1 if side == 0 else -1
         return best, bd, bd2
@@ -407,14 +412,17 @@ def labelling_kernels(real) -> dict:
         uncertain = 0
         dg2 = ((xe - bx) * (xe - bx) + (y - by) * (y - by)) * (1.0 + 2.0 * slack) + margin * margin
         cj = bucket_of(y, by0, bside, nby)
+        # a stretch beside the bucket grid (right of the agents' bounding box) meets only the rows within
+        # √(D_g² − gx²) of y, gx = x − the grid's right edge; and no bucket right of it (columns unclamped)
+        gx = ti.max(0.0, x - (bx0 + nbx * bside))
         for side in range(2):
             bj = cj if side == 0 else cj - 1
             while 0 <= bj < nby:
                 gy = axis_gap(y, by0 + bj * bside, by0 + (bj + 1) * bside)
-                if gy * gy > dg2:
+                if gy * gy + gx * gx > dg2:
                     break
                 half = ti.sqrt(dg2 - gy * gy)
-                bi = bucket_of(ti.max(bx, x - half), bx0, bside, nbx)
+                bi = ti.max(ti.cast(ti.floor((ti.max(bx, x - half) - bx0) / bside), ti.i32), 0)
                 while bi < nbx and bx0 + bi * bside <= xe + half:
                     bk = bj * nbx + bi
                     for s in range(bstart[bk], bstart[bk + 1]):
