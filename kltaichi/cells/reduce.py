@@ -492,6 +492,13 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
         expanded to third order in u = q − (x, y) and integrated against the polygon's moments M_ab = ∫ u_x^a u_y^b (eq. 8.2,
         docs/model.md §2.1, §8). Used for the cut pixels of a Gaussian or a mixture target: one evaluation of the
         components per pixel, shared by its polygons."""
+        return jet_assemble(jet_base(jet, raw), x, y, px, py)
+
+    @ti.func
+    def jet_base(jet: ti.template(), raw: ti.template()):
+        """The part of :func:`jet_polygon` that is linear in the polygon's raw moments and does not depend on
+        the agent: ∫φ, ∫u φ (two), ∫‖u‖² φ and the same four of ∂φ/∂t, from the jet's expansion (eq. 8.2). Linear:
+        the sums of two polygons that partition the pixel add up to the square's."""
         m00, m10, m01 = 0.5 * raw[0], raw[1] / 6.0, raw[2] / 6.0
         m20, m02, m11 = raw[3] / 12.0, raw[4] / 12.0, raw[5] / 24.0
         m30, m03, m21, m12 = raw[6] / 20.0, raw[7] / 20.0, raw[8] / 60.0, raw[9] / 60.0
@@ -503,8 +510,6 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
         ix = c00 * m10 + c10 * m20 + c01 * m11 + c20 * m30 + c11 * m21 + c02 * m12
         iy = c00 * m01 + c10 * m11 + c01 * m02 + c20 * m21 + c11 * m12 + c02 * m03
         iq = c00 * (m20 + m02) + c10 * (m30 + m12) + c01 * (m21 + m03)
-        dx = x - px
-        dy = y - py
         e00, e10, e01 = jet[10], jet[11], jet[12]
         e20, e11, e02 = 0.5 * jet[13], jet[14], 0.5 * jet[15]
         j0 = (e00 * m00 + e10 * m10 + e01 * m01 + e20 * m20 + e11 * m11 + e02 * m02 + jet[17] / 6.0 * m30
@@ -512,9 +517,18 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
         jx = e00 * m10 + e10 * m20 + e01 * m11 + e20 * m30 + e11 * m21 + e02 * m12
         jy = e00 * m01 + e10 * m11 + e01 * m02 + e20 * m21 + e11 * m12 + e02 * m03
         jq = e00 * (m20 + m02) + e10 * (m30 + m12) + e01 * (m21 + m03)
+        return ti.Vector([i0, ix, iy, iq, j0, jx, jy, jq], dt=real)
+
+    @ti.func
+    def jet_assemble(base: ti.template(), x: real, y: real, px: real, py: real):
+        """The five integrals of :func:`jet_polygon` for the agent at (px, py) from :func:`jet_base`: with
+        d = (x, y) − p and q = (x, y) + u, ∫qφ = (x, y)∫φ + ∫uφ and ‖q − p‖² = ‖d‖² + 2d·u + ‖u‖²."""
+        dx = x - px
+        dy = y - py
         d2 = dx * dx + dy * dy
-        return ti.Vector([i0, x * i0 + ix, y * i0 + iy, d2 * i0 + 2.0 * (dx * ix + dy * iy) + iq,
-                          d2 * j0 + 2.0 * (dx * jx + dy * jy) + jq], dt=real)
+        return ti.Vector([base[0], x * base[0] + base[1], y * base[0] + base[2],
+                          d2 * base[0] + 2.0 * (dx * base[1] + dy * base[2]) + base[3],
+                          d2 * base[4] + 2.0 * (dx * base[5] + dy * base[6]) + base[7]], dt=real)
 
     @ti.func
     def add_polygon(g: ti.template(), pos: ti.template(), sums: ti.template(), stamps: ti.template(),
@@ -533,13 +547,19 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
                 vals = jet_polygon(jet, raw, x, y, pos[2 * a], pos[2 * a + 1])
             else:
                 vals = centroid_polygon(g, raw, x, y, pos[2 * a], pos[2 * a + 1])
-            add_slot(sums, stamps, b * n + a, stamp, vals)
-            # the block range only narrows, so a plain read that already covers b stays true; the
-            # atomics are needed only for a cell that has no labelled pixel in this block (a sliver)
-            if rows[2 * a] > b:
-                ti.atomic_min(rows[2 * a], b)
-            if rows[2 * a + 1] < b:
-                ti.atomic_max(rows[2 * a + 1], b)
+            add_values(sums, stamps, rows, stamp, b, n, a, vals)
+
+    @ti.func
+    def add_values(sums: ti.template(), stamps: ti.template(), rows: ti.template(), stamp: ti.i32, b: ti.i32,
+                   n: ti.i32, a: ti.i32, vals: ti.template()):
+        """Add a piece's five integrals ``vals`` into block b's slot for agent a, and b into a's block range."""
+        add_slot(sums, stamps, b * n + a, stamp, vals)
+        # the block range only narrows, so a plain read that already covers b stays true; the
+        # atomics are needed only for a cell that has no labelled pixel in this block (a sliver)
+        if rows[2 * a] > b:
+            ti.atomic_min(rows[2 * a], b)
+        if rows[2 * a + 1] < b:
+            ti.atomic_max(rows[2 * a + 1], b)
 
     @ti.func
     def centroid_polygon(g: ti.template(), raw: ti.template(), x: real, y: real, px: real, py: real):
@@ -822,13 +842,11 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
             oy = pos[2 * o + 1] - y
             nxv = ox - ax
             nyv = oy - ay
-            raw_a = ti.Vector([0.0] * RAW_MOMENTS, dt=real)  # side of a: (o − a)·u ≤ rhs
-            raw_o = ti.Vector([0.0] * RAW_MOMENTS, dt=real)
-            if nxv == 0.0 and nyv == 0.0:  # coincident agents: the lower index keeps the pixel
-                if a < o:
-                    raw_a = square_raw(h)
-                else:
-                    raw_o = square_raw(h)
+            raw_s = ti.Vector([0.0] * RAW_MOMENTS, dt=real)  # the streamed side's raw moments (see below)
+            sgn = real(1.0)  # which side is streamed: a's (f ≤ 0) for sgn > 0, o's (f ≥ 0) for sgn < 0
+            if nxv == 0.0 and nyv == 0.0:  # coincident agents: the lower index keeps the pixel (the other's
+                if a < o:                  # side, streamed, is empty)
+                    sgn = -1.0
             else:
                 rhs = 0.5 * ((ox * ox + oy * oy) - (ax * ax + ay * ay))
                 # one polygon streamed over the square's edges, the other the square's moments minus its
@@ -838,11 +856,9 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
                 for k in ti.static(range(4)):
                     if nxv * (hh if (k == 1 or k == 2) else -hh) + nyv * (hh if k >= 2 else -hh) - rhs <= 0.0:
                         inside_a += 1
-                sgn = real(1.0)  # stream {sgn·f ≤ 0}: a's side (f ≤ 0) or o's (f ≥ 0)
-                if inside_a > 2:
+                if inside_a > 2:  # stream {sgn·f ≤ 0}
                     sgn = -1.0
                 fs_x, fs_y, ps_x, ps_y, started = real(0.0), real(0.0), real(0.0), real(0.0), 0
-                raw_s = ti.Vector([0.0] * RAW_MOMENTS, dt=real)
                 for k in range(4):  # corners (−,−), (+,−), (+,+), (−,+), counter-clockwise
                     k1 = (k + 1) % 4
                     px_ = hh * (1.0 if (k == 1 or k == 2) else -1.0)
@@ -868,19 +884,26 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
                         ps_x, ps_y = cx_, cy_
                 if started == 1:
                     raw_s = polygon_edge(raw_s, ps_x, ps_y, fs_x, fs_y)
-                if sgn > 0.0:
-                    raw_a = raw_s
-                    raw_o = square_raw(h) - raw_s
-                else:
-                    raw_o = raw_s
-                    raw_a = square_raw(h) - raw_s
-            for side in range(2):  # one call site: each inlined copy costs compile time
-                raw = raw_a
-                agent = a
-                if side == 1:
-                    raw = raw_o
-                    agent = o
-                add_polygon(g, pos, sums, stamps, rows, stamp, b, n, agent, x, y, raw, jet)
+            if jet[16] <= JET_SPREAD_MAX:
+                # the pixel's Taylor data (eq. 8.2): the integrals are linear in the raw moments, so the larger
+                # side's are the square's less the streamed side's, and only the assembly is per agent
+                base_s = jet_base(jet, raw_s)
+                base_l = jet_base(jet, square_raw(h)) - base_s
+                for side in range(2):  # side 0: a, 1: o; one call site
+                    agent = a if side == 0 else o
+                    base = base_l
+                    if (side == 0) == (sgn > 0.0):  # this agent's side is the streamed one
+                        base = base_s
+                    if (side == 0) != (sgn > 0.0) or raw_s[0] > 0.0:
+                        add_values(sums, stamps, rows, stamp, b, n, agent,
+                                   jet_assemble(base, x, y, pos[2 * agent], pos[2 * agent + 1]))
+            else:  # far in the target's tail: each polygon expanded about its own centroid
+                for side in range(2):
+                    agent = a if side == 0 else o
+                    raw = square_raw(h) - raw_s
+                    if (side == 0) == (sgn > 0.0):
+                        raw = raw_s
+                    add_polygon(g, pos, sums, stamps, rows, stamp, b, n, agent, x, y, raw, jet)
         if general:  # clip each candidate's polygon (an image's also at its texel lines)
             vx = ti.Vector([0.0] * POLYGON_VERTICES, dt=real)
             vy = ti.Vector([0.0] * POLYGON_VERTICES, dt=real)
