@@ -397,10 +397,11 @@ def labelling_kernels(real) -> dict:
         """Where agents become nearer than b (nearest at x, squared distance bd) along the row, on [x, xe].
 
         Only agents with p_ax > p_bx can (the difference of squared distances has slope −2(p_ax − p_bx)), at
-        their crossing x + (d_a − d_b)/(2(p_ax − p_bx)). One that is nearer than b at a point z of [x, xe]
-        lies within ‖z − p_b‖ ≤ ‖(xe, y) − p_b‖ of z (convex along the row, largest at an end): the bucket
-        rows are searched outward from y over that band, and xe shrinks to a pixel past each first crossing
-        found. Returns (X1, a1, X2, xe): every agent whose crossing is ≤ the final xe was scanned, X1 the
+        their crossing x + (d_a − d_b)/(2(p_ax − p_bx)). Their difference falls along the row, so one that
+        crosses before xe is nearer than b at (xe, y): it lies in the disc of radius ‖(xe, y) − p_b‖ about
+        (xe, y). The bucket rows are searched outward from y over that disc's right of p_bx, and xe shrinks
+        to a pixel past each first crossing found (a smaller xe's disc holds, right of p_bx, only agents the
+        larger one held, so the buckets already read stay enough). Returns (X1, a1, X2, xe): every agent whose crossing is ≤ the final xe was scanned, X1 the
         smallest crossing of those (``big`` if none), a1 its agent, X2 the second smallest, and whether a
         crossing's rounding error bound exceeded half the margin (it is then moved to the earliest point
         the bound allows)."""
@@ -422,7 +423,7 @@ def labelling_kernels(real) -> dict:
                 if gy * gy + gx * gx > dg2:
                     break
                 half = ti.sqrt(dg2 - gy * gy)
-                bi = ti.max(ti.cast(ti.floor((ti.max(bx, x - half) - bx0) / bside), ti.i32), 0)
+                bi = ti.max(ti.cast(ti.floor((ti.max(bx, xe - half) - bx0) / bside), ti.i32), 0)
                 while bi < nbx and bx0 + bi * bside <= xe + half:
                     bk = bj * nbx + bi
                     for s in range(bstart[bk], bstart[bk + 1]):
