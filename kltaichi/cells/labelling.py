@@ -325,7 +325,14 @@ def labelling_kernels(real) -> dict:
                           y: real, best: ti.i32, bd: real, bd2: real):
         """The nearer of ``best`` (squared distance ``bd``) and the agents of bucket bk to (x, y), ties to
         the lowest index; ``bd2`` is kept the smallest squared distance of another agent seen."""
-        for s in range(bstart[bk], bstart[bk + 1]):
+        return nearest_in_slots(pos, bids, bstart[bk], bstart[bk + 1], x, y, best, bd, bd2)
+
+    @ti.func
+    def nearest_in_slots(pos: ti.template(), bids: ti.template(), first: ti.i32, last: ti.i32, x: real, y: real,
+                         best: ti.i32, bd: real, bd2: real):
+        """:func:`nearest_in_bucket` over the agents in slots [first, last) of the bucket grid: the buckets of
+        one row are stored one after another, so a run of a row's columns is one run of slots."""
+        for s in range(first, last):
             a = bids[s]
             if a != best:
                 d = dist2(pos, a, x, y)
@@ -385,8 +392,9 @@ def labelling_kernels(real) -> dict:
                 half = ti.sqrt(ti.max(bd - gy * gy, 0.0) + 2.0 * slack * bd)
                 i0 = ti.max(ti.cast(ti.floor((x - half - bx0) / bside), ti.i32), 0)
                 i1 = ti.min(ti.cast(ti.floor((x + half - bx0) / bside), ti.i32), nbx - 1)
-                for bi in range(i0, i1 + 1):
-                    best, bd, bd2 = nearest_in_bucket(pos, bstart, bids, bj * nbx + bi, x, y, best, bd, bd2)
+                if i0 <= i1:  # columns i0..i1 of row bj: one run of slots
+                    best, bd, bd2 = nearest_in_slots(pos, bids, bstart[bj * nbx + i0], bstart[bj * nbx + i1 + 1], x,
+                                                     y, best, bd, bd2)
                 bj += 1 if side == 0 else -1
         return best, bd, bd2
 
@@ -423,10 +431,12 @@ def labelling_kernels(real) -> dict:
                 if gy * gy + gx * gx > dg2:
                     break
                 half = ti.sqrt(dg2 - gy * gy)
-                bi = ti.max(ti.cast(ti.floor((ti.max(bx, xe - half) - bx0) / bside), ti.i32), 0)
-                while bi < nbx and bx0 + bi * bside <= xe + half:
-                    bk = bj * nbx + bi
-                    for s in range(bstart[bk], bstart[bk + 1]):
+                # the row's columns that meet the disc, right of p_bx: one run of slots (a crossing found
+                # further on only shrinks the disc, so the run stays enough)
+                i0 = ti.max(ti.cast(ti.floor((ti.max(bx, xe - half) - bx0) / bside), ti.i32), 0)
+                i1 = ti.min(ti.cast(ti.floor((xe + half - bx0) / bside), ti.i32), nbx - 1)
+                if i0 <= i1:
+                    for s in range(bstart[bj * nbx + i0], bstart[bj * nbx + i1 + 1]):
                         a = bids[s]
                         gap = pos[2 * a] - bx
                         if gap > 0.0:
@@ -444,14 +454,12 @@ def labelling_kernels(real) -> dict:
                                 second = first
                                 first = xa
                                 a1 = a
-                                if ti.max(xa, x) + h < xe:  # a shorter stretch: a narrower band from here on
+                                if ti.max(xa, x) + h < xe:  # a shorter stretch: a smaller disc from here on
                                     xe = ti.max(xa, x) + h
                                     dg2 = ((xe - bx) * (xe - bx) + (y - by) * (y - by)) * (1.0 + 2.0 * slack) \
                                         + margin * margin
-                                    half = ti.sqrt(ti.max(dg2 - gy * gy, 0.0))
                             elif xa < second:
                                 second = xa
-                    bi += 1
                 bj += 1 if side == 0 else -1
         return first, a1, second, xe, uncertain
 
