@@ -625,20 +625,22 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
             bj = qj0
             while bj <= qj1 and found == 0:
                 i0, i1, e0, e1 = annulus_columns(x, y, bj, r2max, dc, nbx, bx0, by0, bside)
-                bi = i0
-                while bi <= i1 and found == 0:
-                    if bi == e0:
-                        bi = e1 + 1  # buckets wholly nearer than p_c: empty
-                    if bi <= i1:
-                        bk = bj * nbx + bi
-                        s = bstart[bk]
-                        while s < bstart[bk + 1] and found == 0:
-                            a = bids[s]
-                            da = dist2(pos, a, x, y)
-                            if a != c and da <= r2max and reaches_square(pos, a, c, da, dc, h):
-                                found = 1
-                            s += 1
-                    bi += 1
+                # the row's columns i0..i1 less e0..e1: at most two runs of slots (see nearest_in_slots)
+                row = bj * nbx
+                s, s_end, s_skip, s_resume = 0, 0, -1, -1
+                if i0 <= i1:  # (i0 may lie past the grid's last column)
+                    s, s_end = bstart[row + i0], bstart[row + i1 + 1]
+                if e0 >= 0:
+                    s_skip, s_resume = bstart[row + e0], bstart[row + e1 + 1]
+                while s < s_end and found == 0:
+                    if s == s_skip:
+                        s = s_resume  # buckets wholly nearer than p_c: empty
+                    if s < s_end:
+                        a = bids[s]
+                        da = dist2(pos, a, x, y)
+                        if a != c and da <= r2max and reaches_square(pos, a, c, da, dc, h):
+                            found = 1
+                        s += 1
                 bj += 1
         return found
 
@@ -810,22 +812,25 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
             qj0, qj1 = annulus_rows(x, y, r2max, nbx, nby, bx0, by0, bside)
             for bj in range(qj0, qj1 + 1):
                 i0, i1, e0, e1 = annulus_columns(x, y, bj, r2max, dc, nbx, bx0, by0, bside)
-                bi = i0
-                while bi <= i1:
-                    if bi == e0:
-                        bi = e1 + 1  # buckets wholly nearer than p_c: empty
-                    if bi <= i1:
-                        bk = bj * nbx + bi
-                        for s in range(bstart[bk], bstart[bk + 1]):
-                            a = bids[s]
-                            da = dist2(pos, a, x, y)
-                            if a != c and da <= r2max and reaches_square(pos, a, c, da, dc, h):
-                                if nc < CANDIDATES:
-                                    cand[nc] = a
-                                    nc += 1
-                                else:
-                                    ti.atomic_add(overflow[0], 1)
-                    bi += 1
+                row = bj * nbx  # the row's columns i0..i1 less e0..e1: at most two runs of slots
+                s, s_end, s_skip, s_resume = 0, 0, -1, -1
+                if i0 <= i1:  # (i0 may lie past the grid's last column)
+                    s, s_end = bstart[row + i0], bstart[row + i1 + 1]
+                if e0 >= 0:
+                    s_skip, s_resume = bstart[row + e0], bstart[row + e1 + 1]
+                while s < s_end:
+                    if s == s_skip:
+                        s = s_resume  # buckets wholly nearer than p_c: empty
+                    if s < s_end:
+                        a = bids[s]
+                        da = dist2(pos, a, x, y)
+                        if a != c and da <= r2max and reaches_square(pos, a, c, da, dc, h):
+                            if nc < CANDIDATES:
+                                cand[nc] = a
+                                nc += 1
+                            else:
+                                ti.atomic_add(overflow[0], 1)
+                        s += 1
         jet = ti.Vector([0.0] * 21, dt=real)
         general = nc > 1 or ol >= 0  # clip every candidate's polygon (below)
         two = False  # one boundary line: both polygons in one streamed pass over the square's edges
@@ -1426,14 +1431,12 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
             k = 0
             bj = qj0
             while bj <= qj1 and k <= RIVALS_MAX:  # beyond RIVALS_MAX the count does not matter
-                for bi in range(qi0, qi1 + 1):
-                    bk = bj * nbx + bi
-                    for s in range(bstart[bk], bstart[bk + 1]):
-                        a = bids[s]
-                        if a != c and dist2(pos, a, px, py) <= r2max:
-                            if k < RIVALS_MAX:
-                                lids[c * RIVALS_MAX + k] = a
-                            k += 1
+                for s in range(bstart[bj * nbx + qi0], bstart[bj * nbx + qi1 + 1]):  # the row's columns: one run
+                    a = bids[s]
+                    if a != c and dist2(pos, a, px, py) <= r2max:
+                        if k < RIVALS_MAX:
+                            lids[c * RIVALS_MAX + k] = a
+                        k += 1
                 bj += 1
             rivals[c] = k
 
