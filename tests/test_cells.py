@@ -591,7 +591,7 @@ def test_properties_on_random_configurations(cfg, tol):
 
 
 # ----------------------------------------------------------------------------------- 6. determinism
-@pytest.mark.parametrize("serial", [False, True])
+@pytest.mark.parametrize("serial", [False, True])  # n = 300: pooled blocks with the cell loops serial, or all serial
 @pytest.mark.parametrize("quadrature", QUADRATURES)
 @pytest.mark.parametrize("labelling", ["jfa", "brute"])
 def test_bit_identical_across_calls_and_grids(labelling, quadrature, serial):
@@ -975,23 +975,30 @@ def test_memoised_function_sources_keep_each_closure():
 
 
 @pytest.mark.parametrize("quadrature", QUADRATURES)
-def test_serial_and_pooled_loops_agree(quadrature, taichi_backend):
+def test_serial_and_pooled_loops_agree(quadrature, taichi_backend, monkeypatch):
     """Grids small enough run their loops in the launching thread on a CPU with at most two threads
-    (``choice.serial_loops``); on the thread pool they give the same labels, pixel counts and neighbour
-    distances exactly and the same integrals to rounding (the two kernels are compiled separately, and
-    the compiler may order a sum's terms differently)."""
+    (``choice.serial_loops``), and calls with few agents the reduction's loops over the cells
+    (``choice.reduction_variant``); every variant gives the same labels, pixel counts and neighbour
+    distances exactly and the same integrals to rounding (the kernels are compiled separately, and the
+    compiler may order a sum's terms differently)."""
+    from kltaichi.cells import choice
+
     res, n = 384, 400
     p = make_agents("clustered", n, res, seed_of("serial", quadrature))
     out = []
-    for serial in (False, True):
+    for serial, cells_threshold in ((True, choice.PARALLEL_CELL_AGENTS), (False, n + 1), (False, 1)):
+        monkeypatch.setattr(choice, "PARALLEL_CELL_AGENTS", cells_threshold)
         grid = VoronoiGrid(EXTENT, res, quadrature=quadrature)
         grid.serial = serial
         out.append(grid.integrate(p, MEAN, COV, MEAN_RATE, COV_RATE))
-    pooled, serial = out
-    np.testing.assert_array_equal(pooled.labels, serial.labels)
-    np.testing.assert_array_equal(pooled.pixel_count, serial.pixel_count)
-    np.testing.assert_array_equal(pooled.neighbour_distance, serial.neighbour_distance)
-    for field in ("mass", "first_moment", "coverage", "coverage_rate"):
-        a, b = getattr(pooled, field), getattr(serial, field)
-        eps = np.finfo(taichi_backend.numpy_real).eps
-        np.testing.assert_allclose(b, a, rtol=0, atol=64 * eps * np.max(np.abs(a)), err_msg=field)
+    # every loop on the pool (the cells too) stays bit-deterministic over repeated calls
+    assert_bit_identical(out[2], grid.integrate(p, MEAN, COV, MEAN_RATE, COV_RATE))
+    serial = out[0]
+    for pooled in out[1:]:
+        np.testing.assert_array_equal(pooled.labels, serial.labels)
+        np.testing.assert_array_equal(pooled.pixel_count, serial.pixel_count)
+        np.testing.assert_array_equal(pooled.neighbour_distance, serial.neighbour_distance)
+        for field in ("mass", "first_moment", "coverage", "coverage_rate"):
+            a, b = getattr(pooled, field), getattr(serial, field)
+            eps = np.finfo(taichi_backend.numpy_real).eps
+            np.testing.assert_allclose(b, a, rtol=0, atol=64 * eps * np.max(np.abs(a)), err_msg=field)

@@ -43,13 +43,40 @@ def serial_loops(arch: str, pixels: int, agents: int) -> bool:
     """
     if arch != "cpu" or pixels > SERIAL_PIXELS or agents > SERIAL_AGENTS:
         return False
+    return _cpu_threads() <= 2
+
+
+#: With at most two CPU threads, calls with fewer agents than this run the reduction's loops over the cells (the
+#: rival lists, combining the blocks) in the launching thread (see reduction_variant).
+PARALLEL_CELL_AGENTS = 1000
+
+
+def reduction_variant(arch: str, pixels: int, agents: int, serial: bool) -> str:
+    """Which compilation of the reduction kernels a call runs (the suffix of its name in
+    kltaichi.cells.reduce.reduction_kernels): ``"_serial"`` (every loop in the launching thread: ``serial``, as
+    :func:`serial_loops` decides or a caller forces), ``"_blocks"`` (the blocks of rows on the thread pool, the loops over the cells in the
+    launching thread: on the CPU with at most two threads, below PARALLEL_CELL_AGENTS agents) or ``""`` (every
+    loop on the pool; always on a GPU).
+
+    Why: each parallel loop costs a hand-off to the pool and back, which a loop of a few hundred short
+    iterations does not repay. Median ms per integrate() on the 2-core CPU, both variants alternated in one
+    process (sub-pixel rule, agents moved a little between calls), cells serial against parallel: 300 agents at
+    600², 8.07 against 9.45; 500 at 600², 14.50 against 13.98; 1000 at 1024², 20.69 against 20.49; 2000 at 2048²,
+    54.00 against 53.98; 10⁴ at 4096², 247.4 against 237.7 (the two loops: 4.6–6.0 ms serial, 2.7–3.5 parallel)."""
+    if serial:
+        return "_serial"
+    if arch != "cpu" or agents >= PARALLEL_CELL_AGENTS or _cpu_threads() > 2:
+        return ""
+    return "_blocks"
+
+
+def _cpu_threads() -> int:
     try:
         from taichi.lang import impl
 
-        threads = int(impl.current_cfg().cpu_max_num_threads)
+        return int(impl.current_cfg().cpu_max_num_threads)
     except (ImportError, AttributeError):  # pragma: no cover - another Taichi layout
-        return False
-    return threads <= 2
+        return 1 << 30
 
 
 class MethodChoiceMixin:

@@ -43,7 +43,7 @@ import time
 import numpy as np
 
 from .. import backend
-from .choice import MethodChoiceMixin, serial_loops
+from .choice import MethodChoiceMixin, reduction_variant, serial_loops
 from .common import _BIG, PARTIAL_SLOTS, CellIntegrals, GridInputError, gaussian_parameters, target_vector
 from .labelling import NEIGHBOUR_SLOTS, LabellingMixin, labelling_kernels
 from .reduce import RIVALS_MAX, reduction_kernels
@@ -258,6 +258,7 @@ class VoronoiGrid(LabellingMixin, MethodChoiceMixin):
             raise GridInputError(f"method must be 'brute', 'jfa-full' or 'jfa-warm-<s>', got {method!r}")
         kpos = pos.astype(self._real_np, copy=False).reshape(-1)  # flat x0, y0, x1, y1, ...
         serial = serial_loops(self.backend.arch, self.nx * self.ny, n) if self.serial is None else self.serial
+        variant = reduction_variant(self.backend.arch, self.nx * self.ny, n, serial)
         t0 = time.perf_counter()
         buckets = self._buckets(pos) if mode == "brute" or quadrature == "subpixel" else None
         self._label(kpos, n, mode, first, buckets, serial)
@@ -275,13 +276,12 @@ class VoronoiGrid(LabellingMixin, MethodChoiceMixin):
                   self._neighbour2, self._stamp, self._rows_per_block, n, self.nx, self.ny, self.extent[0],
                   self.extent[2], self.h)
         overflow = 0
-        tail = "_serial" if serial else ""
         if quadrature == "midpoint":
-            k["midpoint_integrals" + tail](*shared, self._out, self._nblocks, *self._obstacle_args)
+            k["midpoint_integrals" + variant](*shared, self._out, self._nblocks, *self._obstacle_args)
         else:
             if self._cuts is None:
                 self._cuts = ti.ndarray(ti.i32, self.nx * self.ny)
-            k["subpixel_integrals" + tail](*shared, self._cuts, self._lids, self._rivals, *buckets, self._overflow,
+            k["subpixel_integrals" + variant](*shared, self._cuts, self._lids, self._rivals, *buckets, self._overflow,
                                            self._out, self._nblocks, self._runs, self._nruns, self._run_slots,
                                            self._runs_valid, *self._obstacle_args)
             overflow = int(self._overflow[0])

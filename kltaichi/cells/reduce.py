@@ -197,8 +197,8 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
         return _KERNELS[key]
     IMAGE_CODE, OBSTACLE_CODE = bool(image), bool(obstacles)
     # CPU threads take one block of rows at a time (see subpixel_integrals); a GPU keeps Taichi's default. The loops
-    # over the n cells (rival lists, combining the blocks) are parallel (one thread per cell on a GPU) except in
-    # the serial variant (see make_integrals): at 10⁴ agents two CPU threads take them from 4.6–6.0 to 2.7–3.5 ms.
+    # over the n cells (rival lists, combining the blocks) are parallel (one thread per cell on a GPU) or serial, by
+    # kernel variant (see make_integrals and choice.reduction_variant).
     BLOCK_DIM = 1 if backend.current().arch == "cpu" else None
     t = kernel_types(real)
     ti, ivec, rvec, big, tiny, dist2, bucket_span = t.ti, t.ivec, t.rvec, t.big, t.tiny, t.dist2, t.bucket_span
@@ -1440,10 +1440,11 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
                 bj += 1
             rivals[c] = k
 
-    def make_integrals(serial: bool):
+    def make_integrals(serial: bool, serial_cells: bool):
         """The two rules' kernels: their blocks of rows in parallel, or (``serial``) one after another in the
-        launching thread (see choice.serial_loops). A block's sums do not depend on which thread adds them; the
-        two compilations agree to rounding."""
+        launching thread; the loops over the cells in parallel, or (``serial_cells``) in the launching thread (see
+        choice.reduction_variant). A block's sums do not depend on which thread adds them; the compilations
+        agree to rounding."""
 
         @ti.kernel
         def midpoint_integrals(labels: ivec, pos: rvec, g: rvec, sums: rvec, stamps: ivec, count: ivec, rows: ivec,
@@ -1454,7 +1455,7 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
             :func:`combine_blocks_body` (the second starts when the first is done)."""
             reduce_blocks_body(labels, pos, g, sums, stamps, count, rows, neighbour2, stamp, rows_per_block, n,
                                nx, ny, x0, y0, h, ofree, obstacles, serial)
-            combine_blocks_body(sums, stamps, count, rows, radius2, neighbour2, out, n, stamp, nblocks, serial)
+            combine_blocks_body(sums, stamps, count, rows, radius2, neighbour2, out, n, stamp, nblocks, serial_cells)
 
         @ti.kernel
         def subpixel_integrals(labels: ivec, pos: rvec, g: rvec, sums: rvec, stamps: ivec, count: ivec, rows: ivec,
@@ -1471,7 +1472,7 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
             :func:`combine_blocks_body`. Each stage starts when the one before it is done; a block's sums are
             written by its own thread only."""
             overflow[0] = 0
-            rival_lists_body(pos, radius2, bstart, bids, lids, rivals, n, h, nbx, nby, bx0, by0, bside, serial)
+            rival_lists_body(pos, radius2, bstart, bids, lids, rivals, n, h, nbx, nby, bx0, by0, bside, serial_cells)
             # threads take one block at a time, as they free up: blocks differ in cost (the cut pixels gather where
             # the cells are small). (Taichi's own CPU pass would give each thread one contiguous chunk of at least
             # 512 blocks, i.e. all of them to one thread; kltaichi.backend turns it off.)
@@ -1483,12 +1484,15 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
                 cut_block(labels, pos, g, sums, stamps, rows, stamp, rows_per_block, n, nx, x0, y0, h, lids, rivals,
                           bstart, bids, nbx, nby, bx0, by0, bside, overflow, cuts, ostatus, olists, ostart, overt, b,
                           ncut)
-            combine_blocks_body(sums, stamps, count, rows, radius2, neighbour2, out, n, stamp, nblocks, serial)
+            combine_blocks_body(sums, stamps, count, rows, radius2, neighbour2, out, n, stamp, nblocks, serial_cells)
 
         return midpoint_integrals, subpixel_integrals
 
-    midpoint_integrals, subpixel_integrals = make_integrals(False)
-    midpoint_integrals_serial, subpixel_integrals_serial = make_integrals(True)
+    variants = {"": (False, False), "_blocks": (False, True), "_serial": (True, True)}  # see choice.reduction_variant
+    kernels = {}
+    for suffix, (serial, serial_cells) in variants.items():
+        kernels["midpoint_integrals" + suffix], kernels["subpixel_integrals" + suffix] = make_integrals(serial,
+                                                                                                      serial_cells)
 
     @ti.kernel
     def erfcx_values(z: rvec, out: rvec):
@@ -1496,10 +1500,7 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
         for k in range(z.shape[0]):
             out[k] = erfcx(z[k])
 
-    kernels = dict(midpoint_integrals=midpoint_integrals, subpixel_integrals=subpixel_integrals,
-                   midpoint_integrals_serial=midpoint_integrals_serial,
-                   subpixel_integrals_serial=subpixel_integrals_serial,
-                   erfcx_values=erfcx_values)
+    kernels["erfcx_values"] = erfcx_values
     kernels = {name: backend.Launcher(k) for name, k in kernels.items()}
     _KERNELS[key] = kernels
     return kernels
