@@ -605,44 +605,87 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
         ``guess`` (a neighbouring pixel's label other than c, or −1) is tried first: a pixel next to
         another label is usually cut, and then one test settles it (a "true" only sends the pixel to
         :func:`cut_pixel`, which finds its candidates itself)."""
-        dc = dist2(pos, c, x, y)
         found = 0
         if guess >= 0 and guess != c:
-            found = reaches_square(pos, guess, c, dist2(pos, guess, x, y), dc, h)
+            found = reaches_square(pos, guess, c, dist2(pos, guess, x, y), dist2(pos, c, x, y), h)
+        if found == 0:
+            # (first_only never counts an overflow: bids stands in for the counter it never writes)
+            nc = candidates(pos, lids, rivals, bstart, bids, bids, c, x, y, h, nbx, nby, bx0, by0, bside, True)[0]
+            found = nc > 1
+        return found
+
+    @ti.func
+    def candidates(pos: ti.template(), lids: ti.template(), rivals: ti.template(), bstart: ti.template(),
+                   bids: ti.template(), overflow: ti.template(), c: ti.i32, x: real, y: real, h: real, nbx: ti.i32,
+                   nby: ti.i32, bx0: real, by0: real, bside: real, first_only: ti.template()):
+        """The candidate agents of the pixel of centre (x, y) labelled c (see :func:`cut_pixel`): (nc, cand), c
+        first, then every agent b within ‖centre − p_c‖ + √2 h whose half-plane {‖q − p_b‖ ≤ ‖q − p_c‖} holds
+        a corner, in the order scanned, from c's rival list (:func:`rival_lists_body`) or, for a cell with
+        more than RIVALS_MAX rivals, the buckets that meet the annulus of :func:`annulus_columns`. Beyond
+        CANDIDATES, each one more is counted in ``overflow[0]``. ``first_only``: stop at the first other agent
+        (:func:`has_rival`)."""
+        cand = ti.Vector([0] * CANDIDATES, dt=ti.i32)
+        cand[0] = c
+        nc = 1
+        dc = dist2(pos, c, x, y)
         radius = ti.sqrt(dc) + 1.4142135623730951 * h * (1.0 + 1e-6)
         r2max = radius * radius
         if rivals[c] <= RIVALS_MAX:  # c's rival list
-            s = c * RIVALS_MAX
-            last = s + rivals[c]
-            while s < last and found == 0:
+            for s in range(c * RIVALS_MAX, c * RIVALS_MAX + rivals[c]):
                 a = lids[s]
                 da = dist2(pos, a, x, y)
                 if da <= r2max and reaches_square(pos, a, c, da, dc, h):
-                    found = 1
-                s += 1
+                    nc = add_candidate(cand, nc, a, overflow, first_only)
+                if ti.static(first_only):
+                    if nc > 1:
+                        break
         else:  # the buckets that meet the annulus around the pixel (see annulus_columns)
             qj0, qj1 = annulus_rows(x, y, r2max, nbx, nby, bx0, by0, bside)
-            bj = qj0
-            while bj <= qj1 and found == 0:
-                i0, i1, e0, e1 = annulus_columns(x, y, bj, r2max, dc, nbx, bx0, by0, bside)
-                # the row's columns i0..i1 less e0..e1: at most two runs of slots (see nearest_in_slots)
-                row = bj * nbx
-                s, s_end, s_skip, s_resume = 0, 0, -1, -1
-                if i0 <= i1:  # (i0 may lie past the grid's last column)
-                    s, s_end = bstart[row + i0], bstart[row + i1 + 1]
-                if e0 >= 0:
-                    s_skip, s_resume = bstart[row + e0], bstart[row + e1 + 1]
-                while s < s_end and found == 0:
+            for bj in range(qj0, qj1 + 1):
+                s, s_end, s_skip, s_resume = annulus_slots(bstart, x, y, bj, r2max, dc, nbx, bx0, by0, bside)
+                while s < s_end:
                     if s == s_skip:
                         s = s_resume  # buckets wholly nearer than p_c: empty
                     if s < s_end:
                         a = bids[s]
                         da = dist2(pos, a, x, y)
                         if a != c and da <= r2max and reaches_square(pos, a, c, da, dc, h):
-                            found = 1
+                            nc = add_candidate(cand, nc, a, overflow, first_only)
                         s += 1
-                bj += 1
-        return found
+                    if ti.static(first_only):
+                        if nc > 1:
+                            break
+                if ti.static(first_only):
+                    if nc > 1:
+                        break
+        return nc, cand
+
+    @ti.func
+    def add_candidate(cand: ti.template(), nc: ti.i32, a: ti.i32, overflow: ti.template(),
+                      first_only: ti.template()) -> ti.i32:
+        """Append agent a to the candidates (or count it in ``overflow[0]`` when they are full); returns the new
+        count. (``first_only`` searches stop at nc = 2 and never overflow.)"""
+        if nc < CANDIDATES:
+            cand[nc] = a
+            nc += 1
+        elif ti.static(not first_only):
+            ti.atomic_add(overflow[0], 1)
+        return nc
+
+    @ti.func
+    def annulus_slots(bstart: ti.template(), x: real, y: real, bj: ti.i32, r2max: real, dc: real, nbx: ti.i32,
+                      bx0: real, by0: real, bside: real):
+        """The agents of bucket row bj that :func:`annulus_columns` leaves to test, as slots of the bucket grid
+        (the buckets of a row are stored one after another): the run [s, s_end), less [s_skip, s_resume) (−1: no
+        gap) for the columns wholly inside the inner disc."""
+        i0, i1, e0, e1 = annulus_columns(x, y, bj, r2max, dc, nbx, bx0, by0, bside)
+        row = bj * nbx
+        s, s_end, s_skip, s_resume = 0, 0, -1, -1
+        if i0 <= i1:  # (i0 may lie past the grid's last column)
+            s, s_end = bstart[row + i0], bstart[row + i1 + 1]
+        if e0 >= 0:
+            s_skip, s_resume = bstart[row + e0], bstart[row + e1 + 1]
+        return s, s_end, s_skip, s_resume
 
     @ti.func
     def annulus_rows(x: real, y: real, r2max: real, nbx: ti.i32, nby: ti.i32, bx0: real, by0: real, bside: real):
@@ -792,45 +835,7 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
         coincident agents: the lower index keeps the cell, as in the labels).
         """
         hh = 0.5 * h
-        cand = ti.Vector([0] * CANDIDATES, dt=ti.i32)
-        cand[0] = c
-        nc = 1
-        dc = dist2(pos, c, x, y)
-        radius = ti.sqrt(dc) + 1.4142135623730951 * h * (1.0 + 1e-6)
-        r2max = radius * radius
-        if rivals[c] <= RIVALS_MAX:  # c's rival list
-            for s in range(c * RIVALS_MAX, c * RIVALS_MAX + rivals[c]):
-                a = lids[s]
-                da = dist2(pos, a, x, y)
-                if da <= r2max and reaches_square(pos, a, c, da, dc, h):
-                    if nc < CANDIDATES:
-                        cand[nc] = a
-                        nc += 1
-                    else:
-                        ti.atomic_add(overflow[0], 1)
-        else:  # the buckets that meet the annulus around the pixel (see annulus_columns)
-            qj0, qj1 = annulus_rows(x, y, r2max, nbx, nby, bx0, by0, bside)
-            for bj in range(qj0, qj1 + 1):
-                i0, i1, e0, e1 = annulus_columns(x, y, bj, r2max, dc, nbx, bx0, by0, bside)
-                row = bj * nbx  # the row's columns i0..i1 less e0..e1: at most two runs of slots
-                s, s_end, s_skip, s_resume = 0, 0, -1, -1
-                if i0 <= i1:  # (i0 may lie past the grid's last column)
-                    s, s_end = bstart[row + i0], bstart[row + i1 + 1]
-                if e0 >= 0:
-                    s_skip, s_resume = bstart[row + e0], bstart[row + e1 + 1]
-                while s < s_end:
-                    if s == s_skip:
-                        s = s_resume  # buckets wholly nearer than p_c: empty
-                    if s < s_end:
-                        a = bids[s]
-                        da = dist2(pos, a, x, y)
-                        if a != c and da <= r2max and reaches_square(pos, a, c, da, dc, h):
-                            if nc < CANDIDATES:
-                                cand[nc] = a
-                                nc += 1
-                            else:
-                                ti.atomic_add(overflow[0], 1)
-                        s += 1
+        nc, cand = candidates(pos, lids, rivals, bstart, bids, overflow, c, x, y, h, nbx, nby, bx0, by0, bside, False)
         jet = ti.Vector([0.0] * 21, dt=real)
         general = nc > 1 or ol >= 0  # clip every candidate's polygon (below)
         two = False  # one boundary line: both polygons in one streamed pass over the square's edges
