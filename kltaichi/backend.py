@@ -151,7 +151,8 @@ def _try_init(ti, arch_name: str, precision: str, threads: int | None = None) ->
         # pool in tasks of loop_config's block_dim (or Taichi's adaptive default), taken as threads free up.
         extra["make_cpu_multithreading_loop"] = False
         # Taichi's offline cache does not key its kernels on that setting, so kernels compiled without it would
-        # be loaded again: they get a directory of their own (unless the user chose the cache's place)
+        # be loaded again: they get a directory of their own (unless the user chose the cache's place: a cache
+        # shared there with code compiled with the pass on can hand back such kernels, slower but correct)
         if not os.environ.get("TI_OFFLINE_CACHE_FILE_PATH"):
             from taichi.lang import impl
 

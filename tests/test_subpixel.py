@@ -117,6 +117,25 @@ def test_outer_cells_searched_on_the_bucket_grid_match_exact_polygons(layout):
     assert rel.max() <= 1e-8, rel.max()
 
 
+def test_lattice_ties_on_bucket_borders_match_exact_polygons():
+    """A 6 × 6 lattice (two indices swapped): four agents tie at many pixels and sit on the bucket grid's borders,
+    so the annulus search's inner disc passes exactly through candidates; the buckets it skips must lie inside
+    it by a margin (reduce.annulus_margin: with none, masses are 1e-3 off). Every cell matches the exact polygons
+    to 1e-8."""
+    from kltaichi.cells.reduce import RIVALS_MAX
+
+    extent = (-40.5, 23.5, -40.5, 23.5)
+    p = np.array([(4.0 * i, 4.0 * j) for j in range(6) for i in range(6)])
+    p[[0, 1]] = p[[1, 0]]
+    mean, cov = np.zeros(2), np.diag([900.0, 900.0])
+    grid = kltaichi.VoronoiGrid(extent, 64, labelling="brute")
+    cells = grid.integrate(p, mean, cov)
+    assert (grid._rivals.to_numpy() > RIVALS_MAX).sum() >= 5  # the bucket grid's path is taken
+    ref = polygon_integrals(p, extent, mean, cov)
+    rel = np.abs(cells.mass - ref["mass"]) / ref["mass"]
+    assert rel.max() <= 1e-8, rel.max()
+
+
 def test_errors_fall_at_the_rules_orders():
     """Over the cells of 8 agents, from 150² to 300²: the total mass and H_i errors fall at observed order
     ≥ 4.5 (the cut pixels keep the third-order term, docs/model.md §2.1: O(h⁵)), the Ḣ_i error (second

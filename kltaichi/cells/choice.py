@@ -29,7 +29,7 @@ def serial_loops(arch: str, pixels: int, agents: int) -> bool:
     """Whether a call with ``agents`` agents on a grid of ``pixels`` pixels runs its kernels' loops in the
     launching thread rather than on Taichi's CPU thread pool: on the CPU, with at most two threads, up to
     SERIAL_AGENTS agents and SERIAL_PIXELS pixels. Each block of rows keeps its own partial sums either way, so
-    both are deterministic; the two variants are compiled separately and their integrals agree to rounding (the
+    both are deterministic; the variants are compiled separately and their integrals agree to rounding (the
     compiler may order a sum's terms differently).
 
     Why: handing a parallel loop to the pool costs about 0.1 ms even when the loop is empty, and the second
@@ -51,7 +51,7 @@ def serial_loops(arch: str, pixels: int, agents: int) -> bool:
 PARALLEL_CELL_AGENTS = 1000
 
 
-def reduction_variant(arch: str, pixels: int, agents: int, serial: bool) -> str:
+def reduction_variant(arch: str, agents: int, serial: bool) -> str:
     """Which compilation of the reduction kernels a call runs (the suffix of its name in
     kltaichi.cells.reduce.reduction_kernels): ``"_serial"`` (every loop in the launching thread: ``serial``, as
     :func:`serial_loops` decides or a caller forces), ``"_blocks"`` (the blocks of rows on the thread pool, the loops over the cells in the
@@ -62,7 +62,9 @@ def reduction_variant(arch: str, pixels: int, agents: int, serial: bool) -> str:
     iterations does not repay. Median ms per integrate() on the 2-core CPU, both variants alternated in one
     process (sub-pixel rule, agents moved a little between calls), cells serial against parallel: 300 agents at
     600², 8.07 against 9.45; 500 at 600², 14.50 against 13.98; 1000 at 1024², 20.69 against 20.49; 2000 at 2048²,
-    54.00 against 53.98; 10⁴ at 4096², 247.4 against 237.7 (the two loops: 4.6–6.0 ms serial, 2.7–3.5 parallel)."""
+    54.00 against 53.98; 10⁴ at 4096², 247.4 against 237.7 (the two loops: 4.6–6.0 ms serial, 2.7–3.5 parallel).
+    From 500 to 2000 agents the two are even within this machine's noise (at 500, in alternated processes, serial
+    cells gave 9.2–11.4 ms against 10.3–12.1), so the pool takes over at 1000."""
     if serial:
         return "_serial"
     if arch != "cpu" or agents >= PARALLEL_CELL_AGENTS or _cpu_threads() > 2:

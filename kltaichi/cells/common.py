@@ -175,8 +175,18 @@ def kernel_types(real) -> SimpleNamespace:
         """First and last bucket index (clamped to [0, count)) of the interval [v − radius, v + radius]."""
         return bucket_of(v - radius, lo, side, count), bucket_of(v + radius, lo, side, count)
 
+    @ti.func
+    def column_range(lo_v: real, hi_v: real, lo: real, side: real, count: ti.i32):
+        """The buckets [i0, i1] of side ``side`` from ``lo`` that meet [lo_v, hi_v], within [0, count) (i1 < i0:
+        none). Unlike :func:`bucket_span`, an interval beside the grid meets no bucket (clamped indices would
+        name the edge one); the indices are clamped in floating point before the cast, so that a far interval
+        cannot overflow them."""
+        i0 = ti.cast(ti.min(ti.max(ti.floor((lo_v - lo) / side), 0.0), ti.cast(count, real)), ti.i32)
+        i1 = ti.cast(ti.max(ti.min(ti.floor((hi_v - lo) / side), count - 1.0), -1.0), ti.i32)
+        return i0, i1
+
     types = SimpleNamespace(ti=ti, real=real, ivec=ivec, rvec=rvec, kvec=kvec, key_t=key_t, key_empty=key_empty,
                             big=big, tiny=tiny, dist2=dist2, seed_pixel=seed_pixel, bucket_of=bucket_of,
-                            bucket_span=bucket_span)
+                            bucket_span=bucket_span, column_range=column_range)
     _TYPES[real] = types
     return types

@@ -258,7 +258,7 @@ class VoronoiGrid(LabellingMixin, MethodChoiceMixin):
             raise GridInputError(f"method must be 'brute', 'jfa-full' or 'jfa-warm-<s>', got {method!r}")
         kpos = pos.astype(self._real_np, copy=False).reshape(-1)  # flat x0, y0, x1, y1, ...
         serial = serial_loops(self.backend.arch, self.nx * self.ny, n) if self.serial is None else self.serial
-        variant = reduction_variant(self.backend.arch, self.nx * self.ny, n, serial)
+        variant = reduction_variant(self.backend.arch, n, serial)
         t0 = time.perf_counter()
         buckets = self._buckets(pos) if mode == "brute" or quadrature == "subpixel" else None
         self._label(kpos, n, mode, first, buckets, serial)

@@ -17,7 +17,7 @@ import math
 import numpy as np
 
 from .. import backend
-from .choice import REPAIR_NS
+from .choice import REPAIR_NS, serial_loops
 from .common import kernel_types
 
 #: Seeding window half-width in pixels (each agent seeds a (2r+1)² window around its pixel).
@@ -44,7 +44,7 @@ def labelling_kernels(real) -> dict:
         return _KERNELS[real]
     t = kernel_types(real)
     ti, ivec, rvec, kvec, key_t, key_empty = t.ti, t.ivec, t.rvec, t.kvec, t.key_t, t.key_empty
-    big, dist2, seed_pixel, bucket_of = t.big, t.dist2, t.seed_pixel, t.bucket_of
+    big, dist2, seed_pixel, bucket_of, column_range = t.big, t.dist2, t.seed_pixel, t.bucket_of, t.column_range
     # relative slack of the bucket searches' bounds: they only ever admit more buckets than needed
     slack = 1e-9 if real == ti.f64 else 1e-4
     # a few units of rounding of the kernels' float type: squared distances that close are treated as
@@ -390,8 +390,7 @@ def labelling_kernels(real) -> dict:
                 if gy * gy + gx * gx > bd * (1.0 + 2.0 * slack):
                     break
                 half = ti.sqrt(ti.max(bd - gy * gy, 0.0) + 2.0 * slack * bd)
-                i0 = ti.max(ti.cast(ti.floor((x - half - bx0) / bside), ti.i32), 0)
-                i1 = ti.min(ti.cast(ti.floor((x + half - bx0) / bside), ti.i32), nbx - 1)
+                i0, i1 = column_range(x - half, x + half, bx0, bside, nbx)
                 if i0 <= i1:  # columns i0..i1 of row bj: one run of slots
                     best, bd, bd2 = nearest_in_slots(pos, bids, bstart[bj * nbx + i0], bstart[bj * nbx + i1 + 1], x,
                                                      y, best, bd, bd2)
@@ -409,10 +408,10 @@ def labelling_kernels(real) -> dict:
         crosses before xe is nearer than b at (xe, y): it lies in the disc of radius ‖(xe, y) − p_b‖ about
         (xe, y). The bucket rows are searched outward from y over that disc's right of p_bx, and xe shrinks
         to a pixel past each first crossing found (a smaller xe's disc holds, right of p_bx, only agents the
-        larger one held, so the buckets already read stay enough). Returns (X1, a1, X2, xe): every agent whose crossing is ≤ the final xe was scanned, X1 the
-        smallest crossing of those (``big`` if none), a1 its agent, X2 the second smallest, and whether a
-        crossing's rounding error bound exceeded half the margin (it is then moved to the earliest point
-        the bound allows)."""
+        larger one held, so the buckets already read stay enough). Returns (X1, a1, X2, xe, uncertain): every
+        agent whose crossing is ≤ the final xe was scanned, X1 the smallest crossing of those (``big`` if
+        none), a1 its agent, X2 the second smallest, and whether a crossing's rounding error bound exceeded
+        half the margin (it is then moved to the earliest point the bound allows)."""
         bx = pos[2 * b]
         by = pos[2 * b + 1]
         first = big
@@ -433,8 +432,7 @@ def labelling_kernels(real) -> dict:
                 half = ti.sqrt(dg2 - gy * gy)
                 # the row's columns that meet the disc, right of p_bx: one run of slots (a crossing found
                 # further on only shrinks the disc, so the run stays enough)
-                i0 = ti.max(ti.cast(ti.floor((ti.max(bx, xe - half) - bx0) / bside), ti.i32), 0)
-                i1 = ti.min(ti.cast(ti.floor((xe + half - bx0) / bside), ti.i32), nbx - 1)
+                i0, i1 = column_range(ti.max(bx, xe - half), xe + half, bx0, bside, nbx)
                 if i0 <= i1:
                     for s in range(bstart[bj * nbx + i0], bstart[bj * nbx + i1 + 1]):
                         a = bids[s]
@@ -480,10 +478,9 @@ def labelling_kernels(real) -> dict:
             Along the row, ‖q − p_a‖² − ‖q − p_b‖² is linear in x with slope −2(p_ax − p_bx), so only agents
             with p_ax > p_bx can take over, at X_a = x + (d_a − d_b)/(2(p_ax − p_bx)). The first crossing is
             searched over a guessed stretch [x, X_g], X_g = max(x, p_bx) + √d_b + h (about the cell's far
-            side): an agent that is nearer than b at some point z of it lies within ‖z − p_b‖ ≤ D_g =
-            ‖(X_g, y) − p_b‖ of z (‖z − p_b‖ is convex along the row, largest at an end), so the buckets
-            within D_g of the stretch hold it (:func:`first_crossing`, which narrows the band to a pixel past
-            each crossing found). If the first crossing found is before X_g, it is exact; otherwise b holds the whole
+            side): an agent that crosses before X_g is nearer than b at (X_g, y), so the buckets that meet
+            the disc of radius D_g = ‖(X_g, y) − p_b‖ about (X_g, y), right of p_bx, hold it
+            (:func:`first_crossing`, which shrinks the stretch to a pixel past each crossing found). If the first crossing found is before X_g, it is exact; otherwise b holds the whole
             stretch. The next exact scan is at the first pixel with x ≥ X − margin (or ≥ X_g). There the owner
             is known without a search when the pixel is past the first crossing X₁ (agent a₁) and before the
             second X₂, both among every agent whose crossing lies in the searched stretch: an agent c nearer
@@ -722,10 +719,11 @@ class LabellingMixin:
         move = (float(np.max(np.abs(pos - last))) / self.h
                 if track and last is not None and len(last) == n and self._labelled_n == n else math.inf)
         cold = "brute" if self.labelling == "brute" else self._choose(n, pos)[0]
+        serial = serial_loops(self.backend.arch, self.nx * self.ny, n) if self.serial is None else self.serial
         if move <= TRACK_MAX_MOVE and self.labelling != "brute" and REPAIR_NS < self._sweep_ns_per_pixel(n):
             self._repair(kpos, n, rounds=TRACK_ROUNDS)
         elif cold == "brute":
-            self._label(kpos, n, "brute", 0)
+            self._label(kpos, n, "brute", 0, serial=serial)
         elif move <= TRACK_MAX_WARM_MOVE:
             # moderate moves: short passes carry the labels about as far as the agents moved, and the
             # repair rounds that end every JFA labelling correct the rest

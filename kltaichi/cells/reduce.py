@@ -202,6 +202,10 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
     BLOCK_DIM = 1 if backend.current().arch == "cpu" else None
     t = kernel_types(real)
     ti, ivec, rvec, big, tiny, dist2, bucket_span = t.ti, t.ivec, t.rvec, t.big, t.tiny, t.dist2, t.bucket_span
+    column_range = t.column_range
+    # how much nearer than p_c (relative, in squared distance) a bucket must lie wholly to be skipped by the
+    # annulus search (annulus_columns): above the rounding of the buckets' corners and of the distances
+    annulus_margin = 1e-9 if real == ti.f64 else 1e-4
     erfcx_pieces = _erfcx_table(ti, real)
 
     @ti.func
@@ -595,7 +599,7 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
     @ti.func
     def has_rival(pos: ti.template(), lids: ti.template(), rivals: ti.template(),
                   bstart: ti.template(), bids: ti.template(), c: ti.i32, guess: ti.i32, x: real, y: real, h: real,
-                  nbx: ti.i32, nby: ti.i32, bx0: real, by0: real, bside: real) -> ti.i32:
+                  nbx: ti.i32, nby: ti.i32, bx0: real, by0: real, bside: real, exact: ti.i32) -> ti.i32:
         """Whether a cell other than V_c may meet the pixel of centre (x, y): some agent b within
         ‖centre − p_c‖ + √2 h whose half-plane {‖q − p_b‖ ≤ ‖q − p_c‖} holds a corner (the candidate test
         of :func:`cut_pixel`, stopping at the first such agent), among c's rivals (:func:`rival_lists_body`)
@@ -610,20 +614,21 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
             found = reaches_square(pos, guess, c, dist2(pos, guess, x, y), dist2(pos, c, x, y), h)
         if found == 0:
             # (first_only never counts an overflow: bids stands in for the counter it never writes)
-            nc = candidates(pos, lids, rivals, bstart, bids, bids, c, x, y, h, nbx, nby, bx0, by0, bside, True)[0]
+            nc = candidates(pos, lids, rivals, bstart, bids, bids, c, x, y, h, nbx, nby, bx0, by0, bside, exact,
+                            True)[0]
             found = nc > 1
         return found
 
     @ti.func
     def candidates(pos: ti.template(), lids: ti.template(), rivals: ti.template(), bstart: ti.template(),
                    bids: ti.template(), overflow: ti.template(), c: ti.i32, x: real, y: real, h: real, nbx: ti.i32,
-                   nby: ti.i32, bx0: real, by0: real, bside: real, first_only: ti.template()):
+                   nby: ti.i32, bx0: real, by0: real, bside: real, exact: ti.i32, first_only: ti.template()):
         """The candidate agents of the pixel of centre (x, y) labelled c (see :func:`cut_pixel`): (nc, cand), c
         first, then every agent b within ‖centre − p_c‖ + √2 h whose half-plane {‖q − p_b‖ ≤ ‖q − p_c‖} holds
         a corner, in the order scanned, from c's rival list (:func:`rival_lists_body`) or, for a cell with
         more than RIVALS_MAX rivals, the buckets that meet the annulus of :func:`annulus_columns`. Beyond
-        CANDIDATES, each one more is counted in ``overflow[0]``. ``first_only``: stop at the first other agent
-        (:func:`has_rival`)."""
+        CANDIDATES, each one more is counted in ``overflow[0]``. ``exact``: the labels come from the row sweep
+        (see :func:`annulus_columns`). ``first_only``: stop at the first other agent (:func:`has_rival`)."""
         cand = ti.Vector([0] * CANDIDATES, dt=ti.i32)
         cand[0] = c
         nc = 1
@@ -642,7 +647,8 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
         else:  # the buckets that meet the annulus around the pixel (see annulus_columns)
             qj0, qj1 = annulus_rows(x, y, r2max, nbx, nby, bx0, by0, bside)
             for bj in range(qj0, qj1 + 1):
-                s, s_end, s_skip, s_resume = annulus_slots(bstart, x, y, bj, r2max, dc, nbx, bx0, by0, bside)
+                s, s_end, s_skip, s_resume = annulus_slots(bstart, x, y, bj, r2max, dc, exact, nbx, bx0, by0,
+                                                           bside)
                 while s < s_end:
                     if s == s_skip:
                         s = s_resume  # buckets wholly nearer than p_c: empty
@@ -673,12 +679,12 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
         return nc
 
     @ti.func
-    def annulus_slots(bstart: ti.template(), x: real, y: real, bj: ti.i32, r2max: real, dc: real, nbx: ti.i32,
-                      bx0: real, by0: real, bside: real):
+    def annulus_slots(bstart: ti.template(), x: real, y: real, bj: ti.i32, r2max: real, dc: real, exact: ti.i32,
+                      nbx: ti.i32, bx0: real, by0: real, bside: real):
         """The agents of bucket row bj that :func:`annulus_columns` leaves to test, as slots of the bucket grid
         (the buckets of a row are stored one after another): the run [s, s_end), less [s_skip, s_resume) (−1: no
         gap) for the columns wholly inside the inner disc."""
-        i0, i1, e0, e1 = annulus_columns(x, y, bj, r2max, dc, nbx, bx0, by0, bside)
+        i0, i1, e0, e1 = annulus_columns(x, y, bj, r2max, dc, exact, nbx, bx0, by0, bside)
         row = bj * nbx
         s, s_end, s_skip, s_resume = 0, 0, -1, -1
         if i0 <= i1:  # (i0 may lie past the grid's last column)
@@ -699,16 +705,19 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
         return j0, j1
 
     @ti.func
-    def annulus_columns(x: real, y: real, bj: ti.i32, r2max: real, dc: real, nbx: ti.i32, bx0: real, by0: real,
-                        bside: real):
+    def annulus_columns(x: real, y: real, bj: ti.i32, r2max: real, dc: real, exact: ti.i32, nbx: ti.i32,
+                        bx0: real, by0: real, bside: real):
         """The bucket columns [i0, i1] of bucket row bj that meet the disc of squared radius ``r2max`` about
         the pixel centre q = (x, y), and the stretch [e0, e1] of them (e0 = −1: none) that lies wholly inside
-        the disc of squared radius dc(1 − 10⁻⁹), dc being the squared distance from q to its nearest agent
-        p_c: no agent lies there, so only the buckets that meet the annulus of candidates
+        the disc of squared radius dc(1 − m), dc being the squared distance from q to its nearest agent p_c and
+        m = ``annulus_margin`` (10⁻⁹ in f64, 10⁻⁴ in f32, above the rounding of the corners and distances): no
+        agent lies there, so only the buckets that meet the annulus of candidates
         ‖q − p_c‖ ≤ ‖q − p_b‖ ≤ ‖q − p_c‖ + √2 h are read. For a pixel far from its agent (the boundary of a
         large outer cell) the annulus is a thin ring and its buckets a small part of the disc's (10⁴ agents of a
-        scale run at 4096²: 167 buckets per test on the disc). It relies on p_c being the agent nearest q, as
-        both labellings guarantee (the row sweep exactly, JFA after its repair sweep)."""
+        scale run at 4096²: 167 buckets per test on the disc). It relies on p_c being the agent nearest q, which
+        the row sweep guarantees (``exact`` = 1: its labels follow the distances' float comparison); after JFA
+        (whose repair stops after REPAIR_ROUNDS) the whole disc is read, so that a pixel's true nearest agent is
+        a candidate even where its label is wrong."""
         ylo = by0 + bj * bside
         yhi = ylo + bside
         gy = ti.max(0.0, ti.max(ylo - y, y - yhi))  # nearest and farthest y-distance from q to the row
@@ -716,16 +725,17 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
         half = ti.sqrt(ti.max(r2max - gy * gy, 0.0))
         # the columns that meet the chord, unclamped first: a chord beside the bucket grid (a pixel outside the
         # agents' bounding box) meets no bucket, where clamped indices would read the edge column
-        i0 = ti.max(ti.cast(ti.floor((x - half - bx0) / bside), ti.i32), 0)
-        i1 = ti.min(ti.cast(ti.floor((x + half - bx0) / bside), ti.i32), nbx - 1)
+        i0, i1 = column_range(x - half, x + half, bx0, bside, nbx)
         if gy * gy > r2max:
             i1 = i0 - 1
         e0, e1 = -1, -2
-        rin2 = dc * (1.0 - 1e-9)
-        if fy * fy < rin2:
+        rin2 = dc * (1.0 - annulus_margin)
+        if exact == 1 and fy * fy < rin2:
             w = ti.sqrt(rin2 - fy * fy)  # columns within [x − w, x + w] lie wholly in the inner disc
-            a = ti.max(ti.cast(ti.ceil((x - w - bx0) / bside), ti.i32), i0)
-            b = ti.min(ti.cast(ti.floor((x + w - bx0) / bside), ti.i32) - 1, i1)
+            lo_w = ti.ceil((x - w - bx0) / bside)
+            hi_w = ti.floor((x + w - bx0) / bside) - 1.0
+            a = ti.max(ti.cast(ti.min(ti.max(lo_w, -1.0), ti.cast(nbx, real)), ti.i32), i0)
+            b = ti.min(ti.cast(ti.max(ti.min(hi_w, ti.cast(nbx, real)), -1.0), ti.i32), i1)
             if a <= b:
                 e0, e1 = a, b
         return i0, i1, e0, e1
@@ -819,7 +829,7 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
                   bstart: ti.template(), bids: ti.template(), overflow: ti.template(), stamp: ti.i32, b: ti.i32,
                   n: ti.i32, c: ti.i32, x: real, y: real, h: real, nbx: ti.i32, nby: ti.i32, bx0: real, by0: real,
                   bside: real, olists: ti.template(), ostart: ti.template(), overt: ti.template(),
-                  ol: ti.i32) -> ti.i32:
+                  ol: ti.i32, exact: ti.i32) -> ti.i32:
         """Integrate the pixel of centre (x, y), nearest agent c, that a cell boundary may cut
         (docs/model.md §2.1). Returns the number of candidates; 1 means the pixel lies wholly in V_c and
         nothing was added (the caller adds it as an uncut pixel), unless obstacles meet the pixel (``ol`` ≥ 0,
@@ -835,7 +845,8 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
         coincident agents: the lower index keeps the cell, as in the labels).
         """
         hh = 0.5 * h
-        nc, cand = candidates(pos, lids, rivals, bstart, bids, overflow, c, x, y, h, nbx, nby, bx0, by0, bside, False)
+        nc, cand = candidates(pos, lids, rivals, bstart, bids, overflow, c, x, y, h, nbx, nby, bx0, by0, bside, exact,
+                              False)
         jet = ti.Vector([0.0] * 21, dt=real)
         general = nc > 1 or ol >= 0  # clip every candidate's polygon (below)
         two = False  # one boundary line: both polygons in one streamed pass over the square's edges
@@ -860,8 +871,8 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
             else:
                 rhs = 0.5 * ((ox * ox + oy * oy) - (ax * ax + ay * ay))
                 # one polygon streamed over the square's edges, the other the square's moments minus its
-                # (raw moments add over a partition): the side holding fewer corners is streamed, so the
-                # subtraction only ever gives the larger polygon and loses no relative accuracy
+                # (raw moments add over a partition): the side holding at most two corners is streamed, so the
+                # subtraction gives a side holding at least two, and its rounding is that of the square's sums
                 inside_a = 0
                 for k in ti.static(range(4)):
                     if nxv * (hh if (k == 1 or k == 2) else -hh) + nyv * (hh if k >= 2 else -hh) - rhs <= 0.0:
@@ -1307,7 +1318,7 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
                             if labels[row - nx + i] != c:
                                 guess = labels[row - nx + i]
                         uncut = has_rival(pos, lids, rivals, bstart, bids, c, guess, x0 + (i + 0.5) * h, y,
-                                          h, nbx, nby, bx0, by0, bside) == 0
+                                          h, nbx, nby, bx0, by0, bside, runs_valid) == 0
                 blocked = False  # wholly inside an obstacle: no density, neither a strip nor a cut
                 if ti.static(OBSTACLE_CODE):
                     if i < nx:
@@ -1349,7 +1360,8 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
                   nx: ti.i32, x0: real, y0: real, h: real, lids: ti.template(), rivals: ti.template(),
                   bstart: ti.template(), bids: ti.template(), nbx: ti.i32, nby: ti.i32, bx0: real, by0: real,
                   bside: real, overflow: ti.template(), cuts: ti.template(), ostatus: ti.template(),
-                  olists: ti.template(), ostart: ti.template(), overt: ti.template(), b: ti.i32, ncut: ti.i32):
+                  olists: ti.template(), ostart: ti.template(), overt: ti.template(), b: ti.i32, ncut: ti.i32,
+                  exact: ti.i32):
         """The second pass of the sub-pixel rule over block b: the ``ncut`` pixels that :func:`subpixel_block`
         listed as possibly cut, in the order listed (so the sums stay deterministic), through
         :func:`cut_pixel`; one that no boundary crosses gets h²g + (h⁴/24)Δg at its centre. Listing them
@@ -1367,7 +1379,7 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
             if ti.static(OBSTACLE_CODE):
                 ol = ostatus[k]
             if cut_pixel(g, pos, sums, stamps, rows, lids, rivals, bstart, bids, overflow, stamp, b, n, c, x,
-                         y, h, nbx, nby, bx0, by0, bside, olists, ostart, overt, ol) == 1 and ol < 0:
+                         y, h, nbx, nby, bx0, by0, bside, olists, ostart, overt, ol, exact) == 1 and ol < 0:
                 vals = ti.Vector([0.0, 0.0, 0.0, 0.0, 0.0], dt=real)
                 if ti.static(not IMAGE_CODE):
                     vals = target_region(g, h * h, x, y, moment, 0.0, moment, 0.0, 0.0, 0.0, 0.0, pos[2 * c],
@@ -1488,7 +1500,7 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
                                       ostatus, runs, nruns, run_slots, runs_valid, b)
                 cut_block(labels, pos, g, sums, stamps, rows, stamp, rows_per_block, n, nx, x0, y0, h, lids, rivals,
                           bstart, bids, nbx, nby, bx0, by0, bside, overflow, cuts, ostatus, olists, ostart, overt, b,
-                          ncut)
+                          ncut, runs_valid)
             combine_blocks_body(sums, stamps, count, rows, radius2, neighbour2, out, n, stamp, nblocks, serial_cells)
 
         return midpoint_integrals, subpixel_integrals
