@@ -3,6 +3,7 @@ call, from a cost model fitted on this CPU (docs/model.md §2)."""
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -54,9 +55,9 @@ PARALLEL_CELL_AGENTS = 1000
 def reduction_variant(arch: str, agents: int, serial: bool) -> str:
     """Which compilation of the reduction kernels a call runs (the suffix of its name in
     kltaichi.cells.reduce.reduction_kernels): ``"_serial"`` (every loop in the launching thread: ``serial``, as
-    :func:`serial_loops` decides or a caller forces), ``"_blocks"`` (the blocks of rows on the thread pool, the loops over the cells in the
-    launching thread: on the CPU with at most two threads, below PARALLEL_CELL_AGENTS agents) or ``""`` (every
-    loop on the pool; always on a GPU).
+    :func:`serial_loops` decides or a caller forces), ``"_blocks"`` (the blocks of rows on the thread pool, the
+    loops over the cells in the launching thread: on the CPU with at most two threads, below
+    PARALLEL_CELL_AGENTS agents) or ``""`` (every loop on the pool; always on a GPU).
 
     Why: each parallel loop costs a hand-off to the pool and back, which a loop of a few hundred short
     iterations does not repay. Median ms per integrate() on the 2-core CPU, both variants alternated in one
@@ -72,7 +73,9 @@ def reduction_variant(arch: str, agents: int, serial: bool) -> str:
     return "_blocks"
 
 
+@functools.lru_cache(maxsize=1)
 def _cpu_threads() -> int:
+    """Taichi's CPU thread count (fixed once Taichi is initialised, which happens once per process)."""
     try:
         from taichi.lang import impl
 

@@ -257,7 +257,7 @@ class VoronoiGrid(LabellingMixin, MethodChoiceMixin):
         else:
             raise GridInputError(f"method must be 'brute', 'jfa-full' or 'jfa-warm-<s>', got {method!r}")
         kpos = pos.astype(self._real_np, copy=False).reshape(-1)  # flat x0, y0, x1, y1, ...
-        serial = serial_loops(self.backend.arch, self.nx * self.ny, n) if self.serial is None else self.serial
+        serial = self._serial_loops(n)
         variant = reduction_variant(self.backend.arch, n, serial)
         t0 = time.perf_counter()
         buckets = self._buckets(pos) if mode == "brute" or quadrature == "subpixel" else None
@@ -282,8 +282,8 @@ class VoronoiGrid(LabellingMixin, MethodChoiceMixin):
             if self._cuts is None:
                 self._cuts = ti.ndarray(ti.i32, self.nx * self.ny)
             k["subpixel_integrals" + variant](*shared, self._cuts, self._lids, self._rivals, *buckets, self._overflow,
-                                           self._out, self._nblocks, self._runs, self._nruns, self._run_slots,
-                                           self._runs_valid, *self._obstacle_args)
+                                              self._out, self._nblocks, self._runs, self._nruns, self._run_slots,
+                                              self._runs_valid, *self._obstacle_args)
             overflow = int(self._overflow[0])
         ti.sync()
         self.timings["labelling"] += t1 - t0
@@ -316,6 +316,11 @@ class VoronoiGrid(LabellingMixin, MethodChoiceMixin):
                              labels=labels, labelling=tag, first_moment=moment,
                              neighbour_distance=np.where(out[:, 8] < 0.5 * self._big, neighbour, np.inf),
                              quadrature=quadrature, quadrature_overflow=overflow)
+
+    def _serial_loops(self, n: int) -> bool:
+        """Whether a call with n agents runs its loops in the launching thread: :attr:`serial` if forced, else
+        :func:`~kltaichi.cells.choice.serial_loops`."""
+        return serial_loops(self.backend.arch, self.nx * self.ny, n) if self.serial is None else self.serial
 
     def _buckets(self, pos: np.ndarray):
         """A uniform bucket grid over the agents' bounding box, about one agent per bucket, for the

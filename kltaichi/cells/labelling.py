@@ -17,7 +17,7 @@ import math
 import numpy as np
 
 from .. import backend
-from .choice import REPAIR_NS, serial_loops
+from .choice import REPAIR_NS
 from .common import kernel_types
 
 #: Seeding window half-width in pixels (each agent seeds a (2r+1)² window around its pixel).
@@ -480,8 +480,8 @@ def labelling_kernels(real) -> dict:
             searched over a guessed stretch [x, X_g], X_g = max(x, p_bx) + √d_b + h (about the cell's far
             side): an agent that crosses before X_g is nearer than b at (X_g, y), so the buckets that meet
             the disc of radius D_g = ‖(X_g, y) − p_b‖ about (X_g, y), right of p_bx, hold it
-            (:func:`first_crossing`, which shrinks the stretch to a pixel past each crossing found). If the first crossing found is before X_g, it is exact; otherwise b holds the whole
-            stretch. The next exact scan is at the first pixel with x ≥ X − margin (or ≥ X_g). There the owner
+            (:func:`first_crossing`, which shrinks the stretch to a pixel past each crossing found). If the first
+            crossing found is before X_g, it is exact; otherwise b holds the whole stretch. The next exact scan is at the first pixel with x ≥ X − margin (or ≥ X_g). There the owner
             is known without a search when the pixel is past the first crossing X₁ (agent a₁) and before the
             second X₂, both among every agent whose crossing lies in the searched stretch: an agent c nearer
             than a₁ there would be nearer than b too, so its crossing would lie in [X₁, x], i.e. X₂ ≤ x. A pixel
@@ -719,7 +719,7 @@ class LabellingMixin:
         move = (float(np.max(np.abs(pos - last))) / self.h
                 if track and last is not None and len(last) == n and self._labelled_n == n else math.inf)
         cold = "brute" if self.labelling == "brute" else self._choose(n, pos)[0]
-        serial = serial_loops(self.backend.arch, self.nx * self.ny, n) if self.serial is None else self.serial
+        serial = self._serial_loops(n)
         if move <= TRACK_MAX_MOVE and self.labelling != "brute" and REPAIR_NS < self._sweep_ns_per_pixel(n):
             self._repair(kpos, n, rounds=TRACK_ROUNDS)
         elif cold == "brute":
