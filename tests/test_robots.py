@@ -120,29 +120,69 @@ def test_decentralised_halves_are_feasible_for_the_joint_constraints():
         assert 2 * d @ (u[i] - u[j]) >= -gamma * barrier - 1e-9
 
 
-def test_centralised_is_the_least_change_an_independent_solver_finds():
-    from scipy.optimize import minimize
+def _exact_projection(A, b, u0, candidates):
+    """The least change x of u0 with A x ≥ b, by exact active-set enumeration over the rows ``candidates``.
 
+    For a strictly convex QP the KKT conditions are sufficient: a point with A_S x = b_S for a set S of rows,
+    x − u0 = A_Sᵀλ with λ ≥ 0 (stationarity, dual feasibility), A x ≥ b on every row (primal feasibility) and
+    λ = 0 off S (complementary slackness) is the unique optimum, however S was found. Every subset of the
+    candidate rows is tried, smallest first, with NumPy's direct solves: no iterative solver, so nothing here can
+    fail to converge. Returns (x, S, λ), or None when no subset of the candidates satisfies the conditions.
+    """
+    for size in range(len(candidates) + 1):
+        for S in itertools.combinations(candidates, size):
+            S = list(S)
+            if S:
+                M = A[S] @ A[S].T
+                if np.linalg.matrix_rank(M) < len(S):
+                    continue
+                lam = np.linalg.solve(M, b[S] - A[S] @ u0)
+                x = u0 + A[S].T @ lam
+            else:
+                lam, x = np.zeros(0), u0.copy()
+            if np.all(lam >= -1e-12) and np.all(A @ x >= b - 1e-9 * (1 + np.abs(b))):
+                return x, S, lam
+    return None
+
+
+def test_centralised_is_the_least_change_the_optimality_conditions_give():
+    """The centralised filter's u against the QP of eq. 9.2 solved exactly: rows written here (every pair, every
+    wall, the actuator bounds), the optimum found by active-set enumeration and certified by its KKT conditions
+    (:func:`_exact_projection`), not by a third-party iterative solver, whose convergence would decide the test."""
     rng = np.random.default_rng(2)
     radius, h, gamma, u_max = 1.0, 0.2, 5.0, 4.0
-    p = separated(rng, 6, radius, extent=(0, 8, 0, 8), gap=1.05)
-    u0 = limited(rng, 6, u_max)
+    n = 6
+    p = separated(rng, n, radius, extent=(0, 8, 0, 8), gap=1.05)
+    u0 = limited(rng, n, u_max)
     out = R.SafetyFilter("centralised", radius, (0, 8, 0, 8), h, gamma, R.Limits(u_max=u_max)).apply(p, u0)
     R_ = radius * (1 + R.SAFETY_MARGIN)
-    cons = []
-    for i, j in itertools.combinations(range(6), 2):
+    A, b = [], []
+    for i, j in itertools.combinations(range(n), 2):  # 2dᵀ(u_i − u_j) ≥ −γ(‖d‖² − 4R²)
         d = p[i] - p[j]
-        cons.append({"type": "ineq", "fun": lambda x, i=i, j=j, d=d: 2 * d @ (x[2 * i:2 * i + 2] - x[2 * j:2 * j + 2])
-                     + gamma * (d @ d - 4 * R_ ** 2)})
-    for k in range(6):
-        for axis, lo, hi in ((0, 0, 8), (1, 0, 8)):
-            cons.append({"type": "ineq", "fun": lambda x, k=k, a=axis, lo=lo: x[2 * k + a] + gamma * (p[k, a] - lo - R_)})
-            cons.append({"type": "ineq", "fun": lambda x, k=k, a=axis, hi=hi: -x[2 * k + a] + gamma * (hi - p[k, a] - R_)})
-    ref = minimize(lambda x: np.sum((x - u0.ravel()) ** 2), u0.ravel(), jac=lambda x: 2 * (x - u0.ravel()),
-                   constraints=cons, bounds=[(-u_max, u_max)] * 12, method="SLSQP", options={"ftol": 1e-14,
-                                                                                               "maxiter": 500})
-    assert ref.success
-    np.testing.assert_allclose(out.u.ravel(), ref.x, atol=1e-5)
+        row = np.zeros(2 * n)
+        row[2 * i:2 * i + 2], row[2 * j:2 * j + 2] = 2 * d, -2 * d
+        A.append(row)
+        b.append(-gamma * (d @ d - 4 * R_ ** 2))
+    for k in range(n):
+        for axis in (0, 1):
+            for sign, clear in ((1.0, p[k, axis] - 0 - R_), (-1.0, 8 - p[k, axis] - R_)):  # walls
+                row = np.zeros(2 * n)
+                row[2 * k + axis] = sign
+                A.append(row)
+                b.append(-gamma * clear)
+                A.append(row.copy())  # the actuator bound ±u_k,a ≥ −u_max
+                b.append(-u_max)
+    A, b = np.array(A), np.array(b)
+    u = out.u.ravel()
+    assert np.all(A @ u >= b - 1e-6)  # primal feasibility of the filter's answer, to the solver's tolerance
+    # the candidates: rows the filter's answer holds nearly tight (ADMM's error is far below 1e-3)
+    candidates = [r for r in range(len(b)) if A[r] @ u - b[r] <= 1e-3 * (1 + abs(b[r]))]
+    assert 0 < len(candidates) <= 14  # the case is not trivial, and the enumeration stays small
+    exact = _exact_projection(A, b, u0.ravel(), candidates)
+    assert exact is not None, "no subset of the nearly active rows satisfies the KKT conditions"
+    x, active, lam = exact
+    assert len(active) > 0 and np.all(lam > 0)
+    np.testing.assert_allclose(u, x, atol=1e-5)
 
 
 def test_half_plane_projection_against_enumeration():
@@ -201,7 +241,12 @@ def _normalised_rows(f, p, extent):
 def test_infeasible_centralised_steps_take_the_least_uniform_slack(seed):
     """Overlapping robots in a box too small to part them within the limits: the relaxed QP's u satisfies every
     normalised safety row relaxed by the reported slack, the limits hold, and the slack is the least uniform
-    relaxation (a linear program, solved here by SciPy) to 1%."""
+    relaxation to 1%.
+
+    The least slack s* = min s over A u + s ≥ b, |u| ≤ 1, s ≥ 0 is bounded below by weak duality: for any y ≥ 0
+    with Σy ≤ 1, s* ≥ yᵀb − ‖Aᵀy‖₁. The multipliers y come from SciPy's LP solver, but the bound is computed
+    here and holds whatever the solver did, so a solver that stops early can only make the test stricter, never
+    pass a wrong slack; the filter's (u, slack) being feasible gives s* ≤ slack."""
     from scipy.optimize import linprog
 
     rng = np.random.default_rng(seed)
@@ -217,8 +262,11 @@ def test_infeasible_centralised_steps_take_the_least_uniform_slack(seed):
     c = np.zeros(2 * n + 1)
     c[-1] = 1.0
     lp = linprog(c, A_ub=-np.hstack([A, np.ones((len(A), 1))]), b_ub=-b, bounds=[(-1, 1)] * (2 * n) + [(0, None)])
-    assert lp.status == 0
-    assert lp.x[-1] - 1e-7 <= out.slack <= 1.01 * lp.x[-1] + 1e-7
+    y = np.maximum(-lp.ineqlin.marginals, 0.0)  # the dual of the rows −(A u + s) ≤ −b
+    y /= max(1.0, y.sum())
+    lower = y @ b - np.abs(A.T @ y).sum()  # weak duality: s* ≥ yᵀb − ‖Aᵀy‖₁
+    assert lower > 0
+    assert out.slack <= 1.01 * lower + 1e-7
 
 
 def test_coincident_robots_are_infeasible_and_relaxed():
