@@ -1,29 +1,49 @@
 # Two commands do everything on a fresh machine with Python 3.11 and make:
 #   make demo   - create .venv, install, run the default demo into out/
 #   make test   - create .venv, install with test extras, run the test suite on the CPU backend
+# Both install the versions pinned in $(LOCK) (pyproject.toml keeps the ranges): `make lock` regenerates it,
+# `make test-latest` runs the suite in .venv-latest against the newest releases the ranges allow.
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
+LOCK := requirements/test.lock
+# pytest-xdist: one worker per core (each initialises Taichi once); --durations: the slowest tests
+PYTEST_ARGS ?= -q -n auto --durations=15
 
-.PHONY: demo test bench mutate clean
+.PHONY: demo test test-latest lock bench mutate clean
 
 $(BIN)/activate:
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 
-$(VENV)/.installed: pyproject.toml | $(BIN)/activate
-	$(BIN)/python -m pip install --quiet -e .
+$(VENV)/.installed: pyproject.toml $(LOCK) | $(BIN)/activate
+	$(BIN)/python -m pip install --quiet -c $(LOCK) -e .
 	touch $@
 
-$(VENV)/.installed-test: pyproject.toml | $(BIN)/activate
-	$(BIN)/python -m pip install --quiet -e '.[test]'
+$(VENV)/.installed-test: pyproject.toml $(LOCK) | $(BIN)/activate
+	$(BIN)/python -m pip install --quiet -c $(LOCK) -e '.[test]'
 	touch $@ $(VENV)/.installed
 
 demo: $(VENV)/.installed
 	$(BIN)/kltaichi run scenarios/thesis_5_2_1_multi.toml --out out/thesis_5_2_1_multi
 
 test: $(VENV)/.installed-test
-	KLTAICHI_ARCH=cpu $(BIN)/python -m pytest -q
+	KLTAICHI_ARCH=cpu $(BIN)/python -m pytest $(PYTEST_ARGS)
+
+# The newest releases within pyproject's ranges, in a venv of their own (nothing from the lock file)
+test-latest:
+	rm -rf .venv-latest
+	$(PYTHON) -m venv .venv-latest
+	.venv-latest/bin/python -m pip install --quiet --upgrade pip
+	.venv-latest/bin/python -m pip install --quiet --upgrade --upgrade-strategy eager -e '.[test]'
+	.venv-latest/bin/python -m pip list --format=freeze | grep -iE '^(taichi|numpy|scipy|osqp|h5py|matplotlib|imageio|dask|hypothesis|pytest)='
+	KLTAICHI_ARCH=cpu .venv-latest/bin/python -m pytest $(PYTEST_ARGS)
+
+# Pins every dependency, for Python 3.11 and later on every platform, from pyproject's ranges (uv's resolver)
+lock: | $(BIN)/activate
+	$(BIN)/python -m pip install --quiet 'uv>=0.9'
+	$(BIN)/uv pip compile pyproject.toml --extra test --extra sweep --universal --python-version 3.11 --quiet \
+		-o $(LOCK)
 
 bench: $(VENV)/.installed-test
 	$(BIN)/kltaichi bench cells
@@ -40,4 +60,4 @@ mutate: $(VENV)/.installed-test
 	$(BIN)/python tests/mutate.py
 
 clean:
-	rm -rf $(VENV) out .pytest_cache mutants mutants-work
+	rm -rf $(VENV) .venv-latest out .pytest_cache mutants mutants-work
