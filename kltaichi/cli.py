@@ -249,7 +249,7 @@ def cmd_run(args) -> int:
 
 def cmd_resume(args) -> int:
     from . import backend, record
-    from .simulate import read_run_scenario, resume
+    from .simulate import read_interrupted_run, resume
 
     d = Path(args.directory)
     if not d.is_dir():
@@ -265,8 +265,7 @@ def cmd_resume(args) -> int:
         print(f"kltaichi resume: {d} holds a {status} run; nothing to resume")
         return 0
     try:
-        read_run_scenario(d)
-        state = record.read_checkpoint(d)
+        _, state = read_interrupted_run(d)  # checked before Taichi starts, and nothing is changed if it fails
     except record.RunFileError as exc:
         raise InputError(str(exc)) from None
     now = record.versions()

@@ -11,7 +11,9 @@ A run directory holds
   ``h5read``, Julia's HDF5.jl) sees a consistent prefix of the run.
 - ``checkpoint.npz`` while the run is unfinished: what continuing needs (the positions at the next step,
   the step index, the RNG state, a hash of the resolved scenario, the package and Taichi versions, the
-  record's committed row counts and the run's accumulated timings). It is replaced atomically.
+  record's committed row counts and the run's accumulated timings). It is replaced atomically. The first
+  one, at step 0, is written before anything else of the run (:func:`begin_run`), so that a run killed at
+  any instant can be continued.
 - ``scenario.toml`` (the resolved scenario), and at the end ``metrics.csv`` and ``summary.json``.
 
 Runs written before the HDF5 record (``trajectory.npz``) are still read. Every problem with a run
@@ -208,12 +210,32 @@ class RecordWriter:
 
 def write_checkpoint(directory, state: dict) -> None:
     """Write ``checkpoint.npz`` atomically: ``positions`` (the state: [n, 2] positions, or [n, 3] with the
-    headings of unicycle robots) and everything else as JSON."""
+    headings of unicycle robots) and everything else as JSON. It is synced to disk before it replaces the
+    previous one, so a crash leaves the old checkpoint or the new one, never a mixture."""
+    _write_npz(Path(directory) / CHECKPOINT, state)
+
+
+def begin_run(directory, state: dict, scenario_text: str) -> None:
+    """Start a run in an empty ``directory``: its step-0 checkpoint (``state``, with ``scenario_text`` in it),
+    then ``scenario.toml`` (``scenario_text``), each atomically and in that order.
+
+    The order is the point: whenever a directory holds a run's scenario.toml it also holds a checkpoint to
+    continue from, so a ``kill -9`` at any instant, even before the first step or before ``trajectory.h5``
+    exists, leaves a run that ``kltaichi resume`` continues. A kill between the two files leaves the
+    checkpoint alone; it carries the scenario's text so that resume can write the missing file.
+    """
+    d = Path(directory)
+    _write_npz(d / CHECKPOINT, {**state, "scenario_toml": scenario_text})
+    with atomic_path(d / SCENARIO) as tmp:
+        Path(tmp).write_text(scenario_text, encoding="utf-8")
+
+
+def _write_npz(path: Path, state: dict) -> None:
     meta = {k: v for k, v in state.items() if k != "positions"}
     buf = io.BytesIO()
     np.savez(buf, positions=np.asarray(state["positions"], dtype=np.float64),
              meta=np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8))
-    with atomic_path(Path(directory) / CHECKPOINT) as tmp:
+    with atomic_path(path) as tmp:
         with open(tmp, "wb") as fh:
             fh.write(buf.getvalue())
             fh.flush()
@@ -221,14 +243,15 @@ def write_checkpoint(directory, state: dict) -> None:
 
 
 def read_checkpoint(directory) -> dict:
-    """The state :func:`write_checkpoint` wrote, or a :class:`RunFileError` naming what is wrong."""
+    """The state :func:`write_checkpoint` (or :func:`begin_run`) wrote, or a :class:`RunFileError` naming what is
+    wrong."""
     path = Path(directory) / CHECKPOINT
     try:
         with np.load(path, allow_pickle=False) as z:
             positions = np.array(z["positions"])
             meta = json.loads(bytes(z["meta"]).decode())
     except FileNotFoundError:
-        raise RunFileError(f"{path}: missing; this directory holds no interrupted run") from None
+        raise RunFileError(f"{path}: missing; there is no checkpoint to continue a run from") from None
     except Exception as exc:  # noqa: BLE001 - zip, JSON and key errors all mean a damaged file
         raise RunFileError(f"{path}: unreadable ({type(exc).__name__}: {_short(exc)}); the checkpoint is damaged, "
                            f"start the run again") from None

@@ -286,17 +286,27 @@ def convergence_metrics(t, D, J, H, mean_dist_ct, n: int, extent) -> dict:
 def read_run_scenario(directory) -> Scenario:
     """The resolved scenario of a run directory (a :class:`kltaichi.record.RunFileError` if it is missing or
     does not validate)."""
-    import tomllib
-
     path = Path(directory) / record.SCENARIO
     try:
-        return scenario_from_dict(tomllib.loads(path.read_text(encoding="utf-8")))
+        text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise record.RunFileError(f"{path}: missing; not a run directory") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+    except UnicodeDecodeError as exc:
         raise record.RunFileError(f"{path}: not valid TOML ({record._short(exc)}); the file is damaged") from None
+    return _parse_run_scenario(text, str(path), "the file is damaged")
+
+
+def _parse_run_scenario(text: str, where: str, damage: str) -> Scenario:
+    """The scenario of a resolved scenario's TOML ``text``; ``where`` starts and ``damage`` ends the message of
+    a :class:`kltaichi.record.RunFileError` if it does not parse or validate."""
+    import tomllib
+
+    try:
+        return scenario_from_dict(tomllib.loads(text))
+    except tomllib.TOMLDecodeError as exc:
+        raise record.RunFileError(f"{where}: not valid TOML ({record._short(exc)}); {damage}") from None
     except ScenarioError as exc:
-        raise record.RunFileError(f"{path}: {exc}") from None
+        raise record.RunFileError(f"{where}: {exc}") from None
 
 
 def _record_attrs(scenario: Scenario) -> dict:
@@ -304,10 +314,19 @@ def _record_attrs(scenario: Scenario) -> dict:
             "record_every": scenario.output.record_every, **{f"version_{k}": v for k, v in record.versions().items()}}
 
 
+#: The first line of every scenario.toml a run writes: it tells a run's file from a scenario a user wrote (which
+#: :func:`check_run_directory` must never let a run delete).
+SCENARIO_HEADER = "# Resolved scenario of this run (every default filled in).\n"
+
+
+def _scenario_text(scenario: Scenario) -> str:
+    """The text of a run's scenario.toml: the resolved scenario, every default filled in."""
+    return SCENARIO_HEADER + dumps_toml(scenario_to_dict(scenario)) + "\n"
+
+
 def _write_scenario(directory: Path, scenario: Scenario) -> None:
     with record.atomic_path(directory / record.SCENARIO) as tmp:
-        Path(tmp).write_text("# Resolved scenario of this run (every default filled in).\n"
-                             + dumps_toml(scenario_to_dict(scenario)) + "\n")
+        Path(tmp).write_text(_scenario_text(scenario), encoding="utf-8")
 
 
 def _write_results(directory: Path, trajectory: Trajectory) -> None:
@@ -328,8 +347,9 @@ RUN_FILES = (record.RECORD, record.LEGACY_RECORD, record.CHECKPOINT, record.SCEN
 
 
 def check_run_directory(directory) -> None:
-    """Raise ValueError unless ``directory`` is missing, empty, or a kltaichi run directory (it has a
-    summary.json or a checkpoint): a new run replaces the whole directory."""
+    """Raise ValueError unless ``directory`` is missing, empty, or a kltaichi run directory: a new run replaces
+    the whole directory. A run directory has a summary.json or a checkpoint, or holds only what a run killed
+    while it started can leave (see :func:`_left_by_a_starting_run`)."""
     d = Path(directory)
     if d.exists() and not d.is_dir():
         raise ValueError(f"{d} exists and is not a directory; choose another path")
@@ -338,9 +358,36 @@ def check_run_directory(directory) -> None:
             if not parent.is_dir():
                 raise ValueError(f"{parent} is a file, so {d} cannot be created; choose another path")
             break
-    if d.is_dir() and any(d.iterdir()) and not ((d / record.SUMMARY).is_file() or (d / record.CHECKPOINT).is_file()):
-        raise ValueError(f"{d} is not empty and holds no kltaichi run (no summary.json); a run replaces its "
-                         f"output directory, so choose a new or empty one")
+    if d.is_dir() and any(d.iterdir()) and not ((d / record.SUMMARY).is_file() or (d / record.CHECKPOINT).is_file()
+                                                 or _left_by_a_starting_run(d)):
+        raise ValueError(f"{d} is not empty and holds no kltaichi run (no summary.json or checkpoint.npz); a run "
+                         f"replaces its output directory, so choose a new or empty one")
+
+
+def _partial_file(name: str) -> bool:
+    """Whether ``name`` is the temporary file :func:`kltaichi.atomic.atomic_path` writes a run file into
+    (``.trajectory.k3j2x.h5``): a process killed while replacing that file leaves it behind."""
+    return any(name.startswith(f".{stem}.") and name.endswith(suffix)
+               for stem, suffix in map(os.path.splitext, RUN_FILES))
+
+
+def _left_by_a_starting_run(d: Path) -> bool:
+    """Whether ``d`` holds only what a run killed before its first checkpoint can leave: temporary run files,
+    and a scenario.toml that a run wrote (its first line is :data:`SCENARIO_HEADER`, so a user's own scenario
+    file is never taken for one), perhaps with a trajectory.h5. This release writes its checkpoint first, so
+    such a directory holds temporary files only; runs started by earlier releases left the scenario and the
+    record without a checkpoint."""
+    names = {child.name: child for child in d.iterdir()}
+    for name, child in names.items():
+        if not child.is_file() or child.is_symlink():
+            return False
+        if name == record.SCENARIO:
+            with open(child, "rb") as fh:
+                if fh.readline() != SCENARIO_HEADER.encode():
+                    return False
+        elif name != record.RECORD and not _partial_file(name):
+            return False
+    return record.RECORD not in names or record.SCENARIO in names  # the scenario is written before the record
 
 
 def _json_safe(value):
@@ -771,15 +818,35 @@ class _Signals:
 
 
 def _prepare_directory(directory: Path) -> None:
-    """Empty a previous run out of ``directory`` (refusing one that holds other files) and create it."""
+    """Empty a previous run out of ``directory`` (refusing one that holds other files) and create it.
+
+    scenario.toml, summary.json and the checkpoint go last, in that order: a kill while emptying leaves a
+    directory that :func:`check_run_directory` still takes for a run's, so the next ``kltaichi run`` into it
+    is not refused.
+    """
     check_run_directory(directory)
     if directory.is_dir():
-        for child in directory.iterdir():
+        last = {record.SCENARIO: 1, record.SUMMARY: 2, record.CHECKPOINT: 3}
+        for child in sorted(directory.iterdir(), key=lambda c: last.get(c.name, 0)):
             if child.is_dir() and not child.is_symlink():
                 shutil.rmtree(child)
             else:
                 child.unlink()
     directory.mkdir(parents=True, exist_ok=True)
+
+
+#: The accumulators of a run that has not taken a step: timings (s) and the sub-pixel rule's dropped candidates.
+_NOTHING_YET = {"wall": 0.0, "host": 0.0, "filter": 0.0, "overflow": 0, "labelling": 0.0, "reduction": 0.0}
+
+
+def _checkpoint_state(loop: _Loop, step: int, state: np.ndarray, committed: tuple[int, int], scenario_hash: str,
+                      accumulators: dict) -> dict:
+    """What continuing from ``step`` needs (see :func:`kltaichi.record.write_checkpoint`): the state there, the
+    loop's generator and the filter's warm start as they are now, and the record's ``committed`` row counts."""
+    return {"positions": state, "step": step, "rows": committed[0], "agent_rows": committed[1],
+            "scenario_hash": scenario_hash, "versions": record.versions(), "rng_state": loop.rng.bit_generator.state,
+            "arch": backend.current().arch, "precision": backend.current().precision,
+            "filter_warm": loop.filter_warm(), "accumulators": accumulators}
 
 
 def run(scenario: Scenario, directory, progress: bool = False, grid: VoronoiGrid | None = None,
@@ -790,42 +857,98 @@ def run(scenario: Scenario, directory, progress: bool = False, grid: VoronoiGrid
     Returns the run read back lazily. Raises :class:`RunInterrupted` after a SIGINT/SIGTERM (the directory
     can then be continued with :func:`resume`); a diverging state ends the run with status "diverged".
     ``checkpoint_every`` (steps) overrides ``output.checkpoint_every``.
+
+    The first checkpoint, at step 0, is written before scenario.toml and the record
+    (:func:`kltaichi.record.begin_run`): a run killed at any instant, even before its first step, can be
+    resumed, and it holds the generator's state before the first step draws from it.
     """
     directory = Path(directory)
     loop = _Loop(scenario, grid)
     p = loop.initial_state()
+    text = _scenario_text(scenario)
+    # the hash of the file as resume will read it back, not of the object (what a checkpoint is checked against)
+    hash_ = record.scenario_hash(_parse_run_scenario(text, str(directory / record.SCENARIO), "the file is damaged"))
     _prepare_directory(directory)
-    _write_scenario(directory, scenario)
+    record.begin_run(directory, _checkpoint_state(loop, 0, p, (0, 0), hash_, dict(_NOTHING_YET)), text)
     writer = record.RecordWriter(directory / record.RECORD, loop.layout(len(p)), ARRAYS, _record_attrs(scenario))
-    return _stream(loop, directory, writer, p, 0, {"wall": 0.0, "host": 0.0, "labelling": 0.0, "reduction": 0.0,
-                                                    "overflow": 0}, progress, checkpoint_every)
+    return _stream(loop, directory, writer, p, 0, dict(_NOTHING_YET), progress, checkpoint_every)
+
+
+def read_interrupted_run(directory) -> tuple[Scenario, dict]:
+    """The scenario and the checkpoint of the interrupted run in ``directory``, checked against each other,
+    without changing anything; a :class:`kltaichi.record.RunFileError` (one line naming the file) if there is
+    nothing to continue. A step-0 checkpoint whose scenario.toml was never written (the run was killed between
+    the two) gives the scenario it carries."""
+    d = Path(directory)
+    checkpoint = d / record.CHECKPOINT
+    if not d.is_dir():
+        raise record.RunFileError(f"{d}: no such run directory")
+    if not checkpoint.exists():
+        if (d / record.SUMMARY).is_file():
+            raise record.RunFileError(f"{checkpoint}: missing; the run in {d} has ended (see its summary.json), "
+                                      f"there is nothing to continue")
+        if (d / record.SCENARIO).is_file():
+            raise record.RunFileError(f"{checkpoint}: missing, so the run in {d} cannot be continued (no checkpoint "
+                                      f"was written, or it was removed); start it again with `kltaichi run "
+                                      f"{d / record.SCENARIO} --out {d}`")
+        raise record.RunFileError(f"{checkpoint}: missing; {d} holds no interrupted run, start one with "
+                                  f"`kltaichi run SCENARIO --out {d}`")
+    state = record.read_checkpoint(d)
+    path = d / record.SCENARIO
+    carried = state.get("scenario_toml")
+    if path.exists() or carried is None:
+        if not path.exists():
+            raise record.RunFileError(f"{path}: missing; the checkpoint cannot be continued without the run's "
+                                      f"scenario, start the run again")
+        scenario = read_run_scenario(d)
+        if state["scenario_hash"] != record.scenario_hash(scenario):
+            raise record.RunFileError(f"{path}: does not match the checkpoint's scenario (it was edited after the run "
+                                      f"started); restore it or start a new run")
+        return scenario, state
+    damaged = "the checkpoint is damaged, start the run again"
+    if not isinstance(carried, str):
+        raise record.RunFileError(f"{checkpoint}: its scenario is not text; {damaged}")
+    scenario = _parse_run_scenario(carried, f"{checkpoint} (its scenario)", damaged)
+    if state["scenario_hash"] != record.scenario_hash(scenario):
+        raise record.RunFileError(f"{checkpoint}: its scenario does not match its hash; {damaged}")
+    return scenario, state
 
 
 def resume(directory, progress: bool = False, grid: VoronoiGrid | None = None,
            checkpoint_every: int | None = None) -> Trajectory:
     """Continue the interrupted run in ``directory`` from its last checkpoint; the result equals an
     uninterrupted run bit for bit. A :class:`kltaichi.record.RunFileError` if there is nothing to continue
-    or the directory does not match its checkpoint."""
+    or the directory does not match its checkpoint (see :func:`read_interrupted_run`).
+
+    From the step-0 checkpoint nothing of the record is needed: a trajectory.h5 that is missing, half
+    written, or holding rows a buffer flush wrote before the kill is made again, and a missing scenario.toml
+    is written from the checkpoint.
+    """
     directory = Path(directory)
-    scenario = read_run_scenario(directory)
-    state = record.read_checkpoint(directory)
-    for name in RUN_FILES:  # half-written temporary files of a process killed while replacing one
-        stem, suffix = os.path.splitext(name)
-        for partial in directory.glob(f".{stem}.*{suffix}"):
-            partial.unlink(missing_ok=True)
-    if state["scenario_hash"] != record.scenario_hash(scenario):
-        raise record.RunFileError(f"{directory / record.SCENARIO}: does not match the checkpoint's scenario (it was "
-                                  f"edited after the run started); restore it or start a new run")
+    scenario, state = read_interrupted_run(directory)
+    for child in directory.iterdir():  # half-written temporary files of a process killed while replacing one
+        if _partial_file(child.name) and child.is_file():
+            child.unlink(missing_ok=True)
     loop = _Loop(scenario, grid)
     n = len(state["positions"])
-    try:
-        writer = record.RecordWriter(directory / record.RECORD, loop.layout(n), ARRAYS, {},
-                                     existing=(int(state["rows"]), int(state["agent_rows"])))
-    except record.RunFileError:
-        raise
-    except Exception as exc:  # noqa: BLE001 - h5py reports damage as OSError/KeyError
-        raise record.RunFileError(f"{directory / record.RECORD}: unreadable ({record._short(exc)}); the record is "
-                                  f"damaged, start the run again") from None
+    rows, agent_rows = int(state["rows"]), int(state["agent_rows"])
+    path = directory / record.RECORD
+    if not (directory / record.SCENARIO).exists():  # killed between the step-0 checkpoint and scenario.toml
+        with record.atomic_path(directory / record.SCENARIO) as tmp:
+            Path(tmp).write_text(state["scenario_toml"], encoding="utf-8")
+    if rows == 0 and agent_rows == 0:
+        writer = record.RecordWriter(path, loop.layout(n), ARRAYS, _record_attrs(scenario))
+    elif not path.exists():
+        raise record.RunFileError(f"{path}: missing, though the checkpoint at step {state['step']} says {rows} steps "
+                                  f"were recorded; the record is lost, start the run again")
+    else:
+        try:
+            writer = record.RecordWriter(path, loop.layout(n), ARRAYS, {}, existing=(rows, agent_rows))
+        except record.RunFileError:
+            raise
+        except Exception as exc:  # noqa: BLE001 - h5py reports damage as OSError/KeyError
+            raise record.RunFileError(f"{path}: unreadable ({record._short(exc)}); the record is damaged, start the "
+                                      f"run again") from None
     loop.rng.bit_generator.state = state["rng_state"]
     loop.filter_warm(state.get("filter_warm"))
     acc = state["accumulators"]
@@ -851,14 +974,9 @@ def _stream(loop: _Loop, directory: Path, writer, p, k0: int, acc: dict, progres
         committed = writer.commit()
         grid_time = {key: loop.grid.timings[key] - grid_before[key] + float(acc[key])
                      for key in ("labelling", "reduction")}
-        record.write_checkpoint(directory, {
-            "positions": positions, "step": step, "rows": committed[0], "agent_rows": committed[1],
-            "scenario_hash": hash_, "versions": record.versions(), "rng_state": loop.rng.bit_generator.state,
-            "arch": backend.current().arch, "precision": backend.current().precision,
-            "filter_warm": loop.filter_warm(),
-            "accumulators": {"wall": float(acc["wall"]) + time.perf_counter() - wall0, "host": loop.host,
-                             "filter": loop.filter_time,
-                             "overflow": loop.overflow, **grid_time}})
+        record.write_checkpoint(directory, _checkpoint_state(loop, step, positions, committed, hash_, {
+            "wall": float(acc["wall"]) + time.perf_counter() - wall0, "host": loop.host, "filter": loop.filter_time,
+            "overflow": loop.overflow, **grid_time}))
 
     with _Signals() as signals:
         for k in range(k0, rows):

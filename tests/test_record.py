@@ -19,6 +19,8 @@ from kltaichi import record
 from kltaichi.scenario import dumps_toml, load_scenario, scenario_from_dict, scenario_to_dict
 from kltaichi.simulate import Trajectory, resume, run, simulate
 
+from cli_runner import cli as cli_in_process
+
 sim = sys.modules["kltaichi.simulate"]  # the module (kltaichi.simulate the attribute is the function)
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -181,6 +183,63 @@ def test_kill_9_then_resume_is_bit_identical(tmp_path, reference):
     assert res.returncode == 0, res.stderr
     assert_same_record(out, directory)
     assert json.loads((out / "summary.json").read_text())["J"] == json.loads((directory / "summary.json").read_text())["J"]
+
+
+def test_kill_9_as_soon_as_the_scenario_appears_then_resume(tmp_path, reference):
+    """kill -9 the moment the run directory holds scenario.toml (before any step or checkpoint of the run's own
+    cadence): the directory is an interrupted run at step 0, `kltaichi resume` continues it, and the record
+    equals the uninterrupted run's bit for bit."""
+    path = write_scenario(tmp_path / "small.toml", small())
+    out = tmp_path / "run"
+    proc = start_cli("run", path, "--out", out, "--quiet", "--checkpoint-every", 10_000)
+    deadline = time.monotonic() + 120
+    while not (out / "scenario.toml").exists():
+        assert proc.poll() is None, proc.communicate()
+        assert time.monotonic() < deadline, "no scenario.toml in time"
+        time.sleep(0.0005)
+    proc.kill()
+    proc.wait()
+    assert not (out / "summary.json").exists()
+    assert record.read_checkpoint(out)["step"] == 0  # the next checkpoint would come after 10,000 steps
+    res = cli_in_process("resume", out, "--quiet")
+    assert res.returncode == 0, res.stderr
+    assert_same_record(out, reference[0])
+    assert json.loads((out / "summary.json").read_text())["J"] == json.loads((reference[0] / "summary.json").read_text())["J"]
+
+
+class _KilledAfterTheScenario(Exception):
+    pass
+
+
+def test_resume_from_step_0_whatever_the_kill_left(tmp_path, reference, monkeypatch):
+    """The step-0 checkpoint is written first, then scenario.toml, then the record: a kill between any two of
+    them, or after rows were flushed to a record the checkpoint does not count, resumes to the same record."""
+    scenario = scenario_from_dict(small(), name="small")
+    flushed = tmp_path / "flushed"  # a record holding rows (a run stopped after 3 steps)
+    with pytest.raises(sim.RunInterrupted):
+        _interrupt_after(scenario, flushed, 3)
+    assert len(datasets(flushed)["t"]) > 0
+
+    def killed(*args, **kwargs):
+        raise _KilledAfterTheScenario
+
+    for left in ("checkpoint only", "checkpoint and scenario", "rows beyond the checkpoint"):
+        d = tmp_path / left.replace(" ", "_")
+        with monkeypatch.context() as m:  # the run stops where the record would be created
+            m.setattr(record, "RecordWriter", killed)
+            with pytest.raises(_KilledAfterTheScenario):
+                run(scenario, d)
+        assert sorted(p.name for p in d.iterdir()) == ["checkpoint.npz", "scenario.toml"]
+        assert record.read_checkpoint(d)["step"] == 0
+        text = (d / "scenario.toml").read_text()
+        if left == "checkpoint only":
+            (d / "scenario.toml").unlink()
+        elif left == "rows beyond the checkpoint":
+            (d / "trajectory.h5").write_bytes((flushed / "trajectory.h5").read_bytes())
+        res = cli_in_process("resume", d, "--quiet")
+        assert res.returncode == 0, (left, res.stderr)
+        assert_same_record(d, reference[0])
+        assert (d / "scenario.toml").read_text() == text, left
 
 
 def test_a_crash_between_commit_and_checkpoint_is_truncated(tmp_path, reference, monkeypatch):
