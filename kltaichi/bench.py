@@ -274,7 +274,7 @@ def bench_record(size, steps_list, repeats: int, t_end: float | None = None, out
     from kltaichi.scenario import dumps_toml, scenario_from_dict, scenario_to_dict
     from kltaichi.simulate import run, simulate
 
-    root = Path(__file__).resolve().parents[1] / "scenarios"
+    root = _shipped_root()
     n, res = size
     used = backend.current()
     print(f"kltaichi bench record: arch={used.arch}, precision={used.precision}; peak RSS of a separate process "
@@ -325,7 +325,7 @@ def bench_sweep(members: int, resolution: int, steps: int, out=sys.stdout):
 
     from kltaichi.sweep import load_sweep, run_sweep
 
-    root = Path(__file__).resolve().parents[1] / "scenarios"
+    root = _shipped_root()
     gains = [round(0.5 * 1.5 ** i, 4) for i in range(members)]
     print(f"kltaichi bench sweep: {members} members of thesis_5_2_1_multi ({resolution}², {steps} steps, gain "
           f"{gains}), LocalCluster, wall time from an empty directory", file=out)
@@ -349,11 +349,22 @@ def bench_sweep(members: int, resolution: int, steps: int, out=sys.stdout):
 ROBOT_SCENARIOS = ("robots_50_unicycle", "thesis_5_2_2_tunnel_robots", "scale_500_robots")
 
 
-def _scenario_path(name: str):
-    """A .toml path as given, or a scenario's name under scenarios/."""
-    from pathlib import Path
+def _shipped_root():
+    """The folder of the shipped scenarios, in a clone or an installed package (kltaichi.catalog)."""
+    from .catalog import directory
 
-    return Path(name) if name.endswith(".toml") else Path(__file__).resolve().parents[1] / "scenarios" / f"{name}.toml"
+    return directory()
+
+
+def _scenario_path(name: str):
+    """A scenario file's path as given, or a shipped scenario's by its name (kltaichi.catalog.resolve); a
+    FileNotFoundError with catalog's one-line message if it is neither."""
+    from .catalog import CatalogError, resolve
+
+    try:
+        return resolve(name)
+    except CatalogError as exc:
+        raise FileNotFoundError(str(exc)) from None
 
 
 def _without_radius(scenario):
@@ -433,10 +444,10 @@ def bench_thesis(names, repeats: int, out=sys.stdout):
 
     from kltaichi import backend
 
-    paths = [_scenario_path(name) for name in names]
-    for name, path in zip(names, paths):
-        if not path.is_file():
-            raise FileNotFoundError(f"--scenarios: no scenario {name!r} (looked for {path})")
+    try:
+        paths = [_scenario_path(name) for name in names]
+    except FileNotFoundError as exc:
+        raise FileNotFoundError(f"--scenarios: {exc}") from None
     used = backend.current()
     print(f"kltaichi bench thesis: `kltaichi run SCENARIO --no-video --no-figures` in a fresh process, arch="
           f"{used.arch}; median of {repeats} runs after a warm-up", file=out)
@@ -623,8 +634,6 @@ def _check_method_choice(grid, integrate, states, picks, out, repeats: int = 3) 
 
 def _targets_cases(res: int):
     """The cases of ``bench targets``: (name, target density or None for the Gaussian, obstacles or None)."""
-    from pathlib import Path
-
     from .obstacles import Obstacles, disc, polygon
     from .scenario import load_density_image
     from .targets import ImageTarget, MixtureTarget, StaticTarget, covariance
@@ -636,7 +645,7 @@ def _targets_cases(res: int):
     shelves = [polygon([(x, y), (x + 30, y), (x + 30, y + 6), (x, y + 6)]) for x in (15, 60, 105)
                for y in (35, 65, 95, 125)] + [disc((75, 15), 6.0)]
     obstacles = Obstacles(shelves, (EXTENT[1] - EXTENT[0]) / res)
-    root = Path(__file__).resolve().parents[1] / "scenarios" / "data" / "letter_k.png"
+    root = _shipped_root() / "data" / "letter_k.png"
     cases = [("one Gaussian", None, None)]
     cases += [(f"mixture of {k}", MixtureTarget(tuple(weights[:k]), tuple(comps[:k])).density(0.0), None)
               for k in (2, 4, 8, 16)]
@@ -707,7 +716,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "'run' = a real run of SCENARIO replayed, each part of a step timed; 'targets' = "
                              "mixtures, an image and obstacles against one Gaussian")
     parser.add_argument("scenario", nargs="?", default=None, metavar="SCENARIO",
-                        help="run: the scenario file (or name under scenarios/) to replay")
+                        help="run: the scenario file (or a shipped scenario's name, see `kltaichi scenarios`) to "
+                             "replay")
     parser.add_argument("--set", action="append", metavar="KEY=VALUE", default=None,
                         help="run: change a scenario value, as for `kltaichi run` (repeatable), e.g. "
                              "--set agents.count=2000 --set workspace.resolution=2048")
@@ -716,7 +726,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "0 skips it)")
     parser.add_argument("--scenarios", type=lambda t: tuple(v.strip() for v in t.split(",") if v.strip()),
                         default=DEFAULT_THESIS, metavar="NAME,NAME,...",
-                        help="thesis: scenarios under scenarios/ (or paths to .toml files) to run end to end "
+                        help="thesis: shipped scenarios' names (see `kltaichi scenarios`) or paths to .toml files, "
+                             "to run end to end "
                              "(default thesis_5_2_1_multi)")
     parser.add_argument("--members", type=int, default=4, metavar="M",
                         help="sweep: members of the benchmark sweep (default 4)")
@@ -804,16 +815,16 @@ def run(args) -> int:
         from kltaichi.scenario import ScenarioError
 
         if args.scenario is None:
-            print("kltaichi bench: error: run needs a SCENARIO (a .toml file or a name under scenarios/)",
-                  file=sys.stderr)
+            print("kltaichi bench: error: run needs a SCENARIO (a .toml file or a shipped scenario's name, see "
+                  "`kltaichi scenarios`)", file=sys.stderr)
             return 2
-        path = str(_scenario_path(args.scenario))
         if args.steps is not None and (len(args.steps) != 1 or args.steps[0] < 1):
             print("kltaichi bench: error: --steps for run takes one number of steps ≥ 1", file=sys.stderr)
             return 2
         steps = None if args.steps is None else args.steps[0]
         states = max(0, args.reference_states) if args.reference else 0
         try:
+            path = str(_scenario_path(args.scenario))
             bench_run(path, args.set, steps, states, args.workers)
         except (ScenarioError, FileNotFoundError) as exc:
             print(f"kltaichi bench: error: {exc}", file=sys.stderr)

@@ -53,13 +53,16 @@ def build_parser() -> argparse.ArgumentParser:
 
     run = sub.add_parser(
         "run", help="simulate a scenario file and write the record, metrics and summary",
-        description="Simulate SCENARIO (a TOML file, see scenarios/) and write into DIR: trajectory.h5 (every "
+        description="Simulate SCENARIO (a TOML file, or the name of a shipped scenario: `kltaichi scenarios` lists "
+                    "them) and write into DIR: trajectory.h5 (every "
                     "recorded series, streamed during the run: HDF5, readable by h5py, pandas, MATLAB and Julia), "
                     "metrics.csv (the scalar series), scenario.toml (the resolved scenario) and summary.json (final "
                     "figures, arch, timings). A checkpoint is written about every 10 s (output.checkpoint_every); "
                     "Ctrl-C or SIGTERM stops at the end of the current step, and `kltaichi resume DIR` continues. "
                     "Exit status: 0 done, 2 bad input, 3 the state diverged, 130/143 interrupted.")
-    run.add_argument("scenario", metavar="SCENARIO", help="path of the scenario TOML file")
+    run.add_argument("scenario", metavar="SCENARIO", help="path of a scenario TOML file, or the name of a shipped "
+                     "scenario, with or without .toml (e.g. thesis_5_2_1_multi; an existing file of that name "
+                     "comes first)")
     run.add_argument("--out", metavar="DIR", required=True, help="output directory (created if missing; a previous "
                      "run in it is replaced when this one starts; a directory holding other files is refused)")
     run.add_argument("--arch", default="cpu", choices=["cpu", "cuda", "vulkan", "metal", "auto"],
@@ -102,14 +105,16 @@ def build_parser() -> argparse.ArgumentParser:
 
     sweep = sub.add_parser(
         "sweep", help="run a sweep file's members on a Dask cluster and tabulate them",
-        description="Run every member of SWEEP (a TOML file, see scenarios/sweeps/) as an ordinary run in "
+        description="Run every member of SWEEP (a TOML file, or the name of a shipped sweep: `kltaichi scenarios` "
+                    "lists them) as an ordinary run in "
                     "DIR/runs/<member>/, on a Dask cluster: by default a LocalCluster of worker processes on this "
                     "machine, each initialising Taichi once with cores/workers threads. Every member is validated "
                     "first; an invalid one refuses the whole sweep and nothing is written. DIR/results.csv has a "
                     "row per member (axis values, repeat, status, error, the summary's scalars and convergence "
                     "metrics), DIR/sweep.toml the resolved sweep, DIR/sweep_*.png the figures. Rerunning skips "
                     "members already complete; Ctrl-C leaves the finished ones in place.")
-    sweep.add_argument("sweep", metavar="SWEEP", help="path of the sweep TOML file")
+    sweep.add_argument("sweep", metavar="SWEEP", help="path of a sweep TOML file, or the name of a shipped sweep, "
+                       "with or without .toml (e.g. gains_8; an existing file of that name comes first)")
     sweep.add_argument("--out", metavar="DIR", help="sweep directory (created if missing; a rerun skips its complete "
                        "members); required unless --dry-run")
     sweep.add_argument("--workers", type=_int_at_least(1, "workers"), metavar="N",
@@ -128,6 +133,26 @@ def build_parser() -> argparse.ArgumentParser:
                     "the sweep's figures.")
     figures.add_argument("directory", metavar="DIR", help="output directory of a previous `kltaichi run`")
     figures.add_argument("--format", choices=["png", "pdf"], default="png", help="file format (default png)")
+
+    scenarios = sub.add_parser(
+        "scenarios", help="list the shipped scenarios and sweeps, or copy one to start from",
+        description="Without a subcommand (or with `list`): list the scenarios and sweeps shipped with kltaichi, one "
+                    "line each (name and description), and the folder that holds them. `kltaichi run NAME` and "
+                    "`kltaichi sweep NAME` take these names, from any directory. `copy NAME DIR` copies one into DIR "
+                    "to edit.")
+    listing = scenarios.add_subparsers(dest="action", metavar="ACTION",
+                                       help="list (the default) or copy; `kltaichi scenarios ACTION --help` for each")
+    listing.add_parser("list", help="list the shipped scenarios and sweeps (the default)",
+                       description="List the shipped scenarios and sweeps, one line each, and the folder holding them.")
+    copying = listing.add_parser(
+        "copy", help="copy a shipped scenario or sweep, with the files it names, into DIR",
+        description="Copy the shipped scenario or sweep NAME into DIR (created if missing), with the files it names "
+                    "by relative paths, in the same layout, so that the copy runs as it is: a scenario becomes "
+                    "DIR/NAME.toml (its images DIR/data/...), a sweep DIR/sweeps/NAME.toml with its base scenario in "
+                    "DIR/. Existing files are never overwritten: if one is in the way nothing is copied.")
+    copying.add_argument("name", metavar="NAME", help="a shipped scenario's or sweep's name, with or without .toml "
+                         "(`kltaichi scenarios` lists them)")
+    copying.add_argument("directory", metavar="DIR", help="directory to copy into (created if missing)")
 
     from . import bench
 
@@ -217,6 +242,35 @@ def _summary_table(summary: dict) -> str:
     return "\n".join(f"  {k:<{width}}  {v}" for k, v in rows)
 
 
+def _resolve(argument, kind: str) -> Path:
+    """A SCENARIO or SWEEP argument as a file (a path, or a shipped name; see kltaichi.catalog)."""
+    from .catalog import CatalogError, resolve
+
+    try:
+        return resolve(argument, kind)
+    except CatalogError as exc:
+        raise InputError(str(exc)) from None
+
+
+def cmd_scenarios(args) -> int:
+    from . import catalog
+
+    try:
+        if args.action == "copy":
+            kind, _ = catalog.files_of(args.name)
+            written = catalog.copy(args.name, args.directory)
+            for path in written:
+                print(f"kltaichi scenarios copy: {path}")
+            command = "run" if kind == "scenario" else "sweep"
+            print(f"kltaichi scenarios copy: edit it, then: kltaichi {command} {written[0]} "
+                  f"--out out/{written[0].stem}")
+            return 0
+        print(catalog.format_listing())
+    except catalog.CatalogError as exc:
+        raise InputError(str(exc)) from None
+    return 0
+
+
 def cmd_run(args) -> int:
     from . import backend
     from .scenario import ScenarioError, load_scenario, parse_assignment, scenario_warnings
@@ -229,7 +283,7 @@ def cmd_run(args) -> int:
     except ValueError as exc:
         raise InputError(f"--out: {exc}") from None
     try:
-        scenario = load_scenario(args.scenario).with_overrides(
+        scenario = load_scenario(_resolve(args.scenario, "scenario")).with_overrides(
             dict(parse_assignment(a) for a in args.set or ()), resolution=args.resolution, t_end=args.t_end,
             quadrature=args.quadrature)
     except ScenarioError as exc:
@@ -358,7 +412,7 @@ def cmd_sweep(args) -> int:
     from .sweep import SweepError, dry_run_table, load_sweep, run_sweep
 
     try:
-        sweep = load_sweep(args.sweep)
+        sweep = load_sweep(_resolve(args.sweep, "sweep"))
     except SweepError as exc:
         raise InputError(str(exc)) from None
     if args.dry_run:
@@ -429,6 +483,8 @@ def main(argv=None) -> int:
             return cmd_render(args)
         if args.command == "figures":
             return cmd_figures(args)
+        if args.command == "scenarios":
+            return cmd_scenarios(args)
         if args.command == "bench":
             from . import bench
 

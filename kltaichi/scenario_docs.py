@@ -12,9 +12,9 @@ from __future__ import annotations
 import copy
 import sys
 import tomllib
-from pathlib import Path
 
 from . import scenario as S
+from .catalog import directory
 
 #: dotted key → (unit, meaning[, kind shown instead of the validator's generic "value"]).
 KEY_DOCS = {
@@ -166,7 +166,7 @@ def _probes(shipped: dict) -> list[dict]:
 
 def collect() -> dict:
     """The validator's table after validating the shipped scenarios and the probes."""
-    root = Path(__file__).resolve().parents[1] / "scenarios"
+    root = directory()
     shipped = {p.stem: tomllib.loads(p.read_text()) for p in sorted(root.glob("*.toml"))}
     before = dict(S.SCHEMA)  # what this process validated so far stays, but the docs depend only on these
     S.SCHEMA.clear()
