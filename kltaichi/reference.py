@@ -537,7 +537,10 @@ class ReferenceGrid:
     quadrature = "midpoint"
 
     def __init__(self, extent=(0.0, 150.0, 0.0, 150.0), resolution: int = 600, labelling: str = "auto",
-                 warm_start: bool = True, quadrature: str = "midpoint"):
+                 warm_start: bool = True, quadrature: str = "midpoint", obstacles=None):
+        if obstacles is not None:
+            raise ValueError("ReferenceGrid: obstacles are the engine's (VoronoiGrid); a test of them needs the "
+                             "engine (mark it 'engine')")
         self.extent = _check_box(extent)
         self.nx = int(resolution)
         self.h = (self.extent[1] - self.extent[0]) / self.nx
@@ -551,8 +554,13 @@ class ReferenceGrid:
     def label(self, positions, *, track: bool = True) -> np.ndarray:
         return reference_labels(np.asarray(positions, float), self.extent, self.nx)[0]
 
-    def integrate(self, positions, mean, cov, mean_rate=None, cov_rate=None, *, with_labels=True, method=None):
+    def integrate(self, positions, mean=None, cov=None, mean_rate=None, cov_rate=None, *, with_labels=True,
+                  method=None, density=None):
         from kltaichi.cells import CellIntegrals
+
+        if density is not None:
+            raise ValueError("ReferenceGrid: mixture and image targets are the engine's (VoronoiGrid); a test of "
+                             "them needs the engine (mark it 'engine')")
 
         t0 = time.perf_counter()
         p = np.asarray(positions, float)

@@ -12,7 +12,8 @@ from kltaichi.reference import image_breaks, polygon_integrals, reference_labels
 from kltaichi.targets import GaussianPose, ImageTarget, LinearSchedule, MixtureTarget, StaticTarget, covariance
 
 EXTENT = (0.0, 150.0, 0.0, 150.0)
-pytestmark = pytest.mark.engine
+#: the moments' tests are pure NumPy (and run under mutation testing); those of the engine are marked
+engine = pytest.mark.engine
 
 
 @pytest.fixture(scope="module")
@@ -128,6 +129,7 @@ def test_image_rejects_bad_frames():
 
 
 # ------------------------------------------------------------------------------------------ the engine
+@engine
 def test_one_component_mixture_is_the_gaussian(grid):
     """A mixture of one component runs the single-Gaussian path: the same numbers."""
     p = agents()
@@ -139,6 +141,7 @@ def test_one_component_mixture_is_the_gaussian(grid):
     np.testing.assert_array_equal(a.coverage, b.coverage)
 
 
+@engine
 def test_mixture_integrals_against_the_exact_polygons(grid):
     """Sub-pixel integrals of a moving three-component mixture against the exact Voronoi polygons, at 600²."""
     m, t, p = mixture(), 30.0, agents()
@@ -151,6 +154,7 @@ def test_mixture_integrals_against_the_exact_polygons(grid):
     assert rate < 1e-7
 
 
+@engine
 def test_sixteen_components_and_a_changing_count(grid):
     """Up to 16 components (no bound in the engine), the count changing from call to call: each equals the sum
     of its components integrated one at a time (to the sub-pixel rule's error: a cut pixel of a mixture is
@@ -167,6 +171,7 @@ def test_sixteen_components_and_a_changing_count(grid):
         np.testing.assert_allclose(whole.coverage, parts, rtol=1e-8, atol=1e-14)
 
 
+@engine
 @pytest.mark.parametrize("quadrature", ["midpoint"])
 def test_midpoint_rule_for_a_mixture_and_an_image(grid, quadrature):
     """The midpoint rule evaluates the density at the pixel centres: the same sums as NumPy on the same labels."""
@@ -186,6 +191,7 @@ def test_midpoint_rule_for_a_mixture_and_an_image(grid, quadrature):
         np.testing.assert_allclose(cells.coverage_rate, dot, rtol=1e-10, atol=1e-14 * np.abs(dot).max())
 
 
+@engine
 def test_image_integrals_against_the_exact_polygons(grid):
     """Sub-pixel integrals of a moving image against the exact polygons cut at the image's texel-centre lines
     (where the bilinear image has kinks, :func:`kltaichi.reference.image_breaks`), so that the reference is exact.
@@ -202,6 +208,7 @@ def test_image_integrals_against_the_exact_polygons(grid):
     assert rate < 1e-8
 
 
+@engine
 def test_image_texels_under_half_a_pixel_are_refused(grid):
     """The kernels split a pixel at two texel lines per axis at most: texels under half a pixel are refused."""
     fine = ImageTarget([np.ones((64, 64))], (0.0, 10.0, 0.0, 10.0), EXTENT)  # texels 0.156 ≥ h/2 = 0.125
@@ -217,6 +224,7 @@ def _J(grid, p, target, t, alpha=10.0, beta=2e4):
     return evaluate(p, cells, target.at(t), alpha, beta)
 
 
+@engine
 @pytest.mark.parametrize("kind", ["mixture", "image"])
 def test_dJ_dp_matches_finite_difference(grid, kind):
     """∂J/∂p_i (4.26) with the target's own moments in D against central differences of J from the grid."""
@@ -233,6 +241,7 @@ def test_dJ_dp_matches_finite_difference(grid, kind):
             assert obj.gradient[i, k] == pytest.approx(fd, rel=2e-4, abs=1e-6 * np.abs(obj.gradient).max())
 
 
+@engine
 @pytest.mark.parametrize("kind", ["mixture", "image"])
 @pytest.mark.parametrize("alpha,beta", [(10.0, 2e4), (10.0, 0.0)])
 def test_dJ_dt_matches_finite_difference(grid, kind, alpha, beta):

@@ -137,3 +137,60 @@ def test_callable_target_refuses_a_singular_covariance_and_names_the_rates():
         CallableTarget(lambda t: ([0, 0], [[1.0, 1.0], [1.0, 1.0]])).at(0.0)  # det = 0
     with pytest.raises(ValueError, match=r"mean_rate must be finite with shape \(2,\)"):
         CallableTarget(lambda t: ([0, 0], np.eye(2), [0, 0, 0], np.eye(2))).at(0.0)
+
+
+# ------------------------------------------------------------------------------------- the Gaussian field
+def _moving():
+    """A Gaussian that moves, stretches and turns (every entry of μ̇ and Σ̇ non-zero)."""
+    return LinearSchedule(GaussianPose((40.0, 55.0), 12.0, 7.0, 0.4), GaussianPose((95.0, 80.0), 6.0, 15.0, -0.3), 80.0)
+
+
+def test_gaussian_field_is_the_normal_density_and_its_time_derivative():
+    """φ_d (eq. 4.7) against the bivariate normal density written out, and ∂φ_d/∂t (eqs. 4.34–4.35) against a
+    central difference in t of φ_d along the schedule."""
+    from kltaichi.targets import gaussian_and_rate
+
+    schedule = _moving()
+    rng = np.random.default_rng(5)
+    x, y = rng.uniform(0, 150, 400), rng.uniform(0, 150, 400)
+    for t in (10.0, 47.0):
+        s = schedule.at(t)
+        (a, b), (_, c) = s.cov
+        det = a * c - b * b
+        ex, ey = x - s.mean[0], y - s.mean[1]
+        expected = np.exp(-(c * ex * ex - 2 * b * ex * ey + a * ey * ey) / (2 * det)) / (2 * math.pi * math.sqrt(det))
+        phi, rate = gaussian_and_rate(s, x, y)
+        np.testing.assert_allclose(phi, expected, rtol=1e-12, atol=1e-300)
+        eps = 1e-4
+        fd = (gaussian_and_rate(schedule.at(t + eps), x, y)[0] - gaussian_and_rate(schedule.at(t - eps), x, y)[0]) / (2 * eps)
+        np.testing.assert_allclose(rate, fd, rtol=1e-6, atol=1e-9 * np.abs(fd).max())
+
+
+def test_density_levels_are_the_mahalanobis_distance_or_the_log_density():
+    """m² (docs/model.md §6, §8): for one Gaussian (q − μ)ᵀΣ⁻¹(q − μ); for a density with ``evaluate`` (a mixture,
+    an image) −2 ln(φ/max φ), +inf where φ = 0, and +inf everywhere for a density that is zero at every point."""
+    from kltaichi.targets import density_levels, gaussian_and_rate
+
+    schedule = _moving()
+    s = schedule.at(20.0)
+    rng = np.random.default_rng(6)
+    X, Y = rng.uniform(0, 150, (30, 20)), rng.uniform(0, 150, (30, 20))
+    d = np.stack([X - s.mean[0], Y - s.mean[1]], axis=-1)
+    maha = np.einsum("...i,ij,...j->...", d, np.linalg.inv(s.cov), d)
+    np.testing.assert_allclose(density_levels(schedule, X, Y, 20.0, s.mean, s.cov), maha, rtol=1e-12)
+
+    class Field:
+        def __init__(self, scale):
+            self.scale = scale
+
+        def evaluate(self, X, Y, t):
+            phi, rate = gaussian_and_rate(schedule.at(t), X, Y)
+            return self.scale * np.where(X > 140, 0.0, phi), rate
+
+    X[0, 0] = 145.0
+    m2 = density_levels(Field(3.0), X, Y, 20.0, None, None)
+    phi = np.where(X > 140, 0.0, gaussian_and_rate(s, X, Y)[0])
+    with np.errstate(divide="ignore"):
+        np.testing.assert_allclose(m2, -2 * np.log(phi / phi.max()), rtol=1e-12)
+    assert np.isinf(m2[0, 0]) and m2[0, 0] > 0 and np.min(m2) == 0.0
+    assert np.all(np.isposinf(density_levels(Field(0.0), X, Y, 20.0, None, None)))
