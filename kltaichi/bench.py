@@ -109,7 +109,21 @@ def agents(n: int, rng: np.random.Generator) -> np.ndarray:
     return np.clip(np.vstack([clustered, uniform]), 0.5, 149.5)
 
 
-def bench_cells(sizes, repeats: int, reference: bool, reference_limit: int, workers: int, out=sys.stdout):
+class _Stdout:
+    """Writes to whatever ``sys.stdout`` is when it is written to (a default ``out=sys.stdout`` would keep the
+    stream of the time of import, which ``contextlib.redirect_stdout`` cannot redirect)."""
+
+    def write(self, text: str) -> int:
+        return sys.stdout.write(text)
+
+    def flush(self) -> None:
+        sys.stdout.flush()
+
+
+STDOUT = _Stdout()
+
+
+def bench_cells(sizes, repeats: int, reference: bool, reference_limit: int, workers: int, out=STDOUT):
     from kltaichi import backend
     from kltaichi.cells import VoronoiGrid
 
@@ -170,7 +184,7 @@ def _cell_errors(cells, ref):
     return float(np.median(mass)), float(mass.max()), float(np.median(centroid)), float(centroid.max())
 
 
-def bench_accuracy(agent_counts, resolutions, repeats: int, out=sys.stdout):
+def bench_accuracy(agent_counts, resolutions, repeats: int, out=STDOUT):
     """The accuracy table (see the module docstring); returns its rows as dicts."""
     from kltaichi import backend
     from kltaichi.cells import VoronoiGrid
@@ -266,7 +280,7 @@ def _peak_rss_mb(scenario_path, out_dir, mode: str) -> tuple[float, float]:
     return usage.ru_maxrss / 1024.0, wall  # ru_maxrss is in KiB on Linux
 
 
-def bench_record(size, steps_list, repeats: int, t_end: float | None = None, out=sys.stdout):
+def bench_record(size, steps_list, repeats: int, t_end: float | None = None, out=STDOUT):
     import tempfile
     from pathlib import Path
 
@@ -317,7 +331,7 @@ def bench_record(size, steps_list, repeats: int, t_end: float | None = None, out
             print(f"thesis_5_2_1_multi {name:<36} {med:7.3f} s  ({med / ref:.3f}× in memory)", file=out)
 
 
-def bench_sweep(members: int, resolution: int, steps: int, out=sys.stdout):
+def bench_sweep(members: int, resolution: int, steps: int, out=STDOUT):
     """A sweep of ``members`` thesis-size runs (thesis_5_2_1_multi over the gain) on 1 and on 2 workers of a
     LocalCluster, in that order, each from an empty directory: wall time (cluster start included)."""
     import tempfile
@@ -380,7 +394,7 @@ def _without_radius(scenario):
     return scenario_from_dict(d, name=f"{scenario.name}_points")
 
 
-def bench_robots(repeats: int, filter_steps: int | None, t_end: float | None, out=sys.stdout):
+def bench_robots(repeats: int, filter_steps: int | None, t_end: float | None, out=STDOUT):
     from .scenario import load_scenario
     from .simulate import Simulation, simulate
 
@@ -435,7 +449,7 @@ def bench_robots(repeats: int, filter_steps: int | None, t_end: float | None, ou
 DEFAULT_THESIS = ("thesis_5_2_1_multi",)
 
 
-def bench_thesis(names, repeats: int, out=sys.stdout):
+def bench_thesis(names, repeats: int, out=STDOUT):
     """End-to-end ``kltaichi run`` of each scenario with both quadrature rules, alternately, in fresh processes."""
     import json
     import subprocess
@@ -493,7 +507,7 @@ def _runs_of(methods) -> str:
     return ", ".join(parts)
 
 
-def bench_run(scenario_path, overrides, steps: int | None, reference_states: int, workers: int, out=sys.stdout):
+def bench_run(scenario_path, overrides, steps: int | None, reference_states: int, workers: int, out=STDOUT):
     """Replay a real run (``kltaichi bench run SCENARIO``): streamed as ``kltaichi run`` does, every part of a
     step timed, the labelling method of each step, and the k-d tree + bincount reference on states of the same
     run, in this process, against the engine's midpoint rule on the same states (like for like) and its rule
@@ -658,7 +672,7 @@ def _targets_cases(res: int):
     return cases
 
 
-def bench_targets(size, repeats: int, out=sys.stdout):
+def bench_targets(size, repeats: int, out=STDOUT):
     """ms per integrate() for targets beyond one Gaussian and with obstacles, as ratios to one Gaussian in an
     empty box (docs/model.md §8): the same agents (drawn from the Gaussian, moved a little before every call, as
     in a run), the cases interleaved call by call, median of ``repeats`` calls each after a warm-up."""

@@ -37,6 +37,17 @@ def cli(*args, cwd: Path | str = ROOT) -> CliResult:
     """
     from kltaichi.cli import main
 
+    return _in_process(main, args, cwd)
+
+
+def bench(*args, cwd: Path | str = ROOT) -> CliResult:
+    """``python -m kltaichi.bench ARGS...`` in this process (as :func:`cli`)."""
+    from kltaichi.bench import main
+
+    return _in_process(main, args, cwd)
+
+
+def _in_process(main, args, cwd) -> CliResult:
     out, err = io.StringIO(), io.StringIO()
     here = os.getcwd()
     try:

@@ -1,14 +1,13 @@
-"""The benchmark command runs end to end (a smoke test in a tiny size; timings are not asserted)."""
-
-import subprocess
-import sys
+"""The benchmark command runs end to end (a smoke test in a tiny size; timings are not asserted), in this
+process (tests/cli_runner.py): what it prints and returns."""
 
 import pytest
 
+from cli_runner import bench
+
 
 def test_bench_cells_runs():
-    res = subprocess.run([sys.executable, "-m", "kltaichi.bench", "cells", "--sizes", "8x64,50x128", "--repeats", "1"],
-                         capture_output=True, text=True, timeout=300)
+    res = bench("cells", "--sizes", "8x64,50x128", "--repeats", "1")
     assert res.returncode == 0, res.stderr
     lines = res.stdout.splitlines()
     assert "arch=cpu" in lines[0] and "ref/warm" in lines[1]
@@ -17,8 +16,7 @@ def test_bench_cells_runs():
 
 def test_bench_cells_engine_and_reference_agree():
     """The printed difference between the engine's and the reference's midpoint cell masses is rounding."""
-    res = subprocess.run([sys.executable, "-m", "kltaichi.bench", "cells", "--sizes", "50x128", "--repeats", "1"],
-                         capture_output=True, text=True, timeout=300)
+    res = bench("cells", "--sizes", "50x128", "--repeats", "1")
     assert res.returncode == 0, res.stderr
     header, row = [line for line in res.stdout.splitlines() if line.split() and line.split()[0] in ("n", "50")]
     assert header.split()[-1] == "Δm/m"
@@ -26,16 +24,14 @@ def test_bench_cells_engine_and_reference_agree():
 
 
 def test_bench_rejects_bad_sizes():
-    res = subprocess.run([sys.executable, "-m", "kltaichi.bench", "cells", "--sizes", "8by64"],
-                         capture_output=True, text=True, timeout=60)
+    res = bench("cells", "--sizes", "8by64")
     assert res.returncode == 2 and "sizes must look like" in res.stderr
 
 
 def test_bench_accuracy_runs():
     """`bench accuracy` in a tiny size: one row per rule and resolution, the polygon reference, and the
     midpoint rule's extrapolated resolution; the sub-pixel rule is the more accurate at every resolution."""
-    res = subprocess.run([sys.executable, "-m", "kltaichi.bench", "accuracy", "--agents", "8", "--resolutions",
-                          "150,300,600", "--repeats", "1"], capture_output=True, text=True, timeout=300)
+    res = bench("accuracy", "--agents", "8", "--resolutions", "150,300,600", "--repeats", "1")
     assert res.returncode == 0, res.stderr
     lines = res.stdout.splitlines()
     rows = [line.split() for line in lines[2:8]]
@@ -47,8 +43,7 @@ def test_bench_accuracy_runs():
 
 def test_bench_record_runs():
     """`bench record` in a tiny size: the peak-memory rows for two run lengths and the timing rows."""
-    res = subprocess.run([sys.executable, "-m", "kltaichi.bench", "record", "--steps", "5,20", "--record-size", "20x64",
-                          "--repeats", "1", "--t-end", "10"], capture_output=True, text=True, timeout=600)
+    res = bench("record", "--steps", "5,20", "--record-size", "20x64", "--repeats", "1", "--t-end", "10")
     assert res.returncode == 0, res.stderr
     lines = res.stdout.splitlines()
     assert "peak RSS" in lines[0] and lines[2].split()[0] == "5" and lines[3].split()[0] == "20"
@@ -57,8 +52,7 @@ def test_bench_record_runs():
 
 
 def test_bench_sweep_runs():
-    res = subprocess.run([sys.executable, "-m", "kltaichi.bench", "sweep", "--members", "2", "--member-size", "64,5"],
-                         capture_output=True, text=True, timeout=600)
+    res = bench("sweep", "--members", "2", "--member-size", "64,5")
     assert res.returncode == 0, res.stderr
     lines = res.stdout.splitlines()
     assert "--workers 1" in lines[1] and "(2/2 members ok)" in lines[2] and "speed-up of 2 workers over 1" in lines[3]
@@ -66,8 +60,7 @@ def test_bench_sweep_runs():
 
 def test_bench_robots_runs():
     """`bench robots` in a tiny size: the filter-cost rows and one row per robot scenario, with no collisions."""
-    res = subprocess.run([sys.executable, "-m", "kltaichi.bench", "robots", "--repeats", "1", "--filter-steps", "3",
-                          "--t-end", "0.4"], capture_output=True, text=True, timeout=600)
+    res = bench("robots", "--repeats", "1", "--filter-steps", "3", "--t-end", "0.4")
     assert res.returncode == 0, res.stderr
     lines = res.stdout.splitlines()
     assert any(line.startswith("scale_500_robots") and "decentralised" in line for line in lines)
@@ -91,8 +84,7 @@ def test_bench_thesis_runs(tmp_path):
     d["time"]["t_end"] = 1.0
     small = tmp_path / "small_multi.toml"
     small.write_text(dumps_toml(d) + "\n")
-    res = subprocess.run([sys.executable, "-m", "kltaichi.bench", "thesis", "--scenarios", str(small), "--repeats", "1"],
-                         capture_output=True, text=True, timeout=600)
+    res = bench("thesis", "--scenarios", str(small), "--repeats", "1")
     assert res.returncode == 0, res.stderr
     rows = [line.split() for line in res.stdout.splitlines() if line.startswith("small_multi")]
     assert [r[1] for r in rows[:2]] == ["subpixel", "midpoint"]
@@ -100,17 +92,15 @@ def test_bench_thesis_runs(tmp_path):
         wall, loop, first, ms, later = map(float, r[2:7])
         assert wall > loop > first > 0 and ms > later > 0  # the first step (kernel builds) costs most
     assert "sub-pixel / midpoint: wall" in " ".join(rows[2])
-    bad = subprocess.run([sys.executable, "-m", "kltaichi.bench", "thesis", "--scenarios", "no_such_scenario"],
-                         capture_output=True, text=True, timeout=600)
+    bad = bench("thesis", "--scenarios", "no_such_scenario")
     assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1 and "no_such_scenario" in bad.stderr
 
 
 def test_bench_run_replays_a_real_run():
     """`bench run` on a small scale run: the per-part split sums to the step, every step's labelling method is
     listed, the reference ratio is printed; a missing scenario or a bad --set is refused with one line."""
-    cmd = [sys.executable, "-m", "kltaichi.bench", "run", "scale_500", "--steps", "6", "--set", "agents.count=60",
-           "--set", "workspace.resolution=128", "--reference-states", "2"]
-    res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    res = bench("run", "scale_500", "--steps", "6", "--set", "agents.count=60", "--set", "workspace.resolution=128",
+                "--reference-states", "2")
     assert res.returncode == 0, res.stderr
     lines = res.stdout.splitlines()
     assert "60 agents, 128²" in lines[0] and lines[1].startswith("7 integrate() calls")
@@ -134,21 +124,18 @@ def test_bench_run_replays_a_real_run():
                                                               - 1), abs=1.0)
     assert lines[13].strip().startswith("the choice costs at most")
     for bad in (["no_such_scenario"], ["scale_500", "--set", "law.gain=-1"], ["scale_500", "--steps", "3,4"]):
-        res = subprocess.run([sys.executable, "-m", "kltaichi.bench", "run", *bad], capture_output=True, text=True,
-                             timeout=600)
+        res = bench("run", *bad)
         assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1, res.stderr
 
 
 def test_bench_scenario_is_only_for_run():
-    res = subprocess.run([sys.executable, "-m", "kltaichi.bench", "cells", "scale_500"], capture_output=True, text=True,
-                         timeout=600)
+    res = bench("cells", "scale_500")
     assert res.returncode == 2 and "for `bench run` only" in res.stderr
 
 
 def test_bench_targets_runs():
     """`bench targets` in a tiny size: one row per case, one Gaussian's ratio 1."""
-    res = subprocess.run([sys.executable, "-m", "kltaichi.bench", "targets", "--targets-size", "40x150",
-                          "--repeats", "1"], capture_output=True, text=True, timeout=300)
+    res = bench("targets", "--targets-size", "40x150", "--repeats", "1")
     assert res.returncode == 0, res.stderr
     rows = [line for line in res.stdout.splitlines()[2:] if line.strip()]
     names = [r.rsplit(None, 2)[0].strip() for r in rows]

@@ -246,7 +246,7 @@ def test_bad_obstacles_are_refused_in_one_line(what, changes, message):
 def test_cli_refuses_an_agent_inside_an_obstacle(tmp_path):
     scenario = tmp_path / "bad.toml"
     scenario.write_text(dumps_toml(_warehouse(agents={"positions": [[70.0, 38.0], [5.0, 5.0], [140.0, 5.0]]})))
-    res = run_cli("run", scenario, "--out", tmp_path / "out", "--no-video", timeout=120)
+    res = run_cli("run", scenario, "--out", tmp_path / "out", "--no-video")
     lines = [line for line in res.stderr.splitlines() if line.strip()]
     assert res.returncode == 2 and len(lines) == 1 and "Traceback" not in res.stderr
     assert "lies inside an obstacle" in lines[0] and not (tmp_path / "out").exists()

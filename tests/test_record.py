@@ -19,7 +19,7 @@ from kltaichi import record
 from kltaichi.scenario import dumps_toml, load_scenario, scenario_from_dict, scenario_to_dict
 from kltaichi.simulate import Trajectory, resume, run, simulate
 
-from cli_runner import cli as cli_in_process
+from cli_runner import cli as cli_in_process, subprocess_cli
 
 sim = sys.modules["kltaichi.simulate"]  # the module (kltaichi.simulate the attribute is the function)
 
@@ -41,10 +41,10 @@ def write_scenario(path: Path, d: dict) -> Path:
     return path
 
 
-def cli(*args, timeout=300, **popen):
-    env = dict(os.environ, KLTAICHI_ARCH="cpu")
-    return subprocess.run([sys.executable, "-m", "kltaichi.cli", *map(str, args)], capture_output=True, text=True,
-                          timeout=timeout, env=env, cwd=ROOT, **popen)
+def cli(*args):
+    """``kltaichi ARGS...`` in this process (tests/cli_runner.py); the real processes of the kill and signal tests
+    are started with :func:`start_cli`."""
+    return cli_in_process(*args)
 
 
 def start_cli(*args):
@@ -393,7 +393,8 @@ def test_divergence_keeps_the_record_to_the_last_finite_step(tmp_path, monkeypat
 def test_cli_divergence_exits_3_with_one_line(tmp_path):
     d = small(t_end=2.0)
     d["law"]["gain"] = 1e12  # commands ~1e13 length/s: beyond any reachable speed
-    res = cli("run", write_scenario(tmp_path / "wild.toml", d), "--out", tmp_path / "run", "--quiet")
+    # a real process: the exit status and that nothing but the one line reaches stderr
+    res = subprocess_cli("run", write_scenario(tmp_path / "wild.toml", d), "--out", tmp_path / "run", "--quiet")
     assert res.returncode == 3, res.stderr
     lines = res.stderr.strip().splitlines()
     assert len(lines) == 1 and "the state diverged at step 0" in lines[0] and "beyond any reachable speed" in lines[0]

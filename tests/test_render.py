@@ -125,32 +125,27 @@ def test_every_figure_is_written(request, fixture, tmp_path):
 
 
 def test_cli_render_and_figures(run8, tmp_path):
-    import subprocess
-    import sys
+    from cli_runner import cli
 
     run8.save(tmp_path / "run")
-    env = dict(os.environ, KLTAICHI_ARCH="cpu")
-    res = subprocess.run([sys.executable, "-m", "kltaichi.cli", "render", str(tmp_path / "run"), "--every", "5",
-                          "--quiet"], capture_output=True, text=True, env=env, timeout=300)
+    res = cli("render", tmp_path / "run", "--every", "5", "--quiet")
     assert res.returncode == 0, res.stderr
     assert (tmp_path / "run" / "animation.mp4").stat().st_size > 1000
-    res = subprocess.run([sys.executable, "-m", "kltaichi.cli", "figures", str(tmp_path / "run")],
-                         capture_output=True, text=True, env=env, timeout=300)
+    res = cli("figures", tmp_path / "run")
     assert res.returncode == 0, res.stderr
     assert all((tmp_path / "run" / f"{name}.png").exists() for name in FIGURES)
 
 
 def test_render_size_option_takes_any_even_size_within_limits(run8, tmp_path):
-    import subprocess
-    import sys
+    from cli_runner import cli
 
     run8.save(tmp_path / "run")
     for bad, message in (("1001x562", "must be even numbers"), ("100x100", "from 320x240 to 3840x2160"),
                          ("big", "must look like 1280x720")):
-        res = subprocess.run([sys.executable, "-m", "kltaichi.cli", "render", str(tmp_path / "run"), "--size", bad],
-                             capture_output=True, text=True, timeout=120)
+        res = cli("render", tmp_path / "run", "--size", bad)
         assert res.returncode == 2 and message in res.stderr, res.stderr
-    res = subprocess.run([sys.executable, "-m", "kltaichi.cli", "render", "--help"], capture_output=True, text=True)
+        assert not (tmp_path / "run" / "animation.mp4").exists()
+    res = cli("render", "--help")
     assert "replaces the run's DIR/animation.mp4" in res.stdout.replace("\n", " ").replace("  ", " ")
 
 

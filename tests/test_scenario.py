@@ -3,8 +3,6 @@ files, and `kltaichi run` end to end as a subprocess."""
 
 import dataclasses
 import json
-import os
-import subprocess
 import sys
 import tomllib
 from pathlib import Path
@@ -12,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from cli_runner import cli, subprocess_cli
 from kltaichi.scenario import (Law, Output, ScenarioError, Time, Workspace, dumps_toml, load_scenario,
                                scenario_from_dict, scenario_to_dict)
 
@@ -25,10 +24,10 @@ def base():
         return tomllib.load(f)
 
 
-def run_cli(*args, timeout=300):
-    env = dict(os.environ, KLTAICHI_ARCH="cpu")
-    return subprocess.run([sys.executable, "-m", "kltaichi.cli", *map(str, args)], capture_output=True, text=True,
-                          timeout=timeout, env=env, cwd=ROOT)
+def run_cli(*args):
+    """``kltaichi ARGS...`` in this process (tests/cli_runner.py): what it prints, writes and returns. What only a
+    real process shows (its exit status and that nothing else reaches stderr) is checked with subprocess_cli."""
+    return cli(*args)
 
 
 @pytest.mark.parametrize("name", SHIPPED)
@@ -127,12 +126,24 @@ def test_cli_rejects_bad_scenario_without_writing(tmp_path, what, path, value, m
     scenario = tmp_path / "bad.toml"
     scenario.write_text(dumps_toml(d))
     out = tmp_path / "out"
-    res = run_cli("run", scenario, "--out", out, "--no-video", timeout=120)
+    res = run_cli("run", scenario, "--out", out, "--no-video")
     assert res.returncode == 2
     lines = [line for line in res.stderr.splitlines() if line.strip()]
     assert len(lines) == 1 and "Traceback" not in res.stderr
     assert message in lines[0]
     assert not out.exists()
+
+
+def test_a_real_process_refuses_a_bad_scenario_in_one_line(tmp_path):
+    """The same contract from `python -m kltaichi.cli` itself: exit status 2, one line on stderr (nothing from
+    Taichi or Python around it), no output directory."""
+    what, path, value, message = BAD[0]
+    scenario = tmp_path / "bad.toml"
+    scenario.write_text(dumps_toml(mutate(path, value)))
+    res = subprocess_cli("run", scenario, "--out", tmp_path / "out", "--no-video", timeout=120)
+    assert res.returncode == 2
+    assert res.stderr.count("\n") == 1 and message in res.stderr and "Traceback" not in res.stderr
+    assert res.stdout == "" and not (tmp_path / "out").exists()
 
 
 def test_more_bad_inputs():
@@ -285,7 +296,9 @@ def test_out_under_a_regular_file_and_an_unavailable_arch(tmp_path):
     assert res.returncode == 2 and res.stderr.strip() == (f"kltaichi: error: --out: {tmp_path / 'file'} is a file, "
                                                           f"so {tmp_path / 'file' / 'run'} cannot be created; "
                                                           f"choose another path")
-    res = run_cli("run", SCENARIOS / "thesis_5_1.toml", "--out", tmp_path / "o", "--arch", "metal", "--t-end", "0.4")
+    # a real process: in this one Taichi already runs on the CPU, which would refuse any other arch anyway
+    res = subprocess_cli("run", SCENARIOS / "thesis_5_1.toml", "--out", tmp_path / "o", "--arch", "metal", "--t-end",
+                         "0.4")
     if res.returncode == 2:  # no Metal on this machine (always so on Linux)
         assert res.stderr.strip() == ("kltaichi: error: --arch metal: the Taichi backend 'metal' is not available on "
                                       "this machine; use --arch cpu, or --arch auto for the first GPU backend found")
