@@ -147,12 +147,22 @@ def test_random_sweep_files(tmp_path_factory, tree):
     assert all(isinstance(m.scenario, Scenario) for m in sweep.members)
 
 
+_LOADED: dict = {}
+
+
+def _shipped(index: int) -> Scenario:
+    """The shipped scenario ``index``, read once (a Scenario is immutable: with_overrides makes a new one)."""
+    if index not in _LOADED:
+        _LOADED[index] = load_scenario(SHIPPED[index])
+    return _LOADED[index]
+
+
 @FUZZ
 @given(st.integers(0, len(SHIPPED) - 1), st.lists(st.tuples(st.sampled_from(DOTTED), st.one_of(
     st.text(max_size=12), st.sampled_from(["2", "-1", "nan", "inf", "[1, 2]", "true", "fast", '"x"', "{a = 1}",
                                            "1e400", "[[1, 2], [3]]"]))), min_size=1, max_size=4))
 def test_random_set_overrides(index, assignments):
-    scenario = load_scenario(SHIPPED[index])
+    scenario = _shipped(index)
 
     def read():
         overrides = dict(parse_assignment(f"{key}={raw}") for key, raw in assignments)
