@@ -10,6 +10,7 @@ from __future__ import annotations
 import functools
 import math
 import tomllib
+import weakref
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -675,6 +676,21 @@ def _obstacles(top: "_Table", extent, h: float) -> tuple | None:
     return tuple(shapes)
 
 
+#: The coarse grid's blocked points per free space (built once per process per shapes, see :func:`_free_space`):
+#: every validation of a scenario with the same obstacles (a sweep's members, --set overrides) reuses them.
+_BLOCKED: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+
+
+def _blocked(free, X: np.ndarray, Y: np.ndarray) -> np.ndarray:
+    """Which of the points (X, Y) lie inside ``free``'s obstacles (``free.contains``), memoised per free space and
+    grid."""
+    key = (X.shape, X[0, 0], X[0, -1], Y[0, 0], Y[-1, 0])
+    cache = _BLOCKED.setdefault(free, {})
+    if key not in cache:
+        cache[key] = free.contains(np.column_stack([X.ravel(), Y.ravel()])).reshape(X.shape)
+    return cache[key]
+
+
 def _check_obstacles(scenario: "Scenario") -> None:
     """Obstacles must be valid shapes, leave the agents' start points free and leave some of the target free."""
     try:
@@ -695,7 +711,7 @@ def _check_obstacles(scenario: "Scenario") -> None:
     xs = x0 + (np.arange(m) + 0.5) * (x1 - x0) / m
     ys = y0 + (np.arange(m) + 0.5) * (y1 - y0) / m
     X, Y = np.meshgrid(xs, ys)
-    blocked = free.contains(np.column_stack([X.ravel(), Y.ravel()])).reshape(X.shape)
+    blocked = _blocked(free, X, Y)
     schedule = scenario.schedule()
     from .targets import gaussian_and_rate
 
@@ -827,11 +843,28 @@ def _gaussian_target(tg: "_Table", geometry) -> Target:
     target = Target("path", duration=tg.number("duration", required=True, positive=True),
                     t0=tg.number("t0", 0.0), semi_axes=semi, confidence=confidence,
                     s_start=tg.number("s_start", required=True), s_end=tg.number("s_end", required=True))
-    try:
-        target.schedule(geometry).check_inside()
-    except ValueError as exc:
-        raise ScenarioError(f"{tg._name('semi_axes')}: {exc}") from None
+    problem = _path_problem(target, geometry)
+    if problem is not None:
+        raise ScenarioError(f"{tg._name('semi_axes')}: {problem}")
     return target
+
+
+#: What :meth:`kltaichi.geometry.PathSchedule.check_inside` said of a path target in a corridor (None: inside),
+#: by the two's repr: each validation of the same target and corridor (sweeps, overrides) asks once per process.
+_PATH_PROBLEMS: dict = {}
+
+
+def _path_problem(target: "Target", geometry) -> str | None:
+    key = repr((target, geometry))
+    if key not in _PATH_PROBLEMS:
+        if len(_PATH_PROBLEMS) > 64:
+            _PATH_PROBLEMS.clear()
+        try:
+            target.schedule(geometry).check_inside()
+            _PATH_PROBLEMS[key] = None
+        except ValueError as exc:
+            _PATH_PROBLEMS[key] = str(exc)
+    return _PATH_PROBLEMS[key]
 
 
 def _mixture_target(tg: "_Table", geometry) -> Target:

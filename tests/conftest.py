@@ -40,6 +40,16 @@ if MUTATING:
     kltaichi.cells.grid.VoronoiGrid.__init__ = _no_engine
 
 
+def pytest_sessionstart(session):
+    """Forget the scenario validator's memoised checks: mutation testing forks each mutant's session from a
+    process that has validated the shipped scenarios with the unmutated code, and a remembered verdict would
+    hide a mutant of the check."""
+    import kltaichi.scenario
+
+    for memo in (kltaichi.scenario._PATH_PROBLEMS, kltaichi.scenario._BLOCKED, kltaichi.scenario._FREE_SPACE):
+        memo.clear()
+
+
 def pytest_collection_modifyitems(config, items):
     if MUTATING:
         skip = pytest.mark.skip(reason="needs the Taichi engine; mutation testing runs on the reference grid")

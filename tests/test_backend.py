@@ -117,9 +117,11 @@ def test_cpu_loops_go_to_the_thread_pool_in_tasks(tmp_path):
         pytest.skip("one CPU thread")
     out, sink = np.full(8, -1, dtype=np.int32), np.zeros(8, dtype=np.int32)
     owners(out, sink, 1)
-    # one thread per task: with the chunking pass all 8 iterations ran in thread 0 whatever their length
-    for _ in range(5):
-        owners(out, sink, 2_000_000)
+    # one thread per task: with the chunking pass all 8 iterations ran in thread 0 whatever their length.
+    # Without it a second thread takes some once the OS runs it: iterations of growing length (up to ~0.1 s
+    # each) give it time even when other processes keep every core busy (pytest-xdist's workers, CI).
+    for spin in (2_000_000, 2_000_000, 8_000_000, 32_000_000, 32_000_000):
+        owners(out, sink, spin)
         if len(set(out.tolist())) > 1:
             break
     assert len(set(out.tolist())) > 1, out
