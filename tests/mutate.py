@@ -32,8 +32,12 @@ GROUPS = {
              ["test_laws", "test_objectives", "test_geometry", "test_keyframes", "test_targets", "test_general_targets"], []),
     # the frames' and figures' tests, without those that run the CLI in a subprocess (10 s each)
     "frames": (["figures", "render"], ["test_host", "test_render"], ["-k", "not cli_render and not size_option"]),
-    # the loop's own record checks (the figure and frame tests, which also run the loop, are the frames group's)
-    "loop": (["simulate"], ["test_host"], ["-k", "mahalanobis or threshold or corridor or dJdt or euler or summary"]),
+    # the loop's own record checks (the figure and frame tests, which also run the loop, are the frames group's),
+    # and the streamed record, checkpoints and resume, less the tests that start a real process (it would run
+    # the mutant on the engine, several seconds each)
+    "loop": (["simulate"], ["test_host", "test_record"],
+             ["-k", "(mahalanobis or threshold or corridor or dJdt or euler or summary) or (test_record and not kill_9 "
+                    "and not signal_stops and not mid_run and not exits_3)"]),
 }
 KILLED = {"killed", "timeout"}
 TARGETS = {"laws": 0.90, "objectives": 0.90, "targets": 0.90, "geometry": 0.90, "figures": 0.75, "render": 0.75}
