@@ -7,8 +7,9 @@ PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 LOCK := requirements/test.lock
-# pytest-xdist: one worker per core (each initialises Taichi once); --durations: the slowest tests
-PYTEST_ARGS ?= -q -n auto --durations=15
+# pytest-xdist: one worker per core (each initialises Taichi once), an idle one takes tests queued for the
+# other (worksteal); --durations: the slowest tests
+PYTEST_ARGS ?= -q -n auto --dist worksteal --durations=15
 
 .PHONY: demo test test-latest lock bench mutate clean
 
