@@ -19,8 +19,11 @@ to rounding), with the ms per call of each (median of ``--repeats`` after a warm
 reference; then, from the midpoint rule's observed order, the resolution (and the time per call, scaled
 by the pixel count) at which it would reach the sub-pixel rule's error at 600².
 
-``sweep``: ``--members`` thesis-size runs as a sweep on one and on two workers of a LocalCluster (the
-speed-up of running members side by side, each worker with cores / workers Taichi threads).
+``sweep``: ``--members`` thesis-size runs as a sweep on one worker (in the sweep's process) and on two (spawned
+worker processes, each with cores / 2 Taichi threads), each sweep from an empty directory in a new process, the
+two alternated ``--repeats`` times: the wall times, the speed-up (the median of the repeats' ratios) and a table
+of where the time goes (process start, worker start, imports and Taichi init, kernel builds, the members'
+simulation, result collection, results and figures; medians).
 
 ``record``: what the streamed record costs. Memory: the peak resident size of a separate process that runs
 ``--record-size`` (default 1000 agents at 300², the scale scenario's weights) for each of ``--steps``
@@ -66,8 +69,9 @@ HELP = """Benchmarks. Every figure is a median over repeated calls or runs after
             of --repeats runs (or their first --filter-steps steps); then the three robot
             scenarios run to the end (or --t-end seconds): collisions, boundary violations, the closest pair
             over 2r, and H and D at the end against the same run from the same start without a radius.
-  sweep     --members runs of thesis_5_2_1_multi (--member-size pixels,steps) as a sweep on 1 and on 2
-            workers of a local Dask cluster: wall times and the speed-up.
+  sweep     --members runs of thesis_5_2_1_multi (--member-size pixels,steps) as a sweep on 1 worker (in the
+            sweep's process) and on 2 (spawned processes), each from an empty directory in a new process,
+            alternated --repeats times: wall seconds, the speed-up, and where the time goes (s, medians).
   run       SCENARIO replayed as `kltaichi run` streams it (--steps, --set): ms per step split into
             labelling, reduction, the rest of integrate(), the law, the closest-pair distance and the rest
             (ellipse test, row, record), the labelling method of each step, and the k-d tree + bincount
@@ -331,33 +335,14 @@ def bench_record(size, steps_list, repeats: int, t_end: float | None = None, out
             print(f"thesis_5_2_1_multi {name:<36} {med:7.3f} s  ({med / ref:.3f}× in memory)", file=out)
 
 
-def bench_sweep(members: int, resolution: int, steps: int, out=STDOUT):
-    """A sweep of ``members`` thesis-size runs (thesis_5_2_1_multi over the gain) on 1 and on 2 workers of a
-    LocalCluster, in that order, each from an empty directory: wall time (cluster start included)."""
-    import tempfile
-    from pathlib import Path
-
-    from kltaichi.sweep import load_sweep, run_sweep
+def bench_sweep(members: int, resolution: int, steps: int, repeats: int = 3, out=STDOUT):
+    """A sweep of ``members`` thesis-size runs (thesis_5_2_1_multi over the gain: 0.5, 1, 1.5, ...) on 1 and on 2
+    workers, each from an empty directory in a new process, alternated ``repeats`` times: the wall times, the
+    speed-up and where the time goes (kltaichi.sweep.bench_sweep_parts)."""
+    from kltaichi.sweep import bench_sweep_parts
 
     root = _shipped_root()
-    gains = [round(0.5 * 1.5 ** i, 4) for i in range(members)]
-    print(f"kltaichi bench sweep: {members} members of thesis_5_2_1_multi ({resolution}², {steps} steps, gain "
-          f"{gains}), LocalCluster, wall time from an empty directory", file=out)
-    with tempfile.TemporaryDirectory() as tmp:
-        tmp = Path(tmp)
-        path = tmp / "bench.toml"
-        path.write_text(f'[sweep]\nbase = "{root / "thesis_5_2_1_multi.toml"}"\n[sweep.axes]\n"law.gain" = {gains}\n'
-                        f'[sweep.set]\n"time.t_end" = {steps * 0.2}\n"workspace.resolution" = {resolution}\n'
-                        f'"output.video" = false\n"output.figures" = false\n')
-        sweep = load_sweep(path)
-        times = {}
-        for workers in (1, 2):
-            t0 = time.perf_counter()
-            rows = run_sweep(sweep, tmp / f"w{workers}", workers=workers, progress=False)
-            times[workers] = time.perf_counter() - t0
-            ok = sum(r["status"] == "ok" for r in rows)
-            print(f"  --workers {workers}: {times[workers]:7.1f} s  ({ok}/{len(rows)} members ok)", file=out)
-        print(f"speed-up of 2 workers over 1: {times[1] / times[2]:.2f}×", file=out)
+    bench_sweep_parts(root / "thesis_5_2_1_multi.toml", members, resolution, steps, repeats, out=out)
 
 
 ROBOT_SCENARIOS = ("robots_50_unicycle", "thesis_5_2_2_tunnel_robots", "scale_500_robots")
@@ -745,8 +730,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(default thesis_5_2_1_multi)")
     parser.add_argument("--members", type=int, default=4, metavar="M",
                         help="sweep: members of the benchmark sweep (default 4)")
-    parser.add_argument("--member-size", type=_int_list, default=(600, 500), metavar="RES,STEPS",
-                        help="sweep: grid pixels along x and steps of each member (default 600,500)")
+    parser.add_argument("--member-size", type=_int_list, default=(600, 1500), metavar="RES,STEPS",
+                        help="sweep: grid pixels along x and steps (of 0.2 s) of each member (default 600,1500: "
+                             "t_end 300 s)")
     parser.add_argument("--steps", type=_int_list, default=None, metavar="S,S,...",
                         help="record: run lengths in steps for the peak-memory comparison (default 300,3000); "
                              "run: steps to replay (default: the scenario's whole run)")
@@ -796,7 +782,7 @@ def run(args) -> int:
               file=sys.stderr)
         return 2
     if args.repeats is None:
-        args.repeats = 3 if args.what in ("record", "robots", "thesis") else 5
+        args.repeats = 3 if args.what in ("record", "robots", "thesis", "sweep") else 5
     try:
         kltaichi.init(args.arch)
     except kltaichi.BackendError as exc:
@@ -812,7 +798,10 @@ def run(args) -> int:
         if len(args.member_size) != 2:
             print("kltaichi bench: error: --member-size must be RES,STEPS", file=sys.stderr)
             return 2
-        bench_sweep(args.members, *args.member_size)
+        if args.members < 1 or min(args.member_size) < 1 or args.repeats < 1:
+            print("kltaichi bench: error: --members, --member-size and --repeats must be ≥ 1", file=sys.stderr)
+            return 2
+        bench_sweep(args.members, *args.member_size, args.repeats)
         return 0
     if args.what == "robots":
         bench_robots(max(1, args.repeats), None if args.filter_steps is None else max(1, args.filter_steps),

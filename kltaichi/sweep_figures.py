@@ -127,6 +127,16 @@ def heatmap_figure(rows: list[dict], axes_keys: list[str], axes_values: dict):
     return fig
 
 
+def _heatmap(axes: dict, mode: str) -> bool:
+    return len(axes) == 2 and len(numeric_axes(axes)) == 2 and mode == "product"
+
+
+def figure_names(axes: dict, mode: str, fmt: str = "png") -> list[str]:
+    """The file names :func:`write_sweep_figures` writes for a sweep over ``axes`` in ``mode``."""
+    names = [f"sweep_{axis.replace('.', '_')}.{fmt}" for axis in numeric_axes(axes)]
+    return names + ([f"sweep_heatmap.{fmt}"] if _heatmap(axes, mode) else [])
+
+
 def write_sweep_figures(directory, axes: dict, mode: str, rows: list[dict], fmt: str = "png") -> list[Path]:
     """Write the figures of a sweep over ``axes`` (dotted key → values) into ``directory``; returns their paths."""
     from .atomic import atomic_path
@@ -135,9 +145,9 @@ def write_sweep_figures(directory, axes: dict, mode: str, rows: list[dict], fmt:
     rows = [{k: (str(v) if v is not None else "") for k, v in r.items()} for r in rows]
     paths = []
     numeric = numeric_axes(axes)
-    figures = [(f"sweep_{axis.replace('.', '_')}.{fmt}", axis_figure(rows, axis)) for axis in numeric]
-    if len(axes) == 2 and len(numeric) == 2 and mode == "product":
-        figures.append((f"sweep_heatmap.{fmt}", heatmap_figure(rows, numeric, axes)))
+    figures = [(name, axis_figure(rows, axis)) for name, axis in zip(figure_names(axes, mode, fmt), numeric)]
+    if _heatmap(axes, mode):
+        figures.append((figure_names(axes, mode, fmt)[-1], heatmap_figure(rows, numeric, axes)))
     import matplotlib.pyplot as plt
 
     for name, fig in figures:

@@ -1,20 +1,28 @@
-"""Sweeps (kltaichi.sweep, `kltaichi sweep`) on a LocalCluster of 2 workers at small resolution, the
-`--set` overrides, and the convergence metrics every summary carries."""
+"""Sweeps (kltaichi.sweep, `kltaichi sweep`): on two spawned workers and in the test's own process (one worker)
+at small resolution, a worker killed, Ctrl-C in both, the `--set` overrides, and the convergence metrics every
+summary carries. The CLI runs in this process (tests/cli_runner.py) except where a real process is under test
+(a signal to `python -m kltaichi.cli`, its exit status)."""
 
 from __future__ import annotations
 
 import csv
-import signal
 import json
+import multiprocessing
 import os
+import signal
 import subprocess
 import sys
+import threading
+import time
 from pathlib import Path
 
 import h5py
 import numpy as np
 import pytest
 
+from cli_runner import cli
+from kltaichi import sweep as sweep_module
+from kltaichi.record import CHECKPOINT
 from kltaichi.scenario import ScenarioError, load_scenario, parse_assignment
 from kltaichi.simulate import convergence_metrics, run
 from kltaichi.sweep import SweepError, load_sweep, run_sweep
@@ -24,7 +32,8 @@ ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = ROOT / "scenarios"
 
 
-def sweep_file(path: Path, axes: str, extra_set: str = "", mode: str = "product", repeats: int = 1) -> Path:
+def sweep_file(path: Path, axes: str, extra_set: str = "", mode: str = "product", repeats: int = 1,
+               t_end: float = 4.0) -> Path:
     path.write_text(f'''[sweep]
 base = "{SCENARIOS / 'thesis_5_2_1_multi.toml'}"
 mode = "{mode}"
@@ -32,7 +41,7 @@ repeats = {repeats}
 [sweep.axes]
 {axes}
 [sweep.set]
-"time.t_end" = 4.0
+"time.t_end" = {t_end}
 "workspace.resolution" = 100
 "output.video" = false
 "output.figures" = false
@@ -41,10 +50,19 @@ repeats = {repeats}
     return path
 
 
-def cli(*args, timeout=600):
-    env = dict(os.environ, KLTAICHI_ARCH="cpu")
-    return subprocess.run([sys.executable, "-m", "kltaichi.cli", *map(str, args)], capture_output=True, text=True,
-                          timeout=timeout, env=env, cwd=ROOT)
+def same_records(a_dir: Path, b_dir: Path, label: str = "") -> None:
+    """The two runs' trajectory.h5 hold the same arrays, bit for bit."""
+    with h5py.File(a_dir / "trajectory.h5") as a, h5py.File(b_dir / "trajectory.h5") as b:
+        assert sorted(a) == sorted(b)
+        for key in a:
+            np.testing.assert_array_equal(a[key][:], b[key][:], err_msg=f"{label}: {key}")
+
+
+def equals_solo_runs(out: Path, names, tmp_path: Path) -> None:
+    """Each named member's record is bit for bit that of `run` on its resolved scenario (its scenario.toml)."""
+    for name in names:
+        run(load_scenario(out / "runs" / name / "scenario.toml"), tmp_path / name)
+        same_records(out / "runs" / name, tmp_path / name, name)
 
 
 def read_csv(path: Path) -> list[dict]:
@@ -54,15 +72,16 @@ def read_csv(path: Path) -> list[dict]:
 
 @pytest.fixture(scope="module")
 def four(tmp_path_factory):
-    """A 2 × 2 sweep run once on 2 workers: (sweep, directory, rows)."""
+    """A 2 × 2 sweep run once on 2 spawned workers: (sweep, directory, rows, timings)."""
     base = tmp_path_factory.mktemp("sweep")
     sweep = load_sweep(sweep_file(base / "four.toml", '"law.gain" = [0.5, 1.0]\n"law.alpha" = [5.0, 10.0]'))
-    rows = run_sweep(sweep, base / "out", workers=2, progress=False)
-    return sweep, base / "out", rows
+    timings = {}
+    rows = run_sweep(sweep, base / "out", workers=2, progress=False, timings=timings)
+    return sweep, base / "out", rows, timings
 
 
 def test_four_member_sweep_rows(four):
-    sweep, out, _ = four
+    sweep, out, _, timings = four
     rows = read_csv(out / "results.csv")
     assert [r["name"] for r in rows] == [m.name for m in sweep.members]
     assert [(float(r["law.gain"]), float(r["law.alpha"])) for r in rows] == [(0.5, 5.0), (0.5, 10.0), (1.0, 5.0),
@@ -74,27 +93,41 @@ def test_four_member_sweep_rows(four):
     assert (out / "sweep.toml").is_file() and (out / "sweep_law_gain.png").is_file()
     assert (out / "sweep_heatmap.png").is_file()
     assert sorted(p.name for p in (out / "runs").iterdir()) == [m.name for m in sweep.members]
+    # where the time went: spawned workers, parts that add up to the wall time
+    assert timings["runner"] == "pool" and timings["members"] == 4 and timings["retried"] == 0
+    parts = [timings[k] for k in ("setup", "start", "init", "kernels", "simulation", "idle", "collect", "figures")]
+    assert min(parts) >= 0 and timings["start"] > 0 and timings["init"] > 0 and timings["simulation"] > 0
+    assert abs(timings["other"]) < 1e-6 and timings["members_s"] > timings["simulation"]
 
 
 def test_each_member_equals_its_own_run(four, tmp_path):
     """A member's record is bit for bit the record of `run` on its resolved scenario (its directory's
     scenario.toml), though the worker ran it with 1 Taichi thread and a reused grid."""
-    sweep, out, _ = four
-    for m in sweep.members:
-        scenario = load_scenario(out / "runs" / m.name / "scenario.toml")
-        run(scenario, tmp_path / m.name)
-        with h5py.File(out / "runs" / m.name / "trajectory.h5") as a, h5py.File(tmp_path / m.name / "trajectory.h5") as b:
-            assert sorted(a) == sorted(b)
-            for key in a:
-                np.testing.assert_array_equal(a[key][:], b[key][:], err_msg=f"{m.name}: {key}")
+    sweep, out, _, _ = four
+    equals_solo_runs(out, [m.name for m in sweep.members], tmp_path)
 
 
-def test_rerun_skips_complete_members_and_reruns_changed_ones(four, tmp_path):
-    sweep, out, _ = four
-    stamps = {m.name: (out / "runs" / m.name / "trajectory.h5").stat().st_mtime_ns for m in sweep.members}
-    rows = run_sweep(sweep, out, workers=2, progress=False)
-    assert [r["status"] for r in rows] == ["ok"] * 4
-    assert stamps == {m.name: (out / "runs" / m.name / "trajectory.h5").stat().st_mtime_ns for m in sweep.members}
+def test_rerun_skips_complete_members_and_reruns_changed_ones(four, tmp_path, monkeypatch):
+    """A rerun with every member complete starts no worker (in this process or another) and leaves results.csv
+    and the figures alone; a figure gone is drawn again."""
+    sweep, out, _, _ = four
+
+    def no_worker(*args, **kwargs):
+        raise AssertionError("a complete sweep started a worker")
+
+    for runner in ("_run_here", "_run_on_pool", "_run_on_dask"):
+        monkeypatch.setattr(sweep_module, runner, no_worker)
+    files = [out / "runs" / m.name / "trajectory.h5" for m in sweep.members] + sorted(out.glob("sweep_*.png")) + [
+        out / "results.csv", out / "sweep.toml"]
+    stamps = {f: f.stat().st_mtime_ns for f in files}
+    timings = {}
+    rows = run_sweep(sweep, out, workers=2, progress=False, timings=timings)
+    assert [r["status"] for r in rows] == ["ok"] * 4 and timings["runner"] == "none"
+    assert stamps == {f: f.stat().st_mtime_ns for f in files}
+    assert sorted(rows, key=lambda r: r["member"]) == sorted(four[2], key=lambda r: r["member"])  # the same rows
+    (out / "sweep_law_alpha.png").unlink()
+    run_sweep(sweep, out, workers=2, progress=False)
+    assert (out / "sweep_law_alpha.png").is_file()
     # a changed base value: the same member names, other scenarios, so nothing may be skipped
     from kltaichi.sweep import completed
 
@@ -106,7 +139,7 @@ def test_rerun_skips_complete_members_and_reruns_changed_ones(four, tmp_path):
 
 
 def test_sweep_figures_from_the_directory(four):
-    _, out, _ = four
+    _, out, _, _ = four
     (out / "sweep_law_alpha.png").unlink()
     res = cli("figures", out)
     assert res.returncode == 0, res.stderr
@@ -133,14 +166,48 @@ def test_an_invalid_member_refuses_the_sweep(tmp_path):
 
 
 def test_a_member_that_fails_at_run_time_is_recorded(tmp_path):
-    """gain = 1e12 commands an impossible speed: that member is `failed` with the reason, the others finish."""
+    """gain = 1e12 commands an impossible speed: that member is `failed` with the reason, the others finish (one
+    worker: in this process; the spawned workers' case is in the test of a killed worker)."""
     path = sweep_file(tmp_path / "wild.toml", '"law.gain" = [1.0, 1.0e12, 2.0]')
-    res = cli("sweep", path, "--out", tmp_path / "out", "--workers", 2, "--quiet")
+    res = cli("sweep", path, "--out", tmp_path / "out", "--workers", 1, "--quiet")
     assert res.returncode == 0, res.stderr
     rows = read_csv(tmp_path / "out" / "results.csv")
     assert [r["status"] for r in rows] == ["ok", "failed", "ok"]
     assert "diverged at step 0" in rows[1]["error"] and "beyond any reachable speed" in rows[1]["error"]
-    assert "member 001_gain=1e12 failed" in res.stderr or "failed" in res.stderr
+    assert f"kltaichi: member {rows[1]['name']} failed: diverged at step 0" in res.stderr, res.stderr
+    assert multiprocessing.active_children() == []  # no process was started
+
+
+def test_a_killed_worker_is_replaced_and_its_members_run_again(tmp_path):
+    """SIGKILL to a spawned worker while members run: the pool breaks, the members it held run again (each
+    alone, resuming at their checkpoint) in a new pool and match solo runs bit for bit; a member that fails at
+    run time on a worker is recorded with its reason."""
+    path = sweep_file(tmp_path / "kill.toml", '"law.gain" = [0.5, 1.0e12, 1.5, 2.0]')
+    out = tmp_path / "out"
+    killed = []
+
+    def kill_a_worker():
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and not killed:
+            children = multiprocessing.active_children()
+            if children and any((out / "runs").glob("*/" + CHECKPOINT)):
+                os.kill(children[0].pid, signal.SIGKILL)
+                killed.append(children[0].pid)
+            time.sleep(0.01)
+
+    killer = threading.Thread(target=kill_a_worker)
+    killer.start()
+    timings = {}
+    try:
+        rows = run_sweep(load_sweep(path), out, workers=2, progress=False, timings=timings)
+    finally:
+        killer.join()
+    assert killed and timings["runner"] == "pool" and timings["retried"] >= 1
+    rows = sorted(rows, key=lambda r: r["member"])
+    assert [r["status"] for r in rows] == ["ok", "failed", "ok", "ok"], [r["error"] for r in rows]
+    assert "diverged at step 0" in rows[1]["error"] and "beyond any reachable speed" in rows[1]["error"]
+    assert not list(out.glob("runs/*/" + CHECKPOINT))
+    equals_solo_runs(out, [r["name"] for r in rows if r["status"] == "ok"], tmp_path / "solo")
 
 
 def test_repeats_change_the_seed_and_dry_run(tmp_path):
@@ -157,6 +224,21 @@ repeats = 2
     res = cli("sweep", path, "--dry-run")
     assert res.returncode == 0 and "4 members" in res.stdout and "pixel-steps" in res.stdout
     assert "001_count=20_r1" in res.stdout
+
+
+def test_repeats_of_a_fixed_start_are_refused_with_the_fix(tmp_path):
+    """thesis_5_2_1_multi places its 8 agents at fixed positions: repeats would be the same run. One line names
+    sweep.repeats, why, and the two ways out; repeats = 1 is fine."""
+    path = sweep_file(tmp_path / "rep.toml", '"law.gain" = [1.0, 2.0]', repeats=2)
+    with pytest.raises(SweepError) as info:
+        load_sweep(path)
+    message = str(info.value)
+    assert "\n" not in message and message.startswith("sweep.repeats: 2 repeats need a seeded random start"), message
+    assert "agents.positions" in message and "set repeats = 1" in message and "agents.count" in message
+    assert "unknown key" not in message
+    res = cli("sweep", path, "--dry-run")
+    assert res.returncode == 2 and res.stderr.strip().splitlines() == [f"kltaichi: error: {message}"], res.stderr
+    assert len(load_sweep(sweep_file(tmp_path / "one.toml", '"law.gain" = [1.0, 2.0]')).members) == 2
 
 
 # ---------------------------------------------------------------------------------------------- --set
@@ -212,11 +294,11 @@ def test_power_law_fit():
 
 
 def test_ctrl_c_stops_the_sweep_and_a_rerun_finishes_it(tmp_path):
-    import time
-
-    path = sweep_file(tmp_path / "six.toml", '"law.gain" = [0.5, 1.0, 1.5, 2.0, 2.5, 3.0]')
-    text = path.read_text().replace('"time.t_end" = 4.0', '"time.t_end" = 20.0')
-    path.write_text(text)
+    """SIGINT to `python -m kltaichi.cli sweep` on 2 spawned workers: exit status 130, no traceback from it or
+    its workers, which stop too, the finished members tabulated, the running ones stopped at a checkpoint; a rerun
+    (here on one worker, in this process) resumes them and finishes the sweep, each resumed member bit for bit its
+    solo run."""
+    path = sweep_file(tmp_path / "six.toml", '"law.gain" = [0.5, 1.0, 1.5, 2.0, 2.5, 3.0]', t_end=20.0)
     out = tmp_path / "out"
     env = dict(os.environ, KLTAICHI_ARCH="cpu")
     proc = subprocess.Popen([sys.executable, "-m", "kltaichi.cli", "sweep", str(path), "--out", str(out), "--workers",
@@ -225,17 +307,60 @@ def test_ctrl_c_stops_the_sweep_and_a_rerun_finishes_it(tmp_path):
     while time.monotonic() < deadline and len(list((out / "runs").glob("*/summary.json"))) < 1:
         assert proc.poll() is None, proc.communicate()
         time.sleep(0.05)
+    import psutil
+
+    workers = psutil.Process(proc.pid).children()
     proc.send_signal(signal.SIGINT)
     _, stderr = proc.communicate(timeout=120)
+    assert len(workers) >= 2 and not psutil.wait_procs(workers, timeout=30)[1]  # its workers stopped too
     assert proc.returncode == 130, stderr
     assert "sweep interrupted" in stderr and "Traceback" not in stderr
     done = [p.parent.name for p in (out / "runs").glob("*/summary.json")]
     assert 1 <= len(done) < 6
     rows = read_csv(out / "results.csv")
     assert {r["name"] for r in rows} == set(done)  # the table holds what finished
-    res = cli("sweep", path, "--out", out, "--workers", 2, "--quiet")
+    started = [p for p in (out / "runs").iterdir() if p.name not in done]  # stopped at a checkpoint (or before)
+    assert all((p / CHECKPOINT).is_file() or not list(p.glob("*.toml")) for p in started)
+    res = cli("sweep", path, "--out", out, "--workers", 1, "--quiet")
     assert res.returncode == 0, res.stderr
     assert [r["status"] for r in read_csv(out / "results.csv")] == ["ok"] * 6
+    equals_solo_runs(out, [p.name for p in started if (p / "scenario.toml").is_file()], tmp_path / "solo")
+
+
+def test_ctrl_c_stops_a_sweep_in_this_process_and_a_rerun_resumes_it(tmp_path):
+    """One worker runs the members in this process: SIGINT stops the member running at a checkpoint and the
+    sweep with KeyboardInterrupt, the finished members tabulated; a rerun resumes the stopped one, and every
+    member's record is bit for bit its solo run (the grid reused from member to member)."""
+    if threading.current_thread() is not threading.main_thread():
+        pytest.skip("signals reach only the main thread")
+    sweep = load_sweep(sweep_file(tmp_path / "three.toml", '"law.gain" = [0.5, 1.0, 1.5]', t_end=40.0))
+    out = tmp_path / "out"
+    second = out / "runs" / sweep.members[1].name
+
+    def interrupt():  # while the second member runs: its step-0 checkpoint is there, then a few steps
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and not (second / CHECKPOINT).is_file():
+            time.sleep(0.002)
+        time.sleep(0.05)
+        os.kill(os.getpid(), signal.SIGINT)
+
+    sender = threading.Thread(target=interrupt)
+    sender.start()
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            run_sweep(sweep, out, workers=1, progress=False)
+    finally:
+        sender.join()
+    done = {p.parent.name for p in (out / "runs").glob("*/summary.json")}
+    assert done == {sweep.members[0].name} and {r["name"] for r in read_csv(out / "results.csv")} == done
+    assert (second / CHECKPOINT).is_file() and not (out / "runs" / sweep.members[2].name).exists()
+    with h5py.File(second / "trajectory.h5") as f:
+        assert 0 < len(f["t"]) < 201  # stopped part of the way, its rows up to the checkpoint on disk
+    timings = {}
+    rows = run_sweep(sweep, out, workers=1, progress=False, timings=timings)
+    assert [r["status"] for r in rows] == ["ok"] * 3 and timings["runner"] == "here"
+    assert timings["members"] == 2 and multiprocessing.active_children() == []
+    equals_solo_runs(out, [m.name for m in sweep.members], tmp_path / "solo")
 
 
 def test_sweep_rows_carry_what_a_testbed_counts(tmp_path):
