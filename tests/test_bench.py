@@ -52,10 +52,19 @@ def test_bench_record_runs():
 
 
 def test_bench_sweep_runs():
-    res = bench("sweep", "--members", "2", "--member-size", "64,5")
+    """`bench sweep` in a tiny size, one repeat: both sweeps' wall times, the speed-up, and the table of where the
+    time goes, whose parts add up to the wall time of each sweep (to the printed rounding)."""
+    res = bench("sweep", "--members", "2", "--member-size", "64,5", "--repeats", "1")
     assert res.returncode == 0, res.stderr
     lines = res.stdout.splitlines()
     assert "--workers 1" in lines[1] and "(2/2 members ok)" in lines[2] and "speed-up of 2 workers over 1" in lines[3]
+    table = lines[lines.index(next(line for line in lines if line.strip().startswith("part"))) + 1:]
+    rows = {line[:62].strip(): line[62:].split() for line in table if line.strip()}
+    wall = rows.pop("wall (the process, end to end)")
+    rows.pop("every member run, summed (one or two at a time)")
+    for k in range(2):
+        parts = [float(v[k]) for v in rows.values() if v[k] != "–"]
+        assert all(p >= 0 for p in parts) and abs(sum(parts) - float(wall[k])) <= 0.005 * len(parts) + 0.01
 
 
 def test_bench_robots_runs():
