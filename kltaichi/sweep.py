@@ -20,10 +20,11 @@ per extent and resolution. ``DIR/results.csv`` has a row per member; ``DIR/sweep
 the figures are ``DIR/sweep_*.png``. A rerun skips members whose directory holds a complete run of the same
 resolved scenario, resumes the ones interrupted at a checkpoint, and starts no worker when nothing is left.
 
-Fixed costs, measured by ``kltaichi bench sweep`` (see :func:`bench_sweep_parts`): a spawned worker costs its
-start and imports and Taichi's initialisation (about 1 s) and its kernel builds (about 0.8 s with Taichi's offline
-cache filled); they run side by side. Building the kernels once before the workers start does not pay on two
-cores: with an empty cache two workers compile side by side in the time one takes (11 s).
+Fixed costs, measured by ``kltaichi bench sweep`` (see :func:`bench_sweep_parts`) on two cores: a spawned worker
+costs its start (spawn, Python, this module's import: 0.3–0.4 s), the run's imports and Taichi's initialisation
+(0.3 s) and its kernel builds (0.6–0.8 s with Taichi's offline cache filled), the workers side by side; one worker
+in this process pays the last two only. Building the kernels once before the workers start does not pay on two
+cores: with an empty cache two workers compile side by side in the time one takes (10.7–10.9 s, 13.4 s alone).
 """
 
 from __future__ import annotations

@@ -13,8 +13,10 @@ from pathlib import Path
 
 import numpy as np
 
-#: (column, label) of the scalars plotted against each axis.
-METRICS = (("ms_per_step", "ms per step"), ("t_D", "first t with D ≤ 1e-3 (s)"),
+#: (column, label) of the scalars plotted against each axis. The step time leaves out each run's first step, which
+#: builds the kernels in the first run of a worker process and not in the next ones (ms_per_step when a run has no
+#: later step).
+METRICS = (("ms_per_later_step", "ms per step after the first"), ("t_D", "first t with D ≤ 1e-3 (s)"),
            ("t_centroid", "first t with mean ‖p − c̃‖ ≤ 1% cell radius (s)"), ("t_J_settled", "J settled (s)"),
            ("H_times_n", "final H·n"), ("J", "final J"))
 #: Two-sided 97.5% quantiles of Student's t for 1..30 degrees of freedom (beyond: the normal 1.96).
@@ -48,6 +50,11 @@ def power_law(x, y):
     return float(coef[0]), q * se, float(math.exp(coef[1]))
 
 
+def _metric(row: dict, key: str):
+    value = _number(row.get(key))
+    return _number(row.get("ms_per_step")) if value is None and key == "ms_per_later_step" else value
+
+
 def numeric_axes(axes: dict) -> list[str]:
     return [k for k, v in axes.items() if all(_number(x) is not None and not isinstance(x, bool) for x in v)]
 
@@ -62,7 +69,7 @@ def axis_figure(rows: list[dict], axis: str):
     fig = _figure(7.0, 2.0 * math.ceil(len(METRICS) / 2) + 0.3)
     axes = fig.subplots(math.ceil(len(METRICS) / 2), 2).ravel()
     for ax, (key, label) in zip(axes, METRICS):
-        pts = [(_number(r[axis]), _number(r.get(key))) for r in ok]
+        pts = [(_number(r[axis]), _metric(r, key)) for r in ok]
         pts = [(x, y) for x, y in pts if x is not None and y is not None]
         if not pts:
             ax.text(0.5, 0.5, "never reached" if key.startswith("t_") else "no data", ha="center", va="center",
