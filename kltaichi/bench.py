@@ -756,7 +756,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(default: 8x600,100x1024,1000x2048,10000x4096)")
     parser.add_argument("--repeats", type=int, default=None,
                         help="timed calls per figure, median reported (default 5; record, robots, thesis: timed runs "
-                             "per mode, default 3)")
+                             "per mode, default 3; sweep: timed sweeps per worker count, default 3)")
     parser.add_argument("--no-reference", dest="reference", action="store_false",
                         help="skip the NumPy/SciPy reference (which needs SciPy)")
     parser.add_argument("--reference-limit", type=int, default=4096,
