@@ -104,11 +104,12 @@ def build_parser() -> argparse.ArgumentParser:
     render.add_argument("--quiet", action="store_true", help="no progress bar")
 
     sweep = sub.add_parser(
-        "sweep", help="run a sweep file's members on a Dask cluster and tabulate them",
+        "sweep", help="run a sweep file's members side by side and tabulate them",
         description="Run every member of SWEEP (a TOML file, or the name of a shipped sweep: `kltaichi scenarios` "
                     "lists them) as an ordinary run in "
-                    "DIR/runs/<member>/, on a Dask cluster: by default a LocalCluster of worker processes on this "
-                    "machine, each initialising Taichi once with cores/workers threads. Every member is validated "
+                    "DIR/runs/<member>/: with one worker in this process, with N ≥ 2 in N spawned processes on this "
+                    "machine, each initialising Taichi once with cores/N threads (or on a Dask cluster, "
+                    "--scheduler). Every member is validated "
                     "first; an invalid one refuses the whole sweep and nothing is written. DIR/results.csv has a "
                     "row per member (axis values, repeat, status, error, the summary's scalars and convergence "
                     "metrics), DIR/sweep.toml the resolved sweep, DIR/sweep_*.png the figures. Rerunning skips "
@@ -118,8 +119,9 @@ def build_parser() -> argparse.ArgumentParser:
     sweep.add_argument("--out", metavar="DIR", help="sweep directory (created if missing; a rerun skips its complete "
                        "members); required unless --dry-run")
     sweep.add_argument("--workers", type=_int_at_least(1, "workers"), metavar="N",
-                       help="worker processes of the local cluster (default: one per core, here "
-                            f"{__import__('os').cpu_count()}); each gets cores/N Taichi threads")
+                       help="workers on this machine (default: one per core, here "
+                            f"{__import__('os').cpu_count()}); 1 runs the members in this process, N ≥ 2 in N "
+                            "spawned processes with cores/N Taichi threads each")
     sweep.add_argument("--scheduler", metavar="ADDRESS", help="run on the Dask cluster at this scheduler address "
                        "(tcp://host:8786) instead of a local one; its workers must see DIR")
     sweep.add_argument("--dry-run", action="store_true", help="print the member table and the estimated work "
@@ -427,11 +429,12 @@ def cmd_sweep(args) -> int:
         check_sweep_directory(out)
     except SweepError as exc:
         raise InputError(str(exc)) from None
-    try:
-        import distributed  # noqa: F401
-    except ImportError:
-        raise InputError("kltaichi sweep runs on Dask, which is not installed; install it with "
-                         "pip install 'kltaichi[sweep]'") from None
+    if args.scheduler is not None:
+        try:
+            import distributed  # noqa: F401
+        except ImportError:
+            raise InputError("--scheduler: a Dask cluster needs Dask, which is not installed; install it with "
+                             "pip install 'kltaichi[sweep]'") from None
     try:
         rows = run_sweep(sweep, out, workers=args.workers, scheduler=args.scheduler, progress=not args.quiet)
     except KeyboardInterrupt:
