@@ -29,7 +29,8 @@ ROOT = Path(__file__).resolve().parents[1]
 WORK = ROOT / "mutants-work"
 GROUPS = {
     "core": (["laws", "objectives", "targets", "geometry"],
-             ["test_laws", "test_objectives", "test_geometry", "test_keyframes", "test_targets", "test_general_targets"], []),
+             ["test_laws", "test_objectives", "test_geometry", "test_keyframes", "test_targets", "test_general_targets",
+              "test_targets_density"], []),
     # the frames' and figures' tests, without those that run the CLI in a subprocess (10 s each)
     "frames": (["figures", "render"], ["test_host", "test_render"], ["-k", "not cli_render and not size_option"]),
     # the loop's own record checks (the figure and frame tests, which also run the loop, are the frames group's),
