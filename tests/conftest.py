@@ -40,6 +40,45 @@ if MUTATING:
     kltaichi.cells.grid.VoronoiGrid.__init__ = _no_engine
 
 
+def _kernel_cache() -> str:
+    """The directory of kltaichi's CPU kernels in Taichi's offline cache (see kltaichi.backend._try_init)."""
+    if os.environ.get("TI_OFFLINE_CACHE_FILE_PATH"):
+        return os.environ["TI_OFFLINE_CACHE_FILE_PATH"]
+    from taichi.lang import impl
+
+    return os.path.join(impl.default_cfg().offline_cache_file_path, "kltaichi-pooled-loops")
+
+
+def pytest_configure(config):
+    """On a machine whose Taichi cache holds no kltaichi kernel (a fresh CI machine), build the common ones
+    first, once, in one process per worker (tests/warm_kernels.py): Taichi writes its cache when a process
+    exits, so otherwise every worker and every CLI process of the run compiles them again. Skipped in the
+    workers of pytest-xdist (the controller did it), under mutation testing, on other archs, and when the
+    cache has kernels already."""
+    import glob
+    import subprocess
+    import sys
+    import time
+
+    if hasattr(config, "workerinput") or MUTATING or os.environ.get("KLTAICHI_ARCH", "cpu") != "cpu":
+        return
+    cache = _kernel_cache()
+    if glob.glob(os.path.join(cache, "*.tic")):
+        return
+    workers = config.getoption("numprocesses", None) if config.pluginmanager.hasplugin("xdist") else None
+    workers = (os.cpu_count() or 1) if workers in ("auto", "logical") else workers
+    parts = max(1, min(int(workers) if isinstance(workers, int) else 1, os.cpu_count() or 1))
+    script = os.path.join(os.path.dirname(__file__), "warm_kernels.py")
+    t0 = time.perf_counter()
+    procs = [subprocess.Popen([sys.executable, script, str(k), str(parts)], stdout=subprocess.DEVNULL,
+                              stderr=subprocess.PIPE, text=True) for k in range(parts)]
+    errors = [p.communicate()[1] for p in procs]
+    failed = [e for p, e in zip(procs, errors) if p.returncode != 0]
+    print(f"kltaichi: Taichi's kernel cache was empty: built the common kernels in {parts} process(es) in "
+          f"{time.perf_counter() - t0:.0f} s" + (f"; {len(failed)} failed:\n{failed[0]}" if failed else ""),
+          file=sys.stderr)
+
+
 def pytest_sessionstart(session):
     """Forget the scenario validator's memoised checks: mutation testing forks each mutant's session from a
     process that has validated the shipped scenarios with the unmutated code, and a remembered verdict would

@@ -1,0 +1,72 @@
+"""Build the engine's kernels into Taichi's offline cache before a test run's processes start.
+
+    python tests/warm_kernels.py PART PARTS
+
+Taichi writes its offline cache when a process exits. On a machine whose cache is empty (a fresh CI machine)
+every process of a test run would therefore compile the same kernels again: each pytest-xdist worker, and each
+CLI process of the kill, signal, sweep and benchmark tests, at up to 20 s each. ``tests/conftest.py`` runs
+this script first when the cache is empty, in one process per core (PART of PARTS: every PARTS-th workload),
+so that the kernels are compiled once and every later process loads them. The workloads are short runs of the
+shipped scenarios that together take every variant of the kernels the tests use: both quadrature rules; one
+Gaussian, a mixture, an image; obstacles; the serial, block and pooled loops (8, 300 and 1200 agents); small
+and large grids (the labelling method chosen by size); robots.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+#: (scenario, overrides of its resolved dict): each run for a few steps.
+WORKLOADS = [
+    ("thesis_5_2_1_multi", {"workspace.resolution": 150}),
+    ("thesis_5_2_1_multi", {"workspace.resolution": 150, "workspace.quadrature": "midpoint"}),
+    ("thesis_5_2_1_multi", {"workspace.resolution": 600}),
+    ("scale_500", {"workspace.resolution": 128, "agents.count": 300}),
+    ("scale_500", {"workspace.resolution": 300, "agents.count": 1200}),
+    ("mixture_3", {"workspace.resolution": 150}),
+    ("image_density", {"workspace.resolution": 150}),
+    ("warehouse_obstacles", {"workspace.resolution": 150}),
+    ("thesis_5_2_2_tunnel_walls", {"workspace.resolution": 150}),
+    ("thesis_5_2_2_tunnel", {"workspace.resolution": 150}),
+    ("robots_50_unicycle", {"workspace.resolution": 64}),
+    ("thesis_5_2_1_multi", {"workspace.resolution": 100, "workspace.quadrature": "midpoint", "agents.count": 300}),
+]
+
+
+def _set(tree: dict, dotted: str, value) -> None:
+    *parents, key = dotted.split(".")
+    for name in parents:
+        tree = tree.setdefault(name, {})
+    tree[key] = value
+
+
+def run(part: int, parts: int) -> None:
+    import numpy as np
+
+    import kltaichi
+    from kltaichi.scenario import load_scenario, scenario_from_dict, scenario_to_dict
+
+    kltaichi.init("cpu", "f64")
+    for name, overrides in WORKLOADS[part::parts]:
+        d = scenario_to_dict(load_scenario(ROOT / "scenarios" / f"{name}.toml"))
+        if "agents.count" in overrides:  # a random start of that many agents in place of fixed positions
+            agents = d["agents"]
+            agents.pop("positions", None)
+            agents.setdefault("placement", "uniform")
+            agents.setdefault("seed", 1)
+        for key, value in overrides.items():
+            _set(d, key, value)
+        d["time"]["t_end"] = 3 * d["time"]["dt"]
+        s = scenario_from_dict(d)
+        tr = kltaichi.simulate(s)
+        # the frames' and figures' labelling (tracked from the previous frame, then fresh)
+        grid = kltaichi.VoronoiGrid(s.workspace.extent, s.workspace.resolution, quadrature=s.workspace.quadrature)
+        grid.label(np.asarray(tr.positions[0])[:, :2])
+        grid.label(np.asarray(tr.positions[-1])[:, :2], track=True)
+
+
+if __name__ == "__main__":
+    run(int(sys.argv[1]), int(sys.argv[2]))
