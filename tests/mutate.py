@@ -93,13 +93,24 @@ def rerun_survivors(name: str, jobs: int, sample: int = 0) -> Path:
     work = WORK / name
     if not (work / "mutants").is_dir():
         raise SystemExit(f"mutate: no earlier run of group {name!r} under {work}; run it first")
+    modules, tests, extra = GROUPS[name]
+    changed = [m for m in modules if (work / "kltaichi" / f"{m}.py").read_bytes() != (ROOT / "kltaichi" / f"{m}.py")
+               .read_bytes()]
+    if changed:
+        raise SystemExit(f"mutate: {', '.join(changed)} changed since group {name!r} ran: run the group again in full")
     metas = sorted((work / "mutants").rglob("*.meta"))
     before = {m: json.loads(m.read_text())["exit_code_by_key"] for m in metas}
-    shutil.rmtree(work / "tests")
-    shutil.copytree(ROOT / "tests", work / "tests", ignore=shutil.ignore_patterns("__pycache__"))
+    status = results(work)  # read before anything changes: mutmut reads the configuration too
+    # the current tests, the other modules as they are now (the tests may use what they added), and the group's
+    # current test list
+    for part in ("tests", "kltaichi", "scenarios"):
+        shutil.rmtree(work / part)
+        shutil.copytree(ROOT / part, work / part, ignore=shutil.ignore_patterns("__pycache__"))
+    head = (ROOT / "pyproject.toml").read_text().split("[tool.mutmut]")[0]
+    (work / "pyproject.toml").write_text(head + _config(modules, tests, extra))
     listed = tomllib.loads((ROOT / "tests" / "equivalent_mutants.toml").read_text())["equivalent"]
-    status = results(work)
-    names = sorted(m for m, state in status.items() if state == "survived" and m not in listed)
+    # the survivors, and the mutants no test of the group reached (a test added since may reach them)
+    names = sorted(m for m, state in status.items() if state in ("survived", "no tests") and m not in listed)
     if sample:  # and every K-th of the mutants a stopped run did not reach
         names += sorted(m for m, state in status.items() if state == "not checked")[::sample]
     if names:
