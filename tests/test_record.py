@@ -112,6 +112,73 @@ def test_streamed_record_equals_the_in_memory_run(reference):
     assert not (directory / "checkpoint.npz").exists()
 
 
+def test_save_writes_a_run_directory_that_loads_back_bit_for_bit(tmp_path):
+    """Trajectory.save writes the four run files, which Trajectory.load reads back as they were (every array bit
+    for bit, the scenario, the summary); saving over a previous run leaves no file of it behind (no stale video)
+    and no temporary directory, with the directory's mode from the umask; a directory holding anything else is
+    refused, untouched. (Moved here from tests/test_simulate.py, on short runs, to be in the loop's mutation
+    group.)"""
+    first = simulate(scenario_from_dict(small(t_end=2.0)))
+    second = simulate(scenario_from_dict(small(t_end=1.0)))
+    out = tmp_path / "run"
+    first.save(out)
+    (out / "animation.mp4").write_bytes(b"old video")
+    assert second.save(out) == out
+    assert sorted(p.name for p in out.iterdir()) == ["metrics.csv", "scenario.toml", "summary.json", "trajectory.h5"]
+    assert [p.name for p in tmp_path.iterdir()] == ["run"]  # no temporary directories left
+    umask = os.umask(0)
+    os.umask(umask)
+    assert out.stat().st_mode & 0o777 == 0o777 & ~umask
+    back = Trajectory.load(out)
+    assert back.scenario == second.scenario and back.scenario.time.t_end == 1.0 != first.scenario.time.t_end
+    assert sorted(back.arrays) == sorted(second.arrays)
+    for key, value in second.arrays.items():
+        np.testing.assert_array_equal(np.asarray(back.arrays[key]), np.asarray(value), err_msg=key)
+    assert json.loads((out / "summary.json").read_text())["J"] == second.summary()["J"]
+    other = tmp_path / "mine"
+    other.mkdir()
+    (other / "notes.txt").write_text("keep me")
+    with pytest.raises(ValueError, match="holds no kltaichi run"):
+        first.save(other)
+    assert [p.name for p in other.iterdir()] == ["notes.txt"] and (other / "notes.txt").read_text() == "keep me"
+
+
+def test_a_directory_a_starting_run_left_is_a_run_directory(tmp_path):
+    """check_run_directory takes for a run's (so that `kltaichi run` may replace it) a directory holding only what
+    a run killed while it started can leave: its scenario.toml (first line the run's header), perhaps with
+    trajectory.h5 after it, and temporary run files; never a user's scenario.toml, a record without the
+    scenario written before it, a subdirectory, a link, or any other file."""
+    scenario = scenario_from_dict(small(), name="small")
+
+    def directory(name, *files):
+        d = tmp_path / name
+        d.mkdir()
+        for f in files:
+            if f == "scenario.toml":
+                sim._write_scenario(d, scenario)
+            elif f == "mine.toml":
+                (d / "scenario.toml").write_text(dumps_toml(small()) + "\n")
+            elif f.endswith("/"):
+                (d / f).mkdir()
+            else:
+                (d / f).write_bytes(b"x")
+        return d
+
+    for files in [("scenario.toml",), ("scenario.toml", "trajectory.h5"), (".trajectory.k3j2x.h5",),
+                  ("scenario.toml", ".checkpoint.abc12.npz", ".scenario.q1.toml"), ("checkpoint.npz", "notes.txt"),
+                  ("summary.json", "animation.mp4")]:
+        sim.check_run_directory(directory("_".join(files) or "empty", *files))  # taken for a run's
+    for files in [("mine.toml",), ("trajectory.h5",), ("scenario.toml", "notes.txt"), ("scenario.toml", "runs/"),
+                  ("scenario.toml", "trajectory.h5", "metrics.csv.bak"), (".notes.txt",), ("trajectory.npz",)]:
+        d = directory("refused_" + "_".join(files).replace("/", ""), *files)
+        with pytest.raises(ValueError, match="holds no kltaichi run"):
+            sim.check_run_directory(d)
+    linked = directory("linked")
+    (linked / "scenario.toml").symlink_to(directory("target", "scenario.toml") / "scenario.toml")
+    with pytest.raises(ValueError, match="holds no kltaichi run"):
+        sim.check_run_directory(linked)
+
+
 def test_record_every_thins_the_per_agent_series(tmp_path):
     scenario = scenario_from_dict(small(t_end=10.0, record_every=4), name="thin")
     tr = run(scenario, tmp_path / "run")

@@ -151,24 +151,6 @@ def test_trajectory_round_trip(runs, tmp_path):
     assert header[:4] == ["t", "H", "D", "J"]
 
 
-def test_save_replaces_the_whole_run_directory(runs, tmp_path):
-    """Saving over a previous run leaves no file of it behind (no stale video); a directory holding
-    anything else is refused, untouched."""
-    out = tmp_path / "run"
-    runs["thesis_5_1"].save(out)
-    (out / "animation.mp4").write_bytes(b"old video")
-    runs["thesis_5_2_1_multi"].save(out)
-    assert sorted(p.name for p in out.iterdir()) == ["metrics.csv", "scenario.toml", "summary.json", "trajectory.h5"]
-    assert Trajectory.load(out).scenario.name == "thesis_5_2_1_multi"
-    assert [p.name for p in tmp_path.iterdir()] == ["run"]  # no temporary directories left
-    other = tmp_path / "mine"
-    other.mkdir()
-    (other / "notes.txt").write_text("keep me")
-    with pytest.raises(ValueError, match="holds no kltaichi run"):
-        runs["thesis_5_1"].save(other)
-    assert (other / "notes.txt").read_text() == "keep me"
-
-
 @pytest.mark.slow
 def test_scale_500_converges_reduced():
     """scale_500 at h = 0.5 and t_end = 40 s: the agents settle towards their stationary points and D
