@@ -7,9 +7,9 @@ every process of a test run would therefore compile the same kernels again: each
 CLI process of the kill, signal, sweep and benchmark tests, at up to 20 s each. ``tests/conftest.py`` runs
 this script first when the cache is empty, in one process per core (PART of PARTS: every PARTS-th workload),
 so that the kernels are compiled once and every later process loads them. The workloads are short runs of the
-shipped scenarios that together take every variant of the kernels the tests use: both quadrature rules; one
-Gaussian, a mixture, an image; obstacles; the serial, block and pooled loops (8, 300 and 1200 agents); small
-and large grids (the labelling method chosen by size); robots.
+shipped scenarios that together take the variants of the kernels the tests use most: both quadrature rules;
+one Gaussian, a mixture, an image; obstacles; the serial, block and pooled loops (8, 300 and 1200 agents);
+small and large grids (the labelling method chosen by size); robots; and grids with each labelling method.
 """
 
 from __future__ import annotations
@@ -34,6 +34,9 @@ WORKLOADS = [
     ("robots_50_unicycle", {"workspace.resolution": 64}),
     ("thesis_5_2_1_multi", {"workspace.resolution": 100, "workspace.quadrature": "midpoint", "agents.count": 300}),
 ]
+#: (quadrature, labelling, serial loops or None for the default, agents): grids the cell tests build directly.
+GRIDS = [(q, lab, serial, n) for q in ("subpixel", "midpoint") for lab in ("jfa", "brute")
+         for serial, n in ((True, 60), (False, 60), (None, 300))]
 
 
 def _set(tree: dict, dotted: str, value) -> None:
@@ -66,6 +69,16 @@ def run(part: int, parts: int) -> None:
         grid = kltaichi.VoronoiGrid(s.workspace.extent, s.workspace.resolution, quadrature=s.workspace.quadrature)
         grid.label(np.asarray(tr.positions[0])[:, :2])
         grid.label(np.asarray(tr.positions[-1])[:, :2], track=True)
+    mean, cov = np.array([75.0, 70.0]), np.array([[200.0, 40.0], [40.0, 120.0]])
+    rates = (np.array([0.3, -0.2]), np.array([[1.0, 0.2], [0.2, -0.5]]))
+    for quadrature, labelling, serial, n in GRIDS[part::parts]:
+        grid = kltaichi.VoronoiGrid((0.0, 150.0, 0.0, 150.0), 128, labelling=labelling, warm_start=False,
+                                    quadrature=quadrature)
+        if serial is not None:
+            grid.serial = serial
+        p = np.random.default_rng(n).uniform(5.0, 145.0, (n, 2))
+        grid.integrate(p, mean, cov, *rates)
+        grid.label(p)
 
 
 if __name__ == "__main__":
