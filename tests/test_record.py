@@ -143,6 +143,68 @@ def test_save_writes_a_run_directory_that_loads_back_bit_for_bit(tmp_path):
     assert [p.name for p in other.iterdir()] == ["notes.txt"] and (other / "notes.txt").read_text() == "keep me"
 
 
+INFO_KEYS = ("status", "diverged_step", "diverged_reason", "arch", "precision", "resolution", "quadrature",
+             "quadrature_overflow", "wall_s", "ms_per_step", "split_ms_per_step", "versions")
+
+
+def test_load_gives_the_summary_as_info_and_names_what_is_wrong(reference, tmp_path):
+    """Trajectory.load's info is the run's summary.json restricted to what describes the run (status, divergence,
+    backend, grid, timings, versions); a missing directory, and a summary that is not a JSON object, are one
+    RunFileError each naming the path and the fix."""
+    d = reference[0]
+    summary = json.loads((d / "summary.json").read_text())
+    info = Trajectory.load(d).info
+    present = [k for k in INFO_KEYS if k in summary]
+    assert {"status", "arch", "precision", "resolution", "quadrature", "wall_s", "ms_per_step", "split_ms_per_step",
+            "versions"} <= set(present)
+    assert info == {k: summary[k] for k in present}
+    missing = tmp_path / "nowhere"
+    with pytest.raises(record.RunFileError) as err:
+        Trajectory.load(missing)
+    assert str(err.value) == f"{missing}: no such run directory; make one with `kltaichi run SCENARIO --out {missing}`"
+    import shutil
+
+    bad = tmp_path / "bad"
+    shutil.copytree(d, bad)
+    (bad / "summary.json").write_text("[1, 2]")
+    with pytest.raises(record.RunFileError) as err:
+        Trajectory.load(bad)
+    assert str(err.value) == f"{bad / 'summary.json'}: not valid JSON (not a JSON object); the file is damaged"
+
+
+def test_save_builds_the_run_beside_its_place_and_creates_its_parents(tmp_path, monkeypatch):
+    """Trajectory.save writes into a hidden temporary directory named after the run, beside it (the same file
+    system, so that the final rename is atomic, and never taken for a run: ``.run.<random>.tmp``), creating
+    missing parent directories; a failure while writing removes the temporary directory and leaves any
+    previous run as it was."""
+    tr = simulate(scenario_from_dict(small(t_end=1.0)))
+    out = tmp_path / "a" / "b" / "run"
+    seen = []
+    original = sim._write_results
+
+    def spy(directory, trajectory):
+        seen.append(sorted(p.name for p in out.parent.iterdir()))
+        seen.append(Path(directory))
+        return original(directory, trajectory)
+
+    monkeypatch.setattr(sim, "_write_results", spy)
+    tr.save(out)
+    names, written = seen
+    assert len(names) == 1 and names[0].startswith(".run.") and names[0].endswith(".tmp") and len(names[0]) > 9
+    assert written == out.parent / names[0]
+    assert sorted(p.name for p in out.parent.iterdir()) == ["run"]
+
+    def broken(directory, trajectory):
+        raise OSError("disk full")
+
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    monkeypatch.setattr(sim, "_write_results", broken)
+    with pytest.raises(OSError, match="disk full"):
+        tr.save(out)
+    assert sorted(p.name for p in out.parent.iterdir()) == ["run"]
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+
+
 def test_a_directory_a_starting_run_left_is_a_run_directory(tmp_path):
     """check_run_directory takes for a run's (so that `kltaichi run` may replace it) a directory holding only what
     a run killed while it started can leave: its scenario.toml (first line the run's header), perhaps with
