@@ -36,9 +36,10 @@ GROUPS = {
     # the loop's own record checks (the figure and frame tests, which also run the loop, are the frames group's),
     # and the streamed record, checkpoints and resume, less the tests that start a real process (it would run
     # the mutant on the engine, several seconds each)
-    "loop": (["simulate"], ["test_host", "test_record"],
-             ["-k", "(mahalanobis or threshold or corridor or dJdt or euler or summary or robot_record) or (test_record "
-                    "and not kill_9 and not signal_stops and not mid_run and not exits_3)"]),
+    "loop": (["simulate"], ["test_host", "test_record", "test_simulate"],
+             ["-k", "(mahalanobis or threshold or corridor or dJdt or euler or summary or robot_record or step_api or "
+                    "exceptions_say or series_as_attributes) or (test_record and not kill_9 and not signal_stops and "
+                    "not mid_run and not exits_3)"]),
 }
 KILLED = {"killed", "timeout"}
 TARGETS = {"laws": 0.90, "objectives": 0.90, "targets": 0.90, "geometry": 0.90, "figures": 0.75, "render": 0.75}

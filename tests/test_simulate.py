@@ -214,6 +214,57 @@ def test_step_api_takes_measured_positions():
         sim.positions = np.full((8, 2), np.nan)
 
 
+def test_step_api_progress_counts_the_steps_it_takes(capsys):
+    """run(until=t, progress=True) takes the steps up to t (t = k·Δt included, rounding aside), and its progress
+    lines (stderr is not a terminal: one per tenth) count those steps, not the run's; until beyond t_end stops at
+    the end."""
+    from kltaichi.simulate import Simulation
+
+    s = load_scenario(SCENARIOS / "thesis_5_2_1_multi.toml").with_overrides(resolution=150, t_end=2.0)
+    sim = Simulation(s)
+    sim.step()
+    capsys.readouterr()
+    part = sim.run(until=1.0, progress=True)  # steps 1..5 (t = 0.2 .. 1.0)
+    assert sim.k == 6 and len(part.t) == 6
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert lines and all(line.startswith("thesis_5_2_1_multi: 8 agents, 10 steps: ") for line in lines)
+    assert "100% (5/5)" in lines[-1] and "(1/5)" in lines[0]
+    rest = sim.run(until=1e9)
+    assert sim.done and len(rest.t) == 11 and capsys.readouterr().err == ""  # no progress unless asked
+
+
+def test_a_trajectory_gives_its_series_as_attributes():
+    """tr.J is tr.arrays["J"]; an unknown name is an AttributeError naming it (so getattr's default and hasattr
+    work), also on an object whose arrays are not set yet (copy and pickle create such objects)."""
+    import copy
+    import pickle
+
+    from kltaichi.simulate import Trajectory
+
+    tr = Trajectory(arrays={"J": np.arange(3.0)}, scenario=None)
+    assert tr.J is tr.arrays["J"] and not hasattr(tr, "H") and getattr(tr, "H", "none") == "none"
+    with pytest.raises(AttributeError, match="^no_such_series$"):
+        tr.no_such_series
+    bare = Trajectory.__new__(Trajectory)
+    assert getattr(bare, "J", "unset") == "unset"
+    np.testing.assert_array_equal(copy.copy(tr).J, tr.J)
+    np.testing.assert_array_equal(pickle.loads(pickle.dumps(tr)).J, tr.J)
+
+
+def test_the_exceptions_say_where_and_why():
+    """RunInterrupted names the signal and the step of the steps; Diverged the step and the reason."""
+    import signal
+
+    from kltaichi.simulate import Diverged, RunInterrupted
+
+    stop = RunInterrupted(signal.SIGTERM, 12, 150, Path("out"))
+    assert str(stop) == "interrupted by SIGTERM at step 12 of 150" and stop.exit_status == 143
+    assert str(RunInterrupted(signal.SIGINT, 3, 9, Path("out"))) == "interrupted by SIGINT at step 3 of 9"
+    err = Diverged(7, "positions are not finite")
+    assert str(err) == "the state diverged at step 7: positions are not finite" and (err.step, err.reason) == (
+        7, "positions are not finite")
+
+
 def test_substeps_shrink_the_rises_of_j_against_its_prediction():
     """scale_500's law with 100 agents: explicit Euler at Δt = 0.2 lets J rise where the law predicts dJ/dt < 0;
     sub-steps shrink the largest rise against the prediction (ΔJ − Δt·dJ/dt), and the summary reports it."""
