@@ -5,9 +5,9 @@
 Taichi writes its offline cache when a process exits. On a machine whose cache is empty (a fresh CI machine)
 every process of a test run would therefore compile the same kernels again: each pytest-xdist worker, and each
 CLI process of the kill, signal, sweep and benchmark tests, at up to 20 s each. ``tests/conftest.py`` runs
-this script first when the cache is empty, in one process per core (PART of PARTS: every PARTS-th workload),
-so that the kernels are compiled once and every later process loads them. The workloads are short runs of the
-shipped scenarios that together take the variants of the kernels the tests use most: both quadrature rules;
+this script first when the cache is empty, in one process per core (PART of PARTS: whole kernel families,
+balanced by their compile times), so that the kernels are compiled once and every later process loads them.
+The workloads are short runs of the shipped scenarios that together take the variants of the kernels the tests use most: both quadrature rules;
 one Gaussian, a mixture, an image; obstacles; the serial, block and pooled loops (8, 300 and 1200 agents);
 small and large grids (the labelling method chosen by size); robots; and grids with each labelling method.
 """
@@ -19,24 +19,41 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 
-#: (scenario, overrides of its resolved dict): each run for a few steps.
-WORKLOADS = [
-    ("thesis_5_2_1_multi", {"workspace.resolution": 150}),
-    ("thesis_5_2_1_multi", {"workspace.resolution": 150, "workspace.quadrature": "midpoint"}),
-    ("thesis_5_2_1_multi", {"workspace.resolution": 600}),
-    ("scale_500", {"workspace.resolution": 128, "agents.count": 300}),
-    ("scale_500", {"workspace.resolution": 300, "agents.count": 1200}),
-    ("mixture_3", {"workspace.resolution": 150}),
-    ("image_density", {"workspace.resolution": 150}),
-    ("warehouse_obstacles", {"workspace.resolution": 150}),
-    ("thesis_5_2_2_tunnel_walls", {"workspace.resolution": 150}),
-    ("thesis_5_2_2_tunnel", {"workspace.resolution": 150}),
-    ("robots_50_unicycle", {"workspace.resolution": 64}),
-    ("thesis_5_2_1_multi", {"workspace.resolution": 100, "workspace.quadrature": "midpoint", "agents.count": 300}),
+#: The kernel families, each (seconds it took to compile on an empty cache, on one of this machine's 2 cores with
+#: the other busy; its workloads: (scenario, overrides of its resolved dict), each run for a few steps; its grids:
+#: (quadrature, labelling, serial loops or None for the default, agents), grids the cell tests build directly).
+#: A family's kernels are built by its first workload, the rest of it reuse them (0.1-1.5 s each); the reduction
+#: kernel of one target kind, loop variant and rule is one large kernel (11-17 s), so the families are split by
+#: those, and each part runs whole families.
+FAMILIES = [
+    (15, [("thesis_5_2_1_multi", {"workspace.resolution": 150}),  # the sub-pixel rule, serial loops
+          ("thesis_5_2_1_multi", {"workspace.resolution": 600}),
+          ("mixture_3", {"workspace.resolution": 150}),
+          ("thesis_5_2_2_tunnel", {"workspace.resolution": 150}),
+          ("robots_50_unicycle", {"workspace.resolution": 64})],
+     [("subpixel", lab, True, 60) for lab in ("jfa", "brute")]),
+    (13, [("scale_500", {"workspace.resolution": 128, "agents.count": 300})],  # blocks of rows on the pool
+     [("subpixel", lab, serial, n) for lab in ("jfa", "brute") for serial, n in ((False, 60), (None, 300))]),
+    (11, [("scale_500", {"workspace.resolution": 300, "agents.count": 1200})], []),  # the pooled loop
+    (17, [("image_density", {"workspace.resolution": 150})], []),  # an image target
+    (16, [("warehouse_obstacles", {"workspace.resolution": 150}),  # obstacles, and corridor walls
+          ("thesis_5_2_2_tunnel_walls", {"workspace.resolution": 150})], []),
+    (3, [("thesis_5_2_1_multi", {"workspace.resolution": 150, "workspace.quadrature": "midpoint"}),  # midpoint
+         ("thesis_5_2_1_multi", {"workspace.resolution": 100, "workspace.quadrature": "midpoint",
+                                 "agents.count": 300})],
+     [("midpoint", lab, serial, n) for lab in ("jfa", "brute") for serial, n in ((True, 60), (False, 60),
+                                                                              (None, 300))]),
 ]
-#: (quadrature, labelling, serial loops or None for the default, agents): grids the cell tests build directly.
-GRIDS = [(q, lab, serial, n) for q in ("subpixel", "midpoint") for lab in ("jfa", "brute")
-         for serial, n in ((True, 60), (False, 60), (None, 300))]
+
+
+def schedule(parts: int) -> list[list[int]]:
+    """The families' indices for each of ``parts`` processes: longest first, each to the least loaded part."""
+    load, out = [0.0] * parts, [[] for _ in range(parts)]
+    for k in sorted(range(len(FAMILIES)), key=lambda k: -FAMILIES[k][0]):
+        j = load.index(min(load))
+        out[j].append(k)
+        load[j] += FAMILIES[k][0]
+    return out
 
 
 def _set(tree: dict, dotted: str, value) -> None:
@@ -53,7 +70,8 @@ def run(part: int, parts: int) -> None:
     from kltaichi.scenario import load_scenario, scenario_from_dict, scenario_to_dict
 
     kltaichi.init("cpu", "f64")
-    for name, overrides in WORKLOADS[part::parts]:
+    mine = [FAMILIES[k] for k in schedule(parts)[part]]
+    for name, overrides in (w for _, workloads, _ in mine for w in workloads):
         d = scenario_to_dict(load_scenario(ROOT / "scenarios" / f"{name}.toml"))
         if "agents.count" in overrides:  # a random start of that many agents in place of fixed positions
             agents = d["agents"]
@@ -71,7 +89,7 @@ def run(part: int, parts: int) -> None:
         grid.label(np.asarray(tr.positions[-1])[:, :2], track=True)
     mean, cov = np.array([75.0, 70.0]), np.array([[200.0, 40.0], [40.0, 120.0]])
     rates = (np.array([0.3, -0.2]), np.array([[1.0, 0.2], [0.2, -0.5]]))
-    for quadrature, labelling, serial, n in GRIDS[part::parts]:
+    for quadrature, labelling, serial, n in (g for _, _, grids in mine for g in grids):
         grid = kltaichi.VoronoiGrid((0.0, 150.0, 0.0, 150.0), 128, labelling=labelling, warm_start=False,
                                     quadrature=quadrature)
         if serial is not None:
