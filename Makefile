@@ -17,14 +17,16 @@ $(BIN)/activate:
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 
-# --no-compile: pip would byte-compile every installed module (17 s of a 32 s install here); Python compiles the
-# ones a run imports, once, on first use
+# Byte-compiled on both cores afterwards (pip compiles one file after another: 17 s of a 32 s install here, 12 s
+# with compileall); not left to Python's first imports, which write nothing under PYTHONDONTWRITEBYTECODE
 $(VENV)/.installed: pyproject.toml $(LOCK) | $(BIN)/activate
 	$(BIN)/python -m pip install --quiet --no-compile -c $(LOCK) -e .
+	$(BIN)/python -m compileall -q -j 0 $(VENV)/lib > /dev/null
 	touch $@
 
 $(VENV)/.installed-test: pyproject.toml $(LOCK) | $(BIN)/activate
 	$(BIN)/python -m pip install --quiet --no-compile -c $(LOCK) -e '.[test]'
+	$(BIN)/python -m compileall -q -j 0 $(VENV)/lib > /dev/null
 	touch $@ $(VENV)/.installed
 
 demo: $(VENV)/.installed

@@ -4,12 +4,13 @@
 
 Taichi writes its offline cache when a process exits. On a machine whose cache is empty (a fresh CI machine)
 every process of a test run would therefore compile the same kernels again: each pytest-xdist worker, and each
-CLI process of the kill, signal, sweep and benchmark tests, at up to 20 s each. ``tests/conftest.py`` runs
+CLI process of the kill, signal, sweep and benchmark tests, at up to 7 s each. ``tests/conftest.py`` runs
 this script first when the cache is empty, in one process per core (PART of PARTS: whole kernel families,
 balanced by their compile times), so that the kernels are compiled once and every later process loads them.
-The workloads are short runs of the shipped scenarios that together take the variants of the kernels the tests use most: both quadrature rules;
-one Gaussian, a mixture, an image; obstacles; the serial, block and pooled loops (8, 300 and 1200 agents);
-small and large grids (the labelling method chosen by size); robots; and grids with each labelling method.
+The workloads are short runs of the shipped scenarios that together take the variants of the kernels the tests
+use most: both quadrature rules; one Gaussian, a mixture, an image; obstacles; the serial, block and pooled
+loops (8, 300 and 1200 agents); small and large grids (the labelling method chosen by size); robots; and grids
+with each labelling method.
 """
 
 from __future__ import annotations
@@ -19,26 +20,26 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 
-#: The kernel families, each (seconds it took to compile on an empty cache, on one of this machine's 2 cores with
-#: the other busy; its workloads: (scenario, overrides of its resolved dict), each run for a few steps; its grids:
-#: (quadrature, labelling, serial loops or None for the default, agents), grids the cell tests build directly).
-#: A family's kernels are built by its first workload, the rest of it reuse them (0.1-1.5 s each); the reduction
-#: kernel of one target kind, loop variant and rule is one large kernel (11-17 s), so the families are split by
+#: The kernel families, each (seconds its first workload took to build on an empty cache, on one of this
+#: machine's 2 cores with the other busy; its workloads: (scenario, overrides of its resolved dict), each run for a
+#: few steps; its grids: (quadrature, labelling, serial loops or None for the default, agents), grids the cell
+#: tests build directly). The rest of a family reuses its first workload's kernels (0.1-1.5 s each); the reduction
+#: kernel of one target kind, loop variant and rule is one large kernel (4-7 s), so the families are split by
 #: those, and each part runs whole families.
 FAMILIES = [
-    (15, [("thesis_5_2_1_multi", {"workspace.resolution": 150}),  # the sub-pixel rule, serial loops
+    (5, [("thesis_5_2_1_multi", {"workspace.resolution": 150}),  # the sub-pixel rule, serial loops
           ("thesis_5_2_1_multi", {"workspace.resolution": 600}),
           ("mixture_3", {"workspace.resolution": 150}),
           ("thesis_5_2_2_tunnel", {"workspace.resolution": 150}),
           ("robots_50_unicycle", {"workspace.resolution": 64})],
      [("subpixel", lab, True, 60) for lab in ("jfa", "brute")]),
-    (13, [("scale_500", {"workspace.resolution": 128, "agents.count": 300})],  # blocks of rows on the pool
+    (6, [("scale_500", {"workspace.resolution": 128, "agents.count": 300})],  # blocks of rows on the pool
      [("subpixel", lab, serial, n) for lab in ("jfa", "brute") for serial, n in ((False, 60), (None, 300))]),
-    (11, [("scale_500", {"workspace.resolution": 300, "agents.count": 1200})], []),  # the pooled loop
-    (17, [("image_density", {"workspace.resolution": 150})], []),  # an image target
-    (16, [("warehouse_obstacles", {"workspace.resolution": 150}),  # obstacles, and corridor walls
+    (4.5, [("scale_500", {"workspace.resolution": 300, "agents.count": 1200})], []),  # the pooled loop
+    (4.5, [("image_density", {"workspace.resolution": 150})], []),  # an image target
+    (7.5, [("warehouse_obstacles", {"workspace.resolution": 150}),  # obstacles, and corridor walls
           ("thesis_5_2_2_tunnel_walls", {"workspace.resolution": 150})], []),
-    (3, [("thesis_5_2_1_multi", {"workspace.resolution": 150, "workspace.quadrature": "midpoint"}),  # midpoint
+    (1, [("thesis_5_2_1_multi", {"workspace.resolution": 150, "workspace.quadrature": "midpoint"}),  # midpoint
          ("thesis_5_2_1_multi", {"workspace.resolution": 100, "workspace.quadrature": "midpoint",
                                  "agents.count": 300})],
      [("midpoint", lab, serial, n) for lab in ("jfa", "brute") for serial, n in ((True, 60), (False, 60),
