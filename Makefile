@@ -15,18 +15,24 @@ PYTEST_ARGS ?= -q -n auto --dist worksteal --durations=15
 
 $(BIN)/activate:
 	$(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install --quiet --upgrade pip
 
-# Byte-compiled on both cores afterwards (pip compiles one file after another: 17 s of a 32 s install here, 12 s
-# with compileall); not left to Python's first imports, which write nothing under PYTHONDONTWRITEBYTECODE
+# uv installs the lock's wheels in parallel and byte-compiles them on every core: 18 s from an empty pip cache
+# with the venv, against 33 s for pip (which compiles one file after another). Where uv cannot be installed or
+# cannot reach the index, pip makes the same install from the same lock file.
+UV_VERSION := 0.13.15
+define install_locked
+	( $(BIN)/python -m pip install --quiet uv==$(UV_VERSION) && \
+	  $(BIN)/uv pip install --quiet --python $(BIN)/python --compile-bytecode -c $(LOCK) -e '$(1)' ) || \
+	( echo "uv failed: installing with pip" && $(BIN)/python -m pip install --quiet --upgrade pip && \
+	  $(BIN)/python -m pip install --quiet -c $(LOCK) -e '$(1)' )
+endef
+
 $(VENV)/.installed: pyproject.toml $(LOCK) | $(BIN)/activate
-	$(BIN)/python -m pip install --quiet --no-compile -c $(LOCK) -e .
-	$(BIN)/python -m compileall -q -j 0 $(VENV)/lib > /dev/null
+	$(call install_locked,.)
 	touch $@
 
 $(VENV)/.installed-test: pyproject.toml $(LOCK) | $(BIN)/activate
-	$(BIN)/python -m pip install --quiet --no-compile -c $(LOCK) -e '.[test]'
-	$(BIN)/python -m compileall -q -j 0 $(VENV)/lib > /dev/null
+	$(call install_locked,.[test])
 	touch $@ $(VENV)/.installed
 
 demo: $(VENV)/.installed
@@ -46,7 +52,7 @@ test-latest:
 
 # Pins every dependency, for Python 3.11 and later on every platform, from pyproject's ranges (uv's resolver)
 lock: | $(BIN)/activate
-	$(BIN)/python -m pip install --quiet 'uv>=0.9'
+	$(BIN)/python -m pip install --quiet uv==$(UV_VERSION)
 	$(BIN)/uv pip compile pyproject.toml --extra test --extra sweep --universal --python-version 3.11 --quiet \
 		-o $(LOCK)
 
