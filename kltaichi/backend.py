@@ -16,6 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import devices
+
 ARCHS = ("cpu", "cuda", "vulkan", "metal", "auto")
 PRECISIONS = ("f64", "f32")
 #: GPU backends tried by ``arch="auto"``, in this order, before the CPU.
@@ -28,10 +30,11 @@ class BackendError(RuntimeError):
 
 @dataclass(frozen=True)
 class Backend:
-    """What :func:`init` settled on: the arch name really running and the float precision."""
+    """What :func:`init` settled on: the arch name really running, the float precision and the device's name."""
 
     arch: str
     precision: str
+    device: str = ""
 
     @property
     def real(self):
@@ -179,9 +182,10 @@ def init(arch: str = "cpu", precision: str = "f64", threads: int | None = None) 
     """Initialise Taichi once and return the name of the arch in use (``"cpu"``, ``"cuda"``, ...).
 
     ``arch`` is one of ``"cpu"``, ``"cuda"``, ``"vulkan"``, ``"metal"`` or ``"auto"`` (GPU backends in
-    the order :data:`AUTO_ORDER`, then the CPU). ``precision`` is ``"f64"`` (default) or ``"f32"``;
-    ``"auto"`` drops to f32 on a GPU backend that has no f64 (Metal). Calling it again with the same
-    request returns the arch in use; a different request after engines exist is refused, because a
+    the order :data:`AUTO_ORDER`, then the CPU; Vulkan only on a device that is not a software renderer, see
+    :func:`auto_candidates`). ``precision`` is ``"f64"`` (default) or ``"f32"``; f64 on Vulkan is refused
+    (:data:`VULKAN_F64`), and ``"auto"`` drops to f32 on a GPU backend that has no f64 (Metal). Calling it again
+    with the same request returns the arch in use; a different request after engines exist is refused, because a
     second ``ti.init`` invalidates every field allocated before it. ``threads`` caps the CPU backend's
     threads (default: one per core), for several runs side by side (a sweep's workers).
     """
@@ -190,6 +194,8 @@ def init(arch: str = "cpu", precision: str = "f64", threads: int | None = None) 
         raise BackendError(f"arch {arch!r} is not one of {', '.join(ARCHS)}")
     if precision not in PRECISIONS:
         raise BackendError(f"precision {precision!r} is not one of {', '.join(PRECISIONS)}")
+    if arch == "vulkan" and precision == "f64":
+        raise BackendError(VULKAN_F64)
     if _current is not None:
         if arch in ("auto", _current.arch) and precision == _current.precision:
             return _current.arch
@@ -201,14 +207,46 @@ def init(arch: str = "cpu", precision: str = "f64", threads: int | None = None) 
 
     _memoise_source_positions()
     _memoise_function_sources()
-    candidates = (*AUTO_ORDER, "cpu") if arch == "auto" else (arch,)
+    candidates = auto_candidates(precision, devices.vulkan_devices()) if arch == "auto" else (arch,)
     for name in candidates:
         prec = "f32" if (arch == "auto" and name == "metal") else precision
         used = _try_init(ti, name, prec, threads)
         if used is not None:
-            _current = Backend(arch=used, precision=prec)
+            _current = Backend(arch=used, precision=prec, device=_device_name(used))
             return used
     raise BackendError(f"the Taichi backend {arch!r} is not available on this machine; use arch='cpu' or 'auto'")
+
+
+#: Why f64 is refused on Vulkan, and what to use instead.
+VULKAN_F64_REASON = ("Taichi 1.7's SPIR-V code has no 64-bit exp, log or pow, so the integration kernels do not "
+                     "compile")
+VULKAN_F64 = (f"precision 'f64' on vulkan: {VULKAN_F64_REASON}; use precision 'f32' on vulkan, or arch 'cpu' or "
+              f"'cuda'")
+
+
+def auto_candidates(precision: str, vulkan: tuple) -> tuple[str, ...]:
+    """The backends ``arch="auto"`` tries, in order: those of :data:`AUTO_ORDER` that can run, then the CPU.
+    Vulkan only where ``vulkan`` (:func:`kltaichi.devices.vulkan_devices`) holds a device that is not a
+    software renderer (:func:`kltaichi.devices.is_software`: lavapipe runs the kernels slower than the CPU backend)
+    and the precision is f32 (:data:`VULKAN_F64`). Naming ``arch="vulkan"`` uses whatever device there is."""
+    out = []
+    for name in AUTO_ORDER:
+        if name == "vulkan" and (precision == "f64" or not any(not devices.is_software(d) for d in vulkan)):
+            continue
+        out.append(name)
+    return (*out, "cpu")
+
+
+def _device_name(arch: str) -> str:
+    """The name of the device an arch runs on (recorded in summary.json beside the arch)."""
+    if arch == "cpu":
+        return devices.cpu_name()
+    if arch == "cuda":
+        return devices.cuda_name()
+    if arch == "vulkan":
+        device = devices.vulkan_device_in_use(devices.vulkan_devices())
+        return "" if device is None else device["name"]
+    return ""
 
 
 def current(default_arch: str = "cpu") -> Backend:

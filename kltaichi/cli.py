@@ -66,7 +66,10 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--out", metavar="DIR", required=True, help="output directory (created if missing; a previous "
                      "run in it is replaced when this one starts; a directory holding other files is refused)")
     run.add_argument("--arch", default="cpu", choices=["cpu", "cuda", "vulkan", "metal", "auto"],
-                     help="Taichi backend (default cpu; auto = first GPU backend available, else cpu)")
+                     help="Taichi backend (default cpu; auto = CUDA, else a Vulkan GPU (software renderers such as "
+                          "lavapipe are passed over), else cpu; summary.json names the device)")
+    run.add_argument("--precision", default="f64", choices=["f64", "f32"],
+                     help="floating-point precision of the kernels (default f64; vulkan runs f32 only)")
     run.add_argument("--resolution", type=_int_at_least(2, "pixels"), metavar="N",
                      help="grid pixels along x, overriding workspace.resolution (pixel side = width/N length units)")
     run.add_argument("--quadrature", choices=["subpixel", "midpoint"],
@@ -216,7 +219,8 @@ def _summary_table(summary: dict) -> str:
         ("speed-limit activations", f"{summary['saturation_count']} agent-steps in {summary['steps_saturated']} steps"),
         ("min distance between agents", f"{summary['min_pair_distance']:.4g}"),
         ("arch / precision / quadrature", f"{summary['arch']} / {summary['precision']} / "
-                                           f"{summary.get('quadrature', 'midpoint')}"),
+                                           f"{summary.get('quadrature', 'midpoint')}"
+                                           + (f" on {summary['device']}" if summary.get("device") else "")),
         ("wall time", f"{summary['wall_s']:.2f} s, {summary['ms_per_step']:.2f} ms per step"
                       + (f" (first step {summary['first_step_s']:.2f} s with the kernel builds, then "
                          f"{summary['ms_per_later_step']:.2f} ms)" if "ms_per_later_step" in summary else "")),
@@ -293,8 +297,11 @@ def cmd_run(args) -> int:
     for warning in scenario_warnings(scenario):
         print(f"kltaichi: warning: {warning}", file=sys.stderr)
     try:
-        backend.init(args.arch)
-    except backend.BackendError:
+        backend.init(args.arch, args.precision)
+    except backend.BackendError as exc:
+        if str(exc) == backend.VULKAN_F64:
+            raise InputError(f"--arch vulkan --precision f64: {backend.VULKAN_F64_REASON}; use --precision f32 on "
+                             f"vulkan, or --arch cpu or cuda for f64") from None
         raise InputError(f"--arch {args.arch}: the Taichi backend {args.arch!r} is not available on this machine; "
                          f"use --arch cpu, or --arch auto for the first GPU backend found") from None
     from .simulate import run

@@ -667,7 +667,7 @@ def _info(loop: _Loop, wall: float, rows: int, grid_time: dict, status: str, div
     if loop.fleet is not None:
         split["safety_filter"] = 1e3 * loop.filter_time / max(rows, 1)  # part of host_law
     info = {"status": status, "arch": backend.current().arch, "precision": backend.current().precision,
-            "resolution": loop.scenario.workspace.resolution,
+            "device": backend.current().device, "resolution": loop.scenario.workspace.resolution,
             "quadrature": getattr(loop.grid, "quadrature", loop.scenario.workspace.quadrature),
             "quadrature_overflow": loop.overflow, "wall_s": wall, "ms_per_step": 1e3 * wall / max(rows, 1),
             "split_ms_per_step": split, "versions": record.versions()}

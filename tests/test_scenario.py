@@ -197,6 +197,9 @@ def test_cli_run_end_to_end(tmp_path):
     assert "H (coverage, 4.8)" in res.stdout and "arch / precision" in res.stdout
     summary = json.loads((out / "summary.json").read_text())
     assert summary["steps"] == 10 and summary["arch"] == "cpu" and summary["agents"] == 8
+    from kltaichi.devices import cpu_name
+
+    assert summary["device"] == cpu_name() != "" and f"on {summary['device']}" in res.stdout
     resolved = load_scenario(out / "scenario.toml")
     assert resolved.workspace.resolution == 150 and resolved.time.t_end == 2.0
     import h5py

@@ -1,0 +1,51 @@
+"""One backend's results on fixed layouts, for the GPU tests (tests/test_gpu.py): run in a process of its own,
+since Taichi initialises once per process.
+
+    python tests/gpu_check.py ARCH PRECISION OUT.npz [labels|integrals]
+
+Writes, for each layout of :data:`LAYOUTS` and labelling method, the label image (``labels``) or the label image
+and the per-cell integrals of both quadrature rules (``integrals``).
+"""
+
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+
+EXTENT = (0.0, 150.0, 0.0, 150.0)
+MEAN, COV = np.array([75.0, 70.0]), np.array([[300.0, 40.0], [40.0, 220.0]])
+RATES = (np.array([0.3, -0.2]), np.array([[1.0, 0.2], [0.2, -0.5]]))
+
+
+def layouts() -> dict:
+    """(positions, resolution) by name: few and many agents, clustered agents, and exact ties (agents placed
+    symmetrically about pixel-centre lines, so that many pixel centres are equidistant from two of them)."""
+    rng = np.random.default_rng(7)
+    ties = np.array([[37.5, 75.0], [112.5, 75.0], [75.0, 37.5], [75.0, 112.5], [75.0, 75.0]])
+    return {"8": (rng.uniform(5, 145, (8, 2)), 300), "300": (rng.uniform(5, 145, (300, 2)), 256),
+            "clustered": (np.clip(rng.normal(75, 6, (200, 2)), 1, 149), 256), "ties": (ties, 120)}
+
+
+def main(arch: str, precision: str, out: str, what: str = "labels") -> None:
+    import kltaichi
+
+    used = kltaichi.init(arch, precision)
+    results = {"arch": np.array(used)}
+    for name, (p, resolution) in layouts().items():
+        for labelling in ("brute", "jfa"):
+            grid = kltaichi.VoronoiGrid(EXTENT, resolution, labelling=labelling, warm_start=False)
+            key = f"{name}-{labelling}"
+            if what == "labels":
+                results[key] = grid.label(p)
+            else:
+                for rule in ("subpixel", "midpoint"):
+                    cells = grid.integrate(p, MEAN, COV, *RATES, quadrature=rule)
+                    results[f"{key}-{rule}-labels"] = cells.labels
+                    for field in ("mass", "coverage", "coverage_rate"):
+                        results[f"{key}-{rule}-{field}"] = getattr(cells, field)
+    np.savez(out, **results)
+
+
+if __name__ == "__main__":
+    main(*sys.argv[1:])
