@@ -20,6 +20,8 @@ from . import devices
 
 ARCHS = ("cpu", "cuda", "vulkan", "metal", "auto")
 PRECISIONS = ("f64", "f32")
+#: Invocations per workgroup on a software Vulkan device (see _try_init).
+SOFTWARE_VULKAN_BLOCK_DIM = 8
 #: GPU backends tried by ``arch="auto"``, in this order, before the CPU.
 AUTO_ORDER = ("cuda", "vulkan", "metal")
 
@@ -160,14 +162,29 @@ def _try_init(ti, arch_name: str, precision: str, threads: int | None = None) ->
         # obstacles' runs bit for bit the same, the pooled and block loops' sums equal to rounding (positions
         # 1e-11 to 6e-9 apart after 12 steps of 300 and 1200 agents). The offline cache keys on the setting.
         extra["cfg_optimization"] = False
-        # Taichi's offline cache does not key its kernels on that setting, so kernels compiled without it would
-        # be loaded again: they get a directory of their own (unless the user chose the cache's place: a cache
-        # shared there with code compiled with the pass on can hand back such kernels, slower but correct)
+        # Taichi's offline cache does not key its kernels on make_cpu_multithreading_loop, so kernels compiled
+        # without it would be loaded again: they get a directory of their own (unless the user chose the cache's
+        # place: a cache shared there with code compiled with the pass on can hand back such kernels, slower but
+        # correct)
         if not os.environ.get("TI_OFFLINE_CACHE_FILE_PATH"):
             from taichi.lang import impl
 
             extra["offline_cache_file_path"] = os.path.join(impl.default_cfg().offline_cache_file_path,
                                                             "kltaichi-pooled-loops")
+    if arch_name == "vulkan":
+        device = devices.vulkan_device_in_use(devices.vulkan_devices())
+        if device is not None and devices.is_software(device):
+            # lavapipe (Mesa 22.3) runs a workgroup of more than 8 invocations wrongly when some of them are
+            # inactive (past the loop's end, or off in a branch) and a loop inside holds an atomic: the loops of
+            # the active ones stop early. A kernel counting atomically inside a row loop, one row per invocation,
+            # got 0 of 64 rows right with 128 invocations per workgroup, 256 of 300, 96 of 100 with 16; all with 8
+            # or 4 (also with lavapipe's vectors 128 bits wide). The reductions lost 13-100% of the mass.
+            extra["default_gpu_block_dim"] = SOFTWARE_VULKAN_BLOCK_DIM
+            if not os.environ.get("TI_OFFLINE_CACHE_FILE_PATH"):  # kernels of their own (see above)
+                from taichi.lang import impl
+
+                extra["offline_cache_file_path"] = os.path.join(impl.default_cfg().offline_cache_file_path,
+                                                                f"kltaichi-vulkan-block-{SOFTWARE_VULKAN_BLOCK_DIM}")
     try:
         with contextlib.redirect_stdout(io.StringIO()):  # Taichi prints its own banner; we report the arch
             ti.init(arch=target, default_fp=real, default_ip=ti.i32, enable_fallback=False,

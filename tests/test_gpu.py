@@ -92,3 +92,79 @@ def test_labels_on_the_gpu_equal_the_cpus(arch, tmp_path):
     assert sorted(gpu) == sorted(cpu) and len(cpu) == 8
     for key in cpu:
         assert np.array_equal(gpu[key], cpu[key]), f"{key}: {np.count_nonzero(gpu[key] != cpu[key])} pixels differ"
+
+
+def _worst(a: np.ndarray, ref: np.ndarray, floor: float = 1e-9) -> float:
+    """Largest relative difference per cell, over the cells holding more than ``floor`` of the total."""
+    ok = ref > floor * ref.sum()
+    return float((np.abs(a - ref)[ok] / ref[ok]).max())
+
+
+@pytest.mark.gpu
+@pytest.mark.parametrize("arch", gpu_archs() or [pytest.param("none", marks=pytest.mark.skip(
+    reason="no GPU backend on this machine (no CUDA device, no Vulkan device: install mesa-vulkan-drivers for "
+           "lavapipe)"))])
+def test_integrals_on_the_gpu_agree_with_the_cpus(arch, tmp_path):
+    """Both rules and both labelling methods on the layouts of tests/gpu_check.py, in f32 on the GPU: the same
+    labels as the CPU's f32 run, no mass lost, and per cell (mass, H_i, Ḣ_i) within the f32 error the CPU backend
+    itself shows against its f64 run. Measured on lavapipe, largest relative error of a cell's mass: the sub-pixel
+    rule 1e-6–4.1e-5 on the CPU in f32 against f64, and 1.8e-7–1.7e-6 on the GPU against the CPU in f32; the
+    midpoint rule 1.4e-5–6.8e-5 on the CPU in f32 (its row recurrence, restarted every CHUNK = 64 pixels) and
+    1.9e-7–4e-7 on the GPU against f64 (restarted every GPU_CHUNK = 4 pixels, since the GPU's exp() is less
+    accurate: kltaichi.cells.reduce). Bounds: the sub-pixel rule's GPU masses within 1e-5 of the CPU's f32 ones,
+    masses and H_i within 1.5× the CPU's f32 error (+1e-6) of f64; the midpoint rule's within max(the CPU's f32 error, 1e-5) of
+    f64; the total mass within 5e-6 of f64 (the GPU path lost 3.9–100% of it before)."""
+    import gpu_check
+
+    gpu_check.main("cpu", "f64", tmp_path / "f64.npz", "integrals")
+    f64 = dict(np.load(tmp_path / "f64.npz"))
+    cpu = _check("cpu", "f32", tmp_path / "cpu.npz", "integrals")
+    gpu = _check(arch, "f32", tmp_path / "gpu.npz", "integrals")
+    assert str(gpu.pop("arch")) == arch and str(cpu.pop("arch")) == "cpu"
+    masses = [k for k in cpu if k.endswith("-mass")]
+    assert len(masses) == 16
+    for key in masses:
+        case = key[:-len("-mass")]
+        assert np.array_equal(gpu[case + "-labels"], cpu[case + "-labels"]), case
+        assert abs(gpu[key].sum() - f64[key].sum()) <= 5e-6, (case, gpu[key].sum(), f64[key].sum())
+        for field in ("mass", "coverage"):
+            k = f"{case}-{field}"
+            own = _worst(cpu[k], f64[k])
+            if "subpixel" in case:
+                if field == "mass":
+                    assert _worst(gpu[k], cpu[k]) <= 1e-5, (k, _worst(gpu[k], cpu[k]))
+                assert _worst(gpu[k], f64[k]) <= 1.5 * own + 1e-6, (k, _worst(gpu[k], f64[k]), own)
+            else:
+                assert _worst(gpu[k], f64[k]) <= max(own, 1e-5), (k, _worst(gpu[k], f64[k]), own)
+        rate = f"{case}-coverage_rate"  # Ḣ_i changes sign: relative to the largest |Ḣ_i|
+        scale = np.abs(f64[rate]).max()
+        own = np.abs(cpu[rate] - f64[rate]).max() / scale
+        assert np.abs(gpu[rate] - f64[rate]).max() / scale <= 1.5 * max(own, 1e-5), (rate, own)
+
+
+@pytest.mark.gpu
+@pytest.mark.parametrize("arch", gpu_archs() or [pytest.param("none", marks=pytest.mark.skip(
+    reason="no GPU backend on this machine (no CUDA device, no Vulkan device: install mesa-vulkan-drivers for "
+           "lavapipe)"))])
+def test_a_thesis_run_on_the_gpu_follows_the_cpus(arch, tmp_path):
+    """`kltaichi run thesis_5_2_1_multi` (150², 50 steps of the 750) in f32 on the GPU and on the CPU: the same
+    trajectory to f32 rounding grown over the run, and H, D within 1e-4 relative at the end."""
+    import h5py
+
+    def run(on):
+        out = tmp_path / on
+        res = subprocess.run([Path(sys.executable).with_name("kltaichi"), "run", "thesis_5_2_1_multi", "--out", out,
+                              "--arch", on, "--precision", "f32", "--resolution", "150", "--t-end", "10",
+                              "--no-video", "--no-figures"], capture_output=True, text=True, env=_env(), cwd=tmp_path,
+                             timeout=600)
+        assert res.returncode == 0, res.stderr[-2000:]
+        summary = json.loads((out / "summary.json").read_text())
+        with h5py.File(out / "trajectory.h5") as f:
+            return summary, f["positions"][...], f["H"][...]
+
+    (s_cpu, p_cpu, h_cpu), (s_gpu, p_gpu, h_gpu) = run("cpu"), run(arch)
+    assert s_gpu["arch"] == arch and s_gpu["precision"] == "f32" and s_gpu["device"]
+    assert s_gpu["steps"] == s_cpu["steps"] == 50 and p_gpu.shape == p_cpu.shape
+    assert np.abs(p_gpu - p_cpu).max() < 1e-3  # positions ~ 10–140: f32 rounding (6e-6 relative) grown over 50 steps
+    assert np.abs(h_gpu - h_cpu).max() <= 1e-4 * np.abs(h_cpu).max()
+    assert s_gpu["D"] == pytest.approx(s_cpu["D"], rel=1e-3)

@@ -12,6 +12,8 @@ import numpy as np
 PARTIAL_SLOTS = 1 << 21
 #: Pixels between exact exp() restarts of the row recurrence for φ_d.
 CHUNK = 64
+#: The same on a GPU backend (see the midpoint rule in kltaichi.cells.reduce).
+GPU_CHUNK = 4
 #: Largest value of the kernels' float type ("no value yet"): kept in step with ``big`` in kernel_types.
 _BIG = {np.float64: 1e300, np.float32: 1e38}
 #: Length of one Gaussian's parameter block (see gaussian_parameters).

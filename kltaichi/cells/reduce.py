@@ -19,7 +19,7 @@ float atomics are involved, so the output is bit-identical for a fixed input, wh
 import numpy as np
 
 from .. import backend
-from .common import CHUNK, COMPONENTS, IMAGE, TARGET_PARAMETERS, TEXTURE, kernel_types
+from .common import CHUNK, COMPONENTS, GPU_CHUNK, IMAGE, TARGET_PARAMETERS, TEXTURE, kernel_types
 
 #: Longest rival list kept per agent (see rival_lists_body); a cell with more rivals (a large cell among many
 #: agents, e.g. an outer cell of a cluster) has its pixels searched on the bucket grid instead.
@@ -200,6 +200,11 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
     # over the n cells (rival lists, combining the blocks) are parallel (one thread per cell on a GPU) or serial, by
     # kernel variant (see make_integrals and choice.reduction_variant).
     BLOCK_DIM = 1 if backend.current().arch == "cpu" else None
+    # the midpoint rule's row recurrence restarts from exp() every RESTART pixels: CHUNK on the CPU, where exp() is
+    # correctly rounded; GPU_CHUNK on a GPU, whose exp() may be off by 3 + 2|x| ulp (SPIR-V's bound; lavapipe's
+    # f32 exp() measured up to 32 ulp at x ∈ [−40, −20], biased by +1e-7 to +5e-7 relative), which the recurrence
+    # would carry over CHUNK pixels (the midpoint sums measured 3.5e-5 below the CPU's in f32)
+    RESTART = CHUNK if backend.current().arch == "cpu" else GPU_CHUNK
     t = kernel_types(real)
     ti, ivec, rvec, big, tiny, dist2, bucket_span = t.ti, t.ivec, t.rvec, t.big, t.tiny, t.dist2, t.bucket_span
     column_range = t.column_range
@@ -303,7 +308,7 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
                         phi *= area
                         chunk_left = 1
                     elif chunk_left == 0 or phi < tiny:  # tiny: restart at every pixel in the far tail,
-                        chunk_left = CHUNK             # where φ may underflow and the ratio overflow
+                        chunk_left = RESTART           # where φ may underflow and the ratio overflow
                         e0 = ex * (ixx * ex + 2.0 * ixy * ey) + iyy * ey * ey
                         phi = coef * area * ti.exp(-0.5 * e0)  # eq. 4.7, times the pixel area
                         # exponent difference to the next pixel: −ixx ex h − ½ ixx h² − ixy ey h
