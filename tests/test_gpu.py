@@ -112,8 +112,8 @@ def test_integrals_on_the_gpu_agree_with_the_cpus(arch, tmp_path):
     midpoint rule 1.4e-5–6.8e-5 on the CPU in f32 (its row recurrence, restarted every CHUNK = 64 pixels) and
     1.9e-7–4e-7 on the GPU against f64 (restarted every GPU_CHUNK = 4 pixels, since the GPU's exp() is less
     accurate: kltaichi.cells.reduce). Bounds: the sub-pixel rule's GPU masses within 1e-5 of the CPU's f32 ones,
-    masses and H_i within 1.5× the CPU's f32 error (+1e-6) of f64; the midpoint rule's within max(the CPU's f32 error, 1e-5) of
-    f64; the total mass within 5e-6 of f64 (the GPU path lost 3.9–100% of it before)."""
+    masses and H_i within 1.5× the CPU's f32 error (+1e-6) of f64; the midpoint rule's within max(the CPU's f32
+    error, 1e-5) of f64; the total mass within 5e-6 of f64 (the GPU path lost 3.9–100% of it before)."""
     import gpu_check
 
     gpu_check.main("cpu", "f64", tmp_path / "f64.npz", "integrals")
