@@ -192,7 +192,31 @@ def _try_init(ti, arch_name: str, precision: str, threads: int | None = None) ->
     except Exception:  # noqa: BLE001 - Taichi raises assorted errors for a missing backend
         return None
     used = _arch_name(ti.lang.impl.current_cfg().arch)
+    if used == "vulkan" and precision == "f64" and not _vulkan_f64_works(ti):
+        raise BackendError(VULKAN_F64)
     return used if (arch_name == "cpu" or used == arch_name) else None
+
+
+def _vulkan_f64_works(ti) -> bool:
+    """Whether this Vulkan device runs what the f64 kernels need: 64-bit floats, 64-bit integers and their
+    atomics (the labelling's seeding keys), and the bit casts of kltaichi.cells.common's exp64 (a tiny kernel,
+    run once)."""
+    def probe(keys, out):
+        for i in range(2):
+            x = ti.cast(i, ti.f64) * 0.5 + 1.0
+            ti.atomic_min(keys[0], ti.bit_cast(x, ti.i64))
+            out[i] = x * ti.bit_cast(ti.cast(1023 + i, ti.i64) << 52, ti.f64)
+
+    # (this module's annotations are strings, which Taichi does not evaluate)
+    probe.__annotations__ = {"keys": ti.types.ndarray(dtype=ti.i64, ndim=1),
+                             "out": ti.types.ndarray(dtype=ti.f64, ndim=1)}
+    try:
+        keys, out = np.array([1 << 62], dtype=np.int64), np.zeros(2)
+        ti.kernel(probe)(keys, out)
+        ti.sync()
+        return bool(keys[0] == np.float64(1.0).view(np.int64) and out[0] == 1.0 and out[1] == 3.0)
+    except Exception:  # noqa: BLE001 - Taichi raises assorted errors for an unsupported feature
+        return False
 
 
 def init(arch: str = "cpu", precision: str = "f64", threads: int | None = None) -> str:
@@ -200,19 +224,17 @@ def init(arch: str = "cpu", precision: str = "f64", threads: int | None = None) 
 
     ``arch`` is one of ``"cpu"``, ``"cuda"``, ``"vulkan"``, ``"metal"`` or ``"auto"`` (GPU backends in
     the order :data:`AUTO_ORDER`, then the CPU; Vulkan only on a device that is not a software renderer, see
-    :func:`auto_candidates`). ``precision`` is ``"f64"`` (default) or ``"f32"``; f64 on Vulkan is refused
-    (:data:`VULKAN_F64`), and ``"auto"`` drops to f32 on a GPU backend that has no f64 (Metal). Calling it again
-    with the same request returns the arch in use; a different request after engines exist is refused, because a
-    second ``ti.init`` invalidates every field allocated before it. ``threads`` caps the CPU backend's
-    threads (default: one per core), for several runs side by side (a sweep's workers).
+    :func:`auto_candidates`). ``precision`` is ``"f64"`` (default) or ``"f32"``; f64 is refused on a Vulkan
+    device that cannot run it (:data:`VULKAN_F64`), and ``"auto"`` drops to f32 on a GPU backend that has no f64
+    (Metal). Calling it again with the same request returns the arch in use; a different request after engines exist
+    is refused, because a second ``ti.init`` invalidates every field allocated before it. ``threads`` caps the CPU
+    backend's threads (default: one per core), for several runs side by side (a sweep's workers).
     """
     global _current
     if arch not in ARCHS:
         raise BackendError(f"arch {arch!r} is not one of {', '.join(ARCHS)}")
     if precision not in PRECISIONS:
         raise BackendError(f"precision {precision!r} is not one of {', '.join(PRECISIONS)}")
-    if arch == "vulkan" and precision == "f64":
-        raise BackendError(VULKAN_F64)
     if _current is not None:
         if arch in ("auto", _current.arch) and precision == _current.precision:
             return _current.arch
@@ -227,16 +249,20 @@ def init(arch: str = "cpu", precision: str = "f64", threads: int | None = None) 
     candidates = auto_candidates(precision, devices.vulkan_devices()) if arch == "auto" else (arch,)
     for name in candidates:
         prec = "f32" if (arch == "auto" and name == "metal") else precision
-        used = _try_init(ti, name, prec, threads)
+        try:
+            used = _try_init(ti, name, prec, threads)
+        except BackendError:
+            if arch != "auto":
+                raise
+            continue
         if used is not None:
             _current = Backend(arch=used, precision=prec, device=_device_name(used))
             return used
     raise BackendError(f"the Taichi backend {arch!r} is not available on this machine; use arch='cpu' or 'auto'")
 
 
-#: Why f64 is refused on Vulkan, and what to use instead.
-VULKAN_F64_REASON = ("Taichi 1.7's SPIR-V code has no 64-bit exp, log or pow, so the integration kernels do not "
-                     "compile")
+#: Why f64 is refused on a Vulkan device, and what to use instead.
+VULKAN_F64_REASON = "this Vulkan device does not run 64-bit floats, 64-bit integers or their atomics"
 VULKAN_F64 = (f"precision 'f64' on vulkan: {VULKAN_F64_REASON}; use precision 'f32' on vulkan, or arch 'cpu' or "
               f"'cuda'")
 
@@ -244,11 +270,12 @@ VULKAN_F64 = (f"precision 'f64' on vulkan: {VULKAN_F64_REASON}; use precision 'f
 def auto_candidates(precision: str, vulkan: tuple) -> tuple[str, ...]:
     """The backends ``arch="auto"`` tries, in order: those of :data:`AUTO_ORDER` that can run, then the CPU.
     Vulkan only where ``vulkan`` (:func:`kltaichi.devices.vulkan_devices`) holds a device that is not a
-    software renderer (:func:`kltaichi.devices.is_software`: lavapipe runs the kernels slower than the CPU backend)
-    and the precision is f32 (:data:`VULKAN_F64`). Naming ``arch="vulkan"`` uses whatever device there is."""
+    software renderer (:func:`kltaichi.devices.is_software`: lavapipe runs the kernels slower than the CPU
+    backend); in f64 only if the device runs f64 (:func:`_vulkan_f64_works`, tried by :func:`init`). Naming
+    ``arch="vulkan"`` uses whatever device there is."""
     out = []
     for name in AUTO_ORDER:
-        if name == "vulkan" and (precision == "f64" or not any(not devices.is_software(d) for d in vulkan)):
+        if name == "vulkan" and not any(not devices.is_software(d) for d in vulkan):
             continue
         out.append(name)
     return (*out, "cpu")

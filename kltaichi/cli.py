@@ -69,7 +69,7 @@ def build_parser() -> argparse.ArgumentParser:
                      help="Taichi backend (default cpu; auto = CUDA, else a Vulkan GPU (software renderers such as "
                           "lavapipe are passed over), else cpu; summary.json names the device)")
     run.add_argument("--precision", default="f64", choices=["f64", "f32"],
-                     help="floating-point precision of the kernels (default f64; vulkan runs f32 only)")
+                     help="floating-point precision of the kernels (default f64; f32 on a GPU without 64-bit floats)")
     run.add_argument("--resolution", type=_int_at_least(2, "pixels"), metavar="N",
                      help="grid pixels along x, overriding workspace.resolution (pixel side = width/N length units)")
     run.add_argument("--quadrature", choices=["subpixel", "midpoint"],

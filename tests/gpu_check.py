@@ -1,10 +1,11 @@
 """One backend's results on fixed layouts, for the GPU tests (tests/test_gpu.py): run in a process of its own,
 since Taichi initialises once per process.
 
-    python tests/gpu_check.py ARCH PRECISION OUT.npz [labels|integrals]
+    python tests/gpu_check.py ARCH PRECISION OUT.npz [labels|integrals|exp64] [brute]
 
-Writes, for each layout of :data:`LAYOUTS` and labelling method, the label image (``labels``) or the label image
-and the per-cell integrals of both quadrature rules (``integrals``).
+Writes, for each layout of :func:`layouts` and labelling method (only the row sweep with ``brute``), the label
+image (``labels``) or the label image and the per-cell integrals of both quadrature rules (``integrals``); or
+(``exp64``, f64) the kernels' exp64 at :func:`exp_points`.
 """
 
 from __future__ import annotations
@@ -27,13 +28,30 @@ def layouts() -> dict:
             "clustered": (np.clip(rng.normal(75, 6, (200, 2)), 1, 149), 256), "ties": (ties, 120)}
 
 
-def main(arch: str, precision: str, out: str, what: str = "labels") -> None:
+def exp_points() -> np.ndarray:
+    """Where exp64 is checked: a fine grid over the whole f64 range (results from 2⁻¹⁰⁷⁵ to the largest finite
+    value), random points where the engine evaluates it (the Gaussian's exponents), and special points."""
+    rng = np.random.default_rng(0)
+    return np.concatenate([np.linspace(-745.0, 709.7, 100001), rng.uniform(-60.0, 1.0, 100000),
+                           [0.0, -0.0, 1.0, -1.0, 1e-300, -1e-300, 0.5 * np.log(2.0), -0.5 * np.log(2.0), 709.78]])
+
+
+def main(arch: str, precision: str, out: str, what: str = "labels", methods: str = "brute,jfa") -> None:
     import kltaichi
 
     used = kltaichi.init(arch, precision)
     results = {"arch": np.array(used)}
+    if what == "exp64":
+        from kltaichi import backend
+        from kltaichi.cells.reduce import reduction_kernels
+
+        z = exp_points()
+        values = np.zeros_like(z)
+        reduction_kernels(backend.current().real, image=False, obstacles=False)["exp64_values"](z, values)
+        np.savez(out, arch=results["arch"], z=z, exp=values)
+        return
     for name, (p, resolution) in layouts().items():
-        for labelling in ("brute", "jfa"):
+        for labelling in methods.split(","):
             grid = kltaichi.VoronoiGrid(EXTENT, resolution, labelling=labelling, warm_start=False)
             key = f"{name}-{labelling}"
             if what == "labels":

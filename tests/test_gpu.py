@@ -38,11 +38,15 @@ def gpu_archs() -> list[str]:
             if here]
 
 
+GPU_ARCHS = gpu_archs() or [pytest.param("none", marks=pytest.mark.skip(
+    reason="no GPU backend on this machine (no CUDA device, no Vulkan device: install mesa-vulkan-drivers for "
+           "lavapipe)"))]
+
 def test_auto_passes_over_software_vulkan_devices():
     assert backend.auto_candidates("f32", (LLVMPIPE,)) == ("cuda", "metal", "cpu")
     assert backend.auto_candidates("f32", ()) == ("cuda", "metal", "cpu")
     assert backend.auto_candidates("f32", (LLVMPIPE, DISCRETE)) == ("cuda", "vulkan", "metal", "cpu")
-    assert backend.auto_candidates("f64", (DISCRETE,)) == ("cuda", "metal", "cpu")  # Vulkan runs f32 only
+    assert backend.auto_candidates("f64", (DISCRETE,)) == ("cuda", "vulkan", "metal", "cpu")  # if it runs f64
     assert devices.is_software(LLVMPIPE) and not devices.is_software(DISCRETE)
     assert devices.is_software({"name": "SwiftShader Device (Subzero)", "type": "other"})
     assert devices.is_software({"name": "Some GPU", "type": "cpu"})
@@ -50,14 +54,24 @@ def test_auto_passes_over_software_vulkan_devices():
     assert devices.vulkan_device_in_use([LLVMPIPE]) == LLVMPIPE and devices.vulkan_device_in_use([]) is None
 
 
-def test_vulkan_f64_is_refused_in_one_line(tmp_path):
-    with pytest.raises(backend.BackendError) as err:
-        backend.init("vulkan", "f64")
-    assert str(err.value) == backend.VULKAN_F64 and "'f32'" in str(err.value) and "\n" not in str(err.value)
+def test_f64_on_a_vulkan_device_without_it_is_refused_in_one_line(tmp_path, monkeypatch):
+    """Where the device cannot run the f64 kernels (backend._vulkan_f64_works: a probe kernel), init refuses in
+    one line naming f32 and the other archs, and `kltaichi run --arch vulkan` exits 2 with one line."""
+    assert "'f32'" in backend.VULKAN_F64 and "'cpu'" in backend.VULKAN_F64 and "\n" not in backend.VULKAN_F64
+
+    def refuse(arch="cpu", precision="f64", threads=None):
+        raise backend.BackendError(backend.VULKAN_F64)
+
+    monkeypatch.setattr(backend, "init", refuse)
     res = cli("run", "thesis_5_2_1_multi", "--out", tmp_path / "run", "--arch", "vulkan", "--t-end", "1")
     assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1
     assert "--arch vulkan --precision f64" in res.stderr and "--precision f32" in res.stderr
     assert not (tmp_path / "run").exists()
+    if devices.vulkan_devices():  # the real refusal, with the probe failing, in a process of its own
+        code = ("import kltaichi.backend as b\nb._vulkan_f64_works = lambda ti: False\ntry:\n    b.init('vulkan', "
+                "'f64')\nexcept b.BackendError as e:\n    print(e)\nelse:\n    print('initialised')")
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=_env(), check=True)
+        assert out.stdout.strip() == backend.VULKAN_F64
 
 
 @pytest.mark.skipif(not LAVAPIPE.exists(), reason="no lavapipe (Debian's mesa-vulkan-drivers) on this machine")
@@ -72,17 +86,15 @@ def test_lavapipe_is_listed_and_auto_takes_the_cpu_over_it():
     assert out.split()[0] == expected and out.split(maxsplit=1)[1].strip() == backend._device_name(expected)
 
 
-def _check(arch: str, precision: str, path: Path, what: str) -> dict:
-    res = subprocess.run([sys.executable, ROOT / "tests" / "gpu_check.py", arch, precision, path, what],
+def _check(arch: str, precision: str, path: Path, what: str, *more: str) -> dict:
+    res = subprocess.run([sys.executable, ROOT / "tests" / "gpu_check.py", arch, precision, path, what, *more],
                          capture_output=True, text=True, env=_env(), timeout=600)
     assert res.returncode == 0, res.stderr[-2000:]
     return dict(np.load(path))
 
 
 @pytest.mark.gpu
-@pytest.mark.parametrize("arch", gpu_archs() or [pytest.param("none", marks=pytest.mark.skip(
-    reason="no GPU backend on this machine (no CUDA device, no Vulkan device: install mesa-vulkan-drivers for "
-           "lavapipe)"))])
+@pytest.mark.parametrize("arch", GPU_ARCHS)
 def test_labels_on_the_gpu_equal_the_cpus(arch, tmp_path):
     """Both labelling methods on few, many and clustered agents and on exact ties (tests/gpu_check.py): the label
     images equal the CPU backend's in the same precision (f32, which every GPU backend runs), pixel for pixel."""
@@ -101,9 +113,7 @@ def _worst(a: np.ndarray, ref: np.ndarray, floor: float = 1e-9) -> float:
 
 
 @pytest.mark.gpu
-@pytest.mark.parametrize("arch", gpu_archs() or [pytest.param("none", marks=pytest.mark.skip(
-    reason="no GPU backend on this machine (no CUDA device, no Vulkan device: install mesa-vulkan-drivers for "
-           "lavapipe)"))])
+@pytest.mark.parametrize("arch", GPU_ARCHS)
 def test_integrals_on_the_gpu_agree_with_the_cpus(arch, tmp_path):
     """Both rules and both labelling methods on the layouts of tests/gpu_check.py, in f32 on the GPU: the same
     labels as the CPU's f32 run, no mass lost, and per cell (mass, H_i, Ḣ_i) within the f32 error the CPU backend
@@ -143,9 +153,7 @@ def test_integrals_on_the_gpu_agree_with_the_cpus(arch, tmp_path):
 
 
 @pytest.mark.gpu
-@pytest.mark.parametrize("arch", gpu_archs() or [pytest.param("none", marks=pytest.mark.skip(
-    reason="no GPU backend on this machine (no CUDA device, no Vulkan device: install mesa-vulkan-drivers for "
-           "lavapipe)"))])
+@pytest.mark.parametrize("arch", GPU_ARCHS)
 def test_a_thesis_run_on_the_gpu_follows_the_cpus(arch, tmp_path):
     """`kltaichi run thesis_5_2_1_multi` (150², 50 steps of the 750) in f32 on the GPU and on the CPU: the same
     trajectory to f32 rounding grown over the run, and H, D within 1e-4 relative at the end."""
@@ -168,3 +176,49 @@ def test_a_thesis_run_on_the_gpu_follows_the_cpus(arch, tmp_path):
     assert np.abs(p_gpu - p_cpu).max() < 1e-3  # positions ~ 10–140: f32 rounding (6e-6 relative) grown over 50 steps
     assert np.abs(h_gpu - h_cpu).max() <= 1e-4 * np.abs(h_cpu).max()
     assert s_gpu["D"] == pytest.approx(s_cpu["D"], rel=1e-3)
+
+
+
+@pytest.mark.gpu
+@pytest.mark.parametrize("arch", GPU_ARCHS)
+def test_f64_on_the_gpu_agrees_with_the_cpu_to_rounding(arch, tmp_path):
+    """f64 on the GPU (on Vulkan with kltaichi.cells.common's exp64 in place of the 32-bit-only exp()): the row
+    sweep's labels and both rules' cells against the CPU backend's f64 run. Measured on lavapipe: masses within
+    4.8e-14 relative, H_i within 8e-14 but for one cell of the clustered layout (1.8e-12), Ḣ_i within 4e-13 of
+    the largest |Ḣ_i|: the order of the sums and exp64's 1-ulp errors. Bounds 1e-12, 5e-12 and 1e-12."""
+    import gpu_check
+
+    gpu_check.main("cpu", "f64", tmp_path / "cpu.npz", "integrals", "brute")
+    cpu = dict(np.load(tmp_path / "cpu.npz"))
+    gpu = _check(arch, "f64", tmp_path / "gpu.npz", "integrals", "brute")
+    assert str(gpu.pop("arch")) == arch and str(cpu.pop("arch")) == "cpu" and sorted(gpu) == sorted(cpu)
+    for key in cpu:
+        if key.endswith("-labels"):
+            assert np.array_equal(gpu[key], cpu[key]), key
+        elif key.endswith("-coverage_rate"):
+            assert np.abs(gpu[key] - cpu[key]).max() <= 1e-12 * np.abs(cpu[key]).max(), key
+        else:
+            assert _worst(gpu[key], cpu[key]) <= (1e-12 if key.endswith("-mass") else 5e-12), (key, _worst(gpu[key],
+                                                                                                          cpu[key]))
+
+
+@pytest.mark.gpu
+@pytest.mark.parametrize("arch", [a for a in GPU_ARCHS if a == "vulkan"] or [pytest.param(
+    "none", marks=pytest.mark.skip(reason="no Vulkan device on this machine (install mesa-vulkan-drivers for "
+                                          "lavapipe)"))])
+def test_exp64_on_vulkan_is_within_one_ulp_of_numpy(arch, tmp_path):
+    """kltaichi.cells.common's exp64 on the device, against NumPy's exp (correctly rounded to within 1 ulp):
+    every normal result within 1 ulp (measured: 1), counted as the distance of the two doubles' bit patterns.
+    Results below 2⁻¹⁰²² come back 0 on lavapipe, which does not keep f64 subnormals
+    (shaderDenormPreserveFloat64 false); the engine never needs them (φ_d is restarted from exp() below 1e-280)."""
+    import gpu_check
+
+    gpu = _check(arch, "f64", tmp_path / "exp.npz", "exp64")
+    z, values = gpu["z"], gpu["exp"]
+    assert np.array_equal(z, gpu_check.exp_points())
+    ref = np.exp(z)
+    normal = ref >= np.finfo(np.float64).tiny
+    assert normal.sum() > 190000
+    ulps = np.abs(values[normal].view(np.int64) - ref[normal].view(np.int64))
+    assert ulps.max() <= 1, (ulps.max(), z[normal][np.argmax(ulps)])
+    assert np.all(values[~normal] <= ref[~normal] + 5e-324) and np.all(values >= 0)

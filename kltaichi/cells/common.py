@@ -8,6 +8,8 @@ from types import SimpleNamespace
 
 import numpy as np
 
+from .. import backend
+
 #: Upper bound on blocks × agents partial-sum slots (memory: 5 reals + 1 int per slot).
 PARTIAL_SLOTS = 1 << 21
 #: Pixels between exact exp() restarts of the row recurrence for φ_d.
@@ -130,6 +132,10 @@ def target_vector(density) -> np.ndarray:
 
 
 _TYPES: dict = {}
+#: ln 2 in two parts (fdlibm's): the first has 32 significant bits, so k·EXP_LN2_HI is exact for |k| < 2²¹.
+EXP_LN2_HI, EXP_LN2_LO = 6.93147180369123816490e-01, 1.90821492927058770002e-10
+#: 1/d!, d = 0..13: e^r's Taylor coefficients.
+EXP_TAYLOR = tuple(1.0 / math.factorial(d) for d in range(14))
 
 
 def kernel_types(real) -> SimpleNamespace:
@@ -187,8 +193,35 @@ def kernel_types(real) -> SimpleNamespace:
         i1 = ti.cast(ti.max(ti.min(ti.floor((hi_v - lo) / side), count - 1.0), -1.0), ti.i32)
         return i0, i1
 
+    @ti.func
+    def exp64(x: real) -> real:
+        """exp(x) in f64 from additions, multiplications and the exponent's bits, for a backend with no 64-bit
+        exp() (Vulkan: SPIR-V's GLSL.std.450 Exp is 32-bit only). x = k ln 2 + r with k = round(x / ln 2) and
+        |r| ≤ ½ ln 2, r from ln 2 in two parts (Cody and Waite; k·LN2_HI is exact for |k| < 2²¹); e^r by its
+        Taylor polynomial to r¹³ (remainder below 4e-18 relative) in Horner's form; times 2^k by adding k to its
+        exponent bits, or for a result below 2⁻¹⁰⁰⁰ by two powers of two, so that it comes out subnormal as NumPy's
+        does. 0 below −745.2, and the largest
+        finite value's neighbourhood clamped at 709.78. Measured against NumPy: see tests/test_cells.py."""
+        v = real(0.0)
+        if x > -745.2:
+            xc = ti.min(x, 709.78)
+            k = ti.round(xc * 1.4426950408889634)
+            r = (xc - k * EXP_LN2_HI) - k * EXP_LN2_LO
+            p = real(EXP_TAYLOR[13])
+            for d in ti.static(range(12, -1, -1)):
+                p = p * r + EXP_TAYLOR[d]
+            ki = ti.cast(k, ti.i64)
+            if ki >= -1000:  # k added to p's exponent bits: exact, and no intermediate overflows
+                v = ti.bit_cast(ti.bit_cast(p, ti.i64) + (ki << 52), ti.f64)
+            else:  # a subnormal result: two normal powers of two, one rounding
+                k1 = ki // 2
+                v = p * ti.bit_cast((k1 + 1023) << 52, ti.f64) * ti.bit_cast((ki - k1 + 1023) << 52, ti.f64)
+        return v
+
+    native_exp = real != ti.f64 or backend.current().arch != "vulkan"
     types = SimpleNamespace(ti=ti, real=real, ivec=ivec, rvec=rvec, kvec=kvec, key_t=key_t, key_empty=key_empty,
                             big=big, tiny=tiny, dist2=dist2, seed_pixel=seed_pixel, bucket_of=bucket_of,
-                            bucket_span=bucket_span, column_range=column_range)
+                            bucket_span=bucket_span, column_range=column_range, exp64=exp64,
+                            exp=ti.exp if native_exp else exp64)
     _TYPES[real] = types
     return types

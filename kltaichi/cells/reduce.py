@@ -208,6 +208,7 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
     t = kernel_types(real)
     ti, ivec, rvec, big, tiny, dist2, bucket_span = t.ti, t.ivec, t.rvec, t.big, t.tiny, t.dist2, t.bucket_span
     column_range = t.column_range
+    exp = t.exp  # Taichi's exp(), or in f64 on Vulkan kernel_types' exp64
     # how much nearer than p_c (relative, in squared distance) a bucket must lie wholly to be skipped by the
     # annulus search (annulus_columns): above the rounding of the buckets' corners and of the distances
     annulus_margin = 1e-9 if real == ti.f64 else 1e-4
@@ -277,7 +278,7 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
         mx, my, ixx, ixy, iyy, coef = g[o + 0], g[o + 1], g[o + 2], g[o + 3], g[o + 4], g[o + 5]
         vx, vy, sxx, sxy, syy, tr = g[o + 6], g[o + 7], g[o + 8], g[o + 9], g[o + 10], g[o + 11]
         area = h * h
-        ratio_step = ti.exp(-ixx * h * h)
+        ratio_step = exp(-ixx * h * h)
         # CPU threads take one block at a time (see subpixel_integrals); ``serial``: all in the launching thread
         ti.loop_config(block_dim=BLOCK_DIM, serialize=serial)
         for b in range(nblocks):
@@ -310,9 +311,9 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
                     elif chunk_left == 0 or phi < tiny:  # tiny: restart at every pixel in the far tail,
                         chunk_left = RESTART           # where φ may underflow and the ratio overflow
                         e0 = ex * (ixx * ex + 2.0 * ixy * ey) + iyy * ey * ey
-                        phi = coef * area * ti.exp(-0.5 * e0)  # eq. 4.7, times the pixel area
+                        phi = coef * area * exp(-0.5 * e0)  # eq. 4.7, times the pixel area
                         # exponent difference to the next pixel: −ixx ex h − ½ ixx h² − ixy ey h
-                        ratio = ti.exp(-ixx * ex * h - 0.5 * ixx * h * h - ixy * ey * h)
+                        ratio = exp(-ixx * ex * h - 0.5 * ixx * h * h - ixy * ey * h)
                     else:
                         phi *= ratio
                         ratio *= ratio_step
@@ -428,7 +429,7 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
         """φ_d(x, y) (eq. 4.7)."""
         ex = x - g[o + 0]
         ey = y - g[o + 1]
-        return g[o + 5] * ti.exp(-0.5 * (ex * (g[o + 2] * ex + 2.0 * g[o + 3] * ey) + g[o + 4] * ey * ey))
+        return g[o + 5] * exp(-0.5 * (ex * (g[o + 2] * ex + 2.0 * g[o + 3] * ey) + g[o + 4] * ey * ey))
 
     @ti.func
     def polygon_edge(raw: ti.template(), ax: real, ay: real, bx: real, by: real):
@@ -1523,6 +1524,15 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
             out[k] = erfcx(z[k])
 
     kernels["erfcx_values"] = erfcx_values
+
+    @ti.kernel
+    def exp64_values(z: rvec, out: rvec):
+        """kernel_types' :func:`exp64` at each z (for its accuracy test; f64 only)."""
+        for k in range(z.shape[0]):
+            out[k] = t.exp64(z[k])
+
+    if real == ti.f64:
+        kernels["exp64_values"] = exp64_values
     kernels = {name: backend.Launcher(k) for name, k in kernels.items()}
     _KERNELS[key] = kernels
     return kernels
