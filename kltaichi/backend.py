@@ -172,6 +172,9 @@ def _try_init(ti, arch_name: str, precision: str, threads: int | None = None) ->
             extra["offline_cache_file_path"] = os.path.join(impl.default_cfg().offline_cache_file_path,
                                                             "kltaichi-pooled-loops")
     if arch_name == "vulkan":
+        # the same control-flow-graph passes as on the CPU (above) dominate the Vulkan build too; the device's
+        # compiler optimises the SPIR-V either way
+        extra["cfg_optimization"] = False
         device = devices.vulkan_device_in_use(devices.vulkan_devices())
         if device is not None and devices.is_software(device):
             # lavapipe (Mesa 22.3) runs a workgroup of more than 8 invocations wrongly when some of them are

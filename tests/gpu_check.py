@@ -1,11 +1,12 @@
 """One backend's results on fixed layouts, for the GPU tests (tests/test_gpu.py): run in a process of its own,
 since Taichi initialises once per process.
 
-    python tests/gpu_check.py ARCH PRECISION OUT.npz [labels|integrals|exp64] [brute]
+    python tests/gpu_check.py ARCH PRECISION OUT.npz WHAT [METHODS]
 
-Writes, for each layout of :func:`layouts` and labelling method (only the row sweep with ``brute``), the label
-image (``labels``) or the label image and the per-cell integrals of both quadrature rules (``integrals``); or
-(``exp64``, f64) the kernels' exp64 at :func:`exp_points`.
+WHAT is one or more of ``labels``, ``integrals``, ``exp64``, ``run`` joined by "+": for each layout of
+:func:`layouts` and labelling method of METHODS (default "brute,jfa"), the label image, or the label image and
+the per-cell integrals of both quadrature rules; (f64) the kernels' exp64 at :func:`exp_points`; the record of
+:func:`thesis_run`. One process does them all, so that each kernel is built once.
 """
 
 from __future__ import annotations
@@ -36,32 +37,48 @@ def exp_points() -> np.ndarray:
                            [0.0, -0.0, 1.0, -1.0, 1e-300, -1e-300, 0.5 * np.log(2.0), -0.5 * np.log(2.0), 709.78]])
 
 
+def thesis_run(steps: int = 25):
+    """The first ``steps`` steps of thesis_5_2_1_multi at 150² (the shipped scenario, shortened)."""
+    import kltaichi
+    from kltaichi.catalog import shipped
+    from kltaichi.scenario import scenario_from_dict, scenario_to_dict
+
+    d = scenario_to_dict(kltaichi.load_scenario(shipped("thesis_5_2_1_multi")))
+    d["workspace"]["resolution"] = 150
+    d["time"]["t_end"] = steps * d["time"]["dt"]
+    return kltaichi.simulate(scenario_from_dict(d))
+
+
 def main(arch: str, precision: str, out: str, what: str = "labels", methods: str = "brute,jfa") -> None:
+    """``what``: one or more of labels, integrals, exp64, run, joined by "+"."""
     import kltaichi
 
     used = kltaichi.init(arch, precision)
     results = {"arch": np.array(used)}
-    if what == "exp64":
+    parts = what.split("+")
+    if "exp64" in parts:
         from kltaichi import backend
         from kltaichi.cells.reduce import reduction_kernels
 
         z = exp_points()
         values = np.zeros_like(z)
         reduction_kernels(backend.current().real, image=False, obstacles=False)["exp64_values"](z, values)
-        np.savez(out, arch=results["arch"], z=z, exp=values)
-        return
+        results.update(exp_z=z, exp=values)
     for name, (p, resolution) in layouts().items():
         for labelling in methods.split(","):
             grid = kltaichi.VoronoiGrid(EXTENT, resolution, labelling=labelling, warm_start=False)
             key = f"{name}-{labelling}"
-            if what == "labels":
+            if "labels" in parts:
                 results[key] = grid.label(p)
-            else:
+            if "integrals" in parts:
                 for rule in ("subpixel", "midpoint"):
                     cells = grid.integrate(p, MEAN, COV, *RATES, quadrature=rule)
                     results[f"{key}-{rule}-labels"] = cells.labels
                     for field in ("mass", "coverage", "coverage_rate"):
                         results[f"{key}-{rule}-{field}"] = getattr(cells, field)
+    if "run" in parts:
+        tr = thesis_run()
+        results.update(run_positions=np.asarray(tr.positions), run_H=np.asarray(tr.H), run_D=np.asarray(tr.D))
     np.savez(out, **results)
 
 

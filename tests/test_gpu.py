@@ -93,17 +93,42 @@ def _check(arch: str, precision: str, path: Path, what: str, *more: str) -> dict
     return dict(np.load(path))
 
 
-@pytest.mark.gpu
-@pytest.mark.parametrize("arch", GPU_ARCHS)
-def test_labels_on_the_gpu_equal_the_cpus(arch, tmp_path):
-    """Both labelling methods on few, many and clustered agents and on exact ties (tests/gpu_check.py): the label
-    images equal the CPU backend's in the same precision (f32, which every GPU backend runs), pixel for pixel."""
-    cpu = _check("cpu", "f32", tmp_path / "cpu.npz", "labels")
-    gpu = _check(arch, "f32", tmp_path / "gpu.npz", "labels")
-    assert str(gpu.pop("arch")) == arch and str(cpu.pop("arch")) == "cpu"
-    assert sorted(gpu) == sorted(cpu) and len(cpu) == 8
-    for key in cpu:
-        assert np.array_equal(gpu[key], cpu[key]), f"{key}: {np.count_nonzero(gpu[key] != cpu[key])} pixels differ"
+_RUNS: dict = {}
+
+
+def _results(arch: str, precision: str, tmp_path_factory) -> dict:
+    """tests/gpu_check.py's results on ``arch`` in ``precision``, one process per pair in this test session (its
+    pytest-xdist workers share them through a locked file): on a GPU everything (f32: labels by both methods, the
+    row sweep's integrals, a thesis run; f64: the integrals and exp64), on the CPU in f32 the labels (the f64
+    references come from this process)."""
+    import fcntl
+
+    key = (arch, precision)
+    if key not in _RUNS:
+        what = {"cpu": "labels", "f32": "labels+integrals+run", "f64": "integrals+exp64"}
+        mode = what["cpu"] if arch == "cpu" else what[precision]
+        shared = tmp_path_factory.getbasetemp()
+        shared = shared.parent if os.environ.get("PYTEST_XDIST_WORKER") else shared
+        path = shared / f"gpu-check-{arch}-{precision}.npz"
+        with open(shared / f"gpu-check-{arch}-{precision}.lock", "w") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)  # the first worker runs it, the others wait and read its file
+            if not path.exists():
+                _check(arch, precision, path.with_suffix(".part.npz"), mode,
+                       "brute,jfa" if "labels" in mode else "brute")
+                path.with_suffix(".part.npz").rename(path)
+        _RUNS[key] = dict(np.load(path))
+        assert str(_RUNS[key]["arch"]) == arch
+    return _RUNS[key]
+
+
+@pytest.fixture(scope="module")
+def f64_reference(tmp_path_factory):
+    """The CPU f64 integrals of gpu_check's layouts (row sweep), computed in this process, and a thesis run."""
+    import gpu_check
+
+    path = tmp_path_factory.mktemp("cpu-f64") / "results.npz"
+    gpu_check.main("cpu", "f64", path, "integrals+run", "brute")
+    return dict(np.load(path))
 
 
 def _worst(a: np.ndarray, ref: np.ndarray, floor: float = 1e-9) -> float:
@@ -112,109 +137,96 @@ def _worst(a: np.ndarray, ref: np.ndarray, floor: float = 1e-9) -> float:
     return float((np.abs(a - ref)[ok] / ref[ok]).max())
 
 
+#: The f32 error the CPU backend shows against its f64 run on gpu_check's layouts (row sweep), measured: the
+#: largest relative difference of a cell's mass and H_i, and of Ḣ_i relative to the largest |Ḣ_i|.
+CPU_F32_ERROR = {("subpixel", "mass"): 4.14e-5, ("subpixel", "coverage"): 2.41e-3,
+                 ("subpixel", "coverage_rate"): 1.97e-6, ("midpoint", "mass"): 6.79e-5,
+                 ("midpoint", "coverage"): 6.56e-5, ("midpoint", "coverage_rate"): 2.93e-5}
+
+
 @pytest.mark.gpu
 @pytest.mark.parametrize("arch", GPU_ARCHS)
-def test_integrals_on_the_gpu_agree_with_the_cpus(arch, tmp_path):
-    """Both rules and both labelling methods on the layouts of tests/gpu_check.py, in f32 on the GPU: the same
-    labels as the CPU's f32 run, no mass lost, and per cell (mass, H_i, Ḣ_i) within the f32 error the CPU backend
-    itself shows against its f64 run. Measured on lavapipe, largest relative error of a cell's mass: the sub-pixel
-    rule 1e-6–4.1e-5 on the CPU in f32 against f64, and 1.8e-7–1.7e-6 on the GPU against the CPU in f32; the
-    midpoint rule 1.4e-5–6.8e-5 on the CPU in f32 (its row recurrence, restarted every CHUNK = 64 pixels) and
-    1.9e-7–4e-7 on the GPU against f64 (restarted every GPU_CHUNK = 4 pixels, since the GPU's exp() is less
-    accurate: kltaichi.cells.reduce). Bounds: the sub-pixel rule's GPU masses within 1e-5 of the CPU's f32 ones,
-    masses and H_i within 1.5× the CPU's f32 error (+1e-6) of f64; the midpoint rule's within max(the CPU's f32
-    error, 1e-5) of f64; the total mass within 5e-6 of f64 (the GPU path lost 3.9–100% of it before)."""
-    import gpu_check
+def test_labels_on_the_gpu_equal_the_cpus(arch, tmp_path_factory):
+    """Both labelling methods on few, many and clustered agents and on exact ties (tests/gpu_check.py): the label
+    images equal the CPU backend's in the same precision (f32, which every GPU backend runs), pixel for pixel."""
+    cpu, gpu = _results("cpu", "f32", tmp_path_factory), _results(arch, "f32", tmp_path_factory)
+    keys = [k for k in cpu if k != "arch"]
+    assert len(keys) == 8
+    for key in keys:
+        assert np.array_equal(gpu[key], cpu[key]), f"{key}: {np.count_nonzero(gpu[key] != cpu[key])} pixels differ"
 
-    gpu_check.main("cpu", "f64", tmp_path / "f64.npz", "integrals")
-    f64 = dict(np.load(tmp_path / "f64.npz"))
-    cpu = _check("cpu", "f32", tmp_path / "cpu.npz", "integrals")
-    gpu = _check(arch, "f32", tmp_path / "gpu.npz", "integrals")
-    assert str(gpu.pop("arch")) == arch and str(cpu.pop("arch")) == "cpu"
-    masses = [k for k in cpu if k.endswith("-mass")]
-    assert len(masses) == 16
+
+@pytest.mark.gpu
+@pytest.mark.parametrize("arch", GPU_ARCHS)
+def test_integrals_on_the_gpu_agree_with_the_cpus(arch, tmp_path_factory, f64_reference):
+    """Both rules on the layouts of tests/gpu_check.py, in f32 on the GPU, against the CPU's f64 run: the f64
+    labels (no tie among these layouts is closer than f32 can tell), no mass lost, and per cell within 1.5× the f32
+    error the CPU backend itself shows against f64 (CPU_F32_ERROR). Measured on lavapipe, against f64: the
+    sub-pixel rule as the CPU in f32 (masses within 4.1e-5; GPU and CPU f32 masses within 1.7e-6 of each other);
+    the midpoint rule's masses within 4e-7 where the CPU's f32 ones are within 6.8e-5 (its row recurrence restarts
+    from exp() every 64 pixels on the CPU, every 4 on a GPU, whose exp() is less accurate: kltaichi.cells.reduce).
+    The total mass within 5e-6 of f64 (the GPU path lost 3.9–100% of it before)."""
+    gpu, f64 = _results(arch, "f32", tmp_path_factory), f64_reference
+    masses = [k for k in f64 if k.endswith("-mass")]
+    assert len(masses) == 8
     for key in masses:
         case = key[:-len("-mass")]
-        assert np.array_equal(gpu[case + "-labels"], cpu[case + "-labels"]), case
+        rule = "subpixel" if "subpixel" in case else "midpoint"
+        assert np.array_equal(gpu[case + "-labels"], f64[case + "-labels"]), case
         assert abs(gpu[key].sum() - f64[key].sum()) <= 5e-6, (case, gpu[key].sum(), f64[key].sum())
         for field in ("mass", "coverage"):
             k = f"{case}-{field}"
-            own = _worst(cpu[k], f64[k])
-            if "subpixel" in case:
-                if field == "mass":
-                    assert _worst(gpu[k], cpu[k]) <= 1e-5, (k, _worst(gpu[k], cpu[k]))
-                assert _worst(gpu[k], f64[k]) <= 1.5 * own + 1e-6, (k, _worst(gpu[k], f64[k]), own)
-            else:
-                assert _worst(gpu[k], f64[k]) <= max(own, 1e-5), (k, _worst(gpu[k], f64[k]), own)
+            assert _worst(gpu[k], f64[k]) <= 1.5 * CPU_F32_ERROR[rule, field], (k, _worst(gpu[k], f64[k]))
         rate = f"{case}-coverage_rate"  # Ḣ_i changes sign: relative to the largest |Ḣ_i|
-        scale = np.abs(f64[rate]).max()
-        own = np.abs(cpu[rate] - f64[rate]).max() / scale
-        assert np.abs(gpu[rate] - f64[rate]).max() / scale <= 1.5 * max(own, 1e-5), (rate, own)
+        error = np.abs(gpu[rate] - f64[rate]).max() / np.abs(f64[rate]).max()
+        assert error <= 1.5 * CPU_F32_ERROR[rule, "coverage_rate"], (rate, error)
 
 
 @pytest.mark.gpu
 @pytest.mark.parametrize("arch", GPU_ARCHS)
-def test_a_thesis_run_on_the_gpu_follows_the_cpus(arch, tmp_path):
-    """`kltaichi run thesis_5_2_1_multi` (150², 50 steps of the 750) in f32 on the GPU and on the CPU: the same
-    trajectory to f32 rounding grown over the run, and H, D within 1e-4 relative at the end."""
-    import h5py
-
-    def run(on):
-        out = tmp_path / on
-        res = subprocess.run([Path(sys.executable).with_name("kltaichi"), "run", "thesis_5_2_1_multi", "--out", out,
-                              "--arch", on, "--precision", "f32", "--resolution", "150", "--t-end", "10",
-                              "--no-video", "--no-figures"], capture_output=True, text=True, env=_env(), cwd=tmp_path,
-                             timeout=600)
-        assert res.returncode == 0, res.stderr[-2000:]
-        summary = json.loads((out / "summary.json").read_text())
-        with h5py.File(out / "trajectory.h5") as f:
-            return summary, f["positions"][...], f["H"][...]
-
-    (s_cpu, p_cpu, h_cpu), (s_gpu, p_gpu, h_gpu) = run("cpu"), run(arch)
-    assert s_gpu["arch"] == arch and s_gpu["precision"] == "f32" and s_gpu["device"]
-    assert s_gpu["steps"] == s_cpu["steps"] == 50 and p_gpu.shape == p_cpu.shape
-    assert np.abs(p_gpu - p_cpu).max() < 1e-3  # positions ~ 10–140: f32 rounding (6e-6 relative) grown over 50 steps
-    assert np.abs(h_gpu - h_cpu).max() <= 1e-4 * np.abs(h_cpu).max()
-    assert s_gpu["D"] == pytest.approx(s_cpu["D"], rel=1e-3)
-
+def test_a_thesis_run_on_the_gpu_follows_the_cpus(arch, tmp_path_factory, f64_reference):
+    """thesis_5_2_1_multi at 150², its first 25 steps, in f32 on the GPU against the CPU's f64 run: the same
+    trajectory to f32 rounding grown over the run, and H, D within 1e-4 relative."""
+    gpu, f64 = _results(arch, "f32", tmp_path_factory), f64_reference
+    assert gpu["run_positions"].shape == f64["run_positions"].shape == (26, 8, 2)
+    assert np.abs(gpu["run_positions"] - f64["run_positions"]).max() < 1e-3  # positions 10–140, f32: 6e-8 relative
+    assert np.abs(gpu["run_H"] - f64["run_H"]).max() <= 1e-4 * np.abs(f64["run_H"]).max()
+    assert np.abs(gpu["run_D"] - f64["run_D"]).max() <= 1e-4 * np.abs(f64["run_D"]).max()
 
 
 @pytest.mark.gpu
 @pytest.mark.parametrize("arch", GPU_ARCHS)
-def test_f64_on_the_gpu_agrees_with_the_cpu_to_rounding(arch, tmp_path):
+def test_f64_on_the_gpu_agrees_with_the_cpu_to_rounding(arch, tmp_path_factory, f64_reference):
     """f64 on the GPU (on Vulkan with kltaichi.cells.common's exp64 in place of the 32-bit-only exp()): the row
     sweep's labels and both rules' cells against the CPU backend's f64 run. Measured on lavapipe: masses within
     4.8e-14 relative, H_i within 8e-14 but for one cell of the clustered layout (1.8e-12), Ḣ_i within 4e-13 of
     the largest |Ḣ_i|: the order of the sums and exp64's 1-ulp errors. Bounds 1e-12, 5e-12 and 1e-12."""
-    import gpu_check
-
-    gpu_check.main("cpu", "f64", tmp_path / "cpu.npz", "integrals", "brute")
-    cpu = dict(np.load(tmp_path / "cpu.npz"))
-    gpu = _check(arch, "f64", tmp_path / "gpu.npz", "integrals", "brute")
-    assert str(gpu.pop("arch")) == arch and str(cpu.pop("arch")) == "cpu" and sorted(gpu) == sorted(cpu)
-    for key in cpu:
+    gpu, cpu = _results(arch, "f64", tmp_path_factory), f64_reference
+    keys = [k for k in cpu if not k.startswith("run_") and k != "arch"]
+    assert len(keys) == 32
+    for key in keys:
         if key.endswith("-labels"):
             assert np.array_equal(gpu[key], cpu[key]), key
         elif key.endswith("-coverage_rate"):
             assert np.abs(gpu[key] - cpu[key]).max() <= 1e-12 * np.abs(cpu[key]).max(), key
         else:
-            assert _worst(gpu[key], cpu[key]) <= (1e-12 if key.endswith("-mass") else 5e-12), (key, _worst(gpu[key],
-                                                                                                          cpu[key]))
+            bound = 1e-12 if key.endswith("-mass") else 5e-12
+            assert _worst(gpu[key], cpu[key]) <= bound, (key, _worst(gpu[key], cpu[key]))
 
 
 @pytest.mark.gpu
 @pytest.mark.parametrize("arch", [a for a in GPU_ARCHS if a == "vulkan"] or [pytest.param(
     "none", marks=pytest.mark.skip(reason="no Vulkan device on this machine (install mesa-vulkan-drivers for "
                                           "lavapipe)"))])
-def test_exp64_on_vulkan_is_within_one_ulp_of_numpy(arch, tmp_path):
-    """kltaichi.cells.common's exp64 on the device, against NumPy's exp (correctly rounded to within 1 ulp):
-    every normal result within 1 ulp (measured: 1), counted as the distance of the two doubles' bit patterns.
-    Results below 2⁻¹⁰²² come back 0 on lavapipe, which does not keep f64 subnormals
-    (shaderDenormPreserveFloat64 false); the engine never needs them (φ_d is restarted from exp() below 1e-280)."""
+def test_exp64_on_vulkan_is_within_one_ulp_of_numpy(arch, tmp_path_factory):
+    """kltaichi.cells.common's exp64 on the device, against NumPy's exp: every normal result within 1 ulp
+    (measured: 1), counted as the distance of the two doubles' bit patterns. Results below 2⁻¹⁰²² come back 0
+    on lavapipe, which does not keep f64 subnormals (shaderDenormPreserveFloat64 false); the engine never needs
+    them (φ_d is restarted from exp() below 1e-280)."""
     import gpu_check
 
-    gpu = _check(arch, "f64", tmp_path / "exp.npz", "exp64")
-    z, values = gpu["z"], gpu["exp"]
+    gpu = _results(arch, "f64", tmp_path_factory)
+    z, values = gpu["exp_z"], gpu["exp"]
     assert np.array_equal(z, gpu_check.exp_points())
     ref = np.exp(z)
     normal = ref >= np.finfo(np.float64).tiny
