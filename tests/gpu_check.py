@@ -21,12 +21,24 @@ RATES = (np.array([0.3, -0.2]), np.array([[1.0, 0.2], [0.2, -0.5]]))
 
 
 def layouts() -> dict:
-    """(positions, resolution) by name: few and many agents, clustered agents, and exact ties (agents placed
-    symmetrically about pixel-centre lines, so that many pixel centres are equidistant from two of them)."""
+    """(positions, resolution) by name: few and many agents (8 to 2000), clustered agents, and exact ties (agents
+    placed symmetrically about pixel-centre lines, so that many pixel centres are equidistant from two of them)."""
     rng = np.random.default_rng(7)
     ties = np.array([[37.5, 75.0], [112.5, 75.0], [75.0, 37.5], [75.0, 112.5], [75.0, 75.0]])
     return {"8": (rng.uniform(5, 145, (8, 2)), 300), "300": (rng.uniform(5, 145, (300, 2)), 256),
-            "clustered": (np.clip(rng.normal(75, 6, (200, 2)), 1, 149), 256), "ties": (ties, 120)}
+            "clustered": (np.clip(rng.normal(75, 6, (200, 2)), 1, 149), 256), "ties": (ties, 120),
+            "2000": (rng.uniform(1, 149, (2000, 2)), 512)}
+
+
+def mixture_density():
+    """A three-component Gaussian mixture with moving components, at t = 30 (the "mixture" target of the
+    integrals: the same kernels as one Gaussian, a sum over components)."""
+    from kltaichi.targets import GaussianPose, LinearSchedule, MixtureTarget, StaticTarget, covariance
+
+    return MixtureTarget((0.5, 0.3, 0.2), (
+        LinearSchedule(GaussianPose((40, 50), 12, 9, 0.3), GaussianPose((80, 80), 14, 14, 0.0), 100.0),
+        LinearSchedule(GaussianPose((110, 60), 10, 16, -0.2), GaussianPose((80, 80), 14, 14, 0.0), 100.0),
+        StaticTarget(np.array([75.0, 120.0]), covariance(9.0, 7.0, 0.15)))).density(30.0)
 
 
 def exp_points() -> np.ndarray:
@@ -71,11 +83,16 @@ def main(arch: str, precision: str, out: str, what: str = "labels", methods: str
             if "labels" in parts:
                 results[key] = grid.label(p)
             if "integrals" in parts:
-                for rule in ("subpixel", "midpoint"):
-                    cells = grid.integrate(p, MEAN, COV, *RATES, quadrature=rule)
-                    results[f"{key}-{rule}-labels"] = cells.labels
-                    for field in ("mass", "coverage", "coverage_rate"):
-                        results[f"{key}-{rule}-{field}"] = getattr(cells, field)
+                targets = {"": None, "mixture-": mixture_density()} if name == "300" else {"": None}
+                for prefix, density in targets.items():
+                    for rule in ("subpixel", "midpoint"):
+                        if density is None:
+                            cells = grid.integrate(p, MEAN, COV, *RATES, quadrature=rule)
+                        else:
+                            cells = grid.integrate(p, density=density, quadrature=rule)
+                        results[f"{prefix}{key}-{rule}-labels"] = cells.labels
+                        for field in ("mass", "coverage", "coverage_rate"):
+                            results[f"{prefix}{key}-{rule}-{field}"] = getattr(cells, field)
     if "run" in parts:
         tr = thesis_run()
         results.update(run_positions=np.asarray(tr.positions), run_H=np.asarray(tr.H), run_D=np.asarray(tr.D))

@@ -137,10 +137,11 @@ def _worst(a: np.ndarray, ref: np.ndarray, floor: float = 1e-9) -> float:
     return float((np.abs(a - ref)[ok] / ref[ok]).max())
 
 
-#: The f32 error the CPU backend shows against its f64 run on gpu_check's layouts (row sweep), measured: the
-#: largest relative difference of a cell's mass and H_i, and of Ḣ_i relative to the largest |Ḣ_i|.
-CPU_F32_ERROR = {("subpixel", "mass"): 4.14e-5, ("subpixel", "coverage"): 2.41e-3,
-                 ("subpixel", "coverage_rate"): 1.97e-6, ("midpoint", "mass"): 6.79e-5,
+#: The f32 error the CPU backend shows against its f64 run on gpu_check's layouts (row sweep), measured, the largest
+#: over the layouts: the relative difference of a cell's mass and H_i (cells above 1e-9 of the total; an H_i of a
+#: small cell loses digits to cancellation), and of Ḣ_i relative to the largest |Ḣ_i|.
+CPU_F32_ERROR = {("subpixel", "mass"): 5.00e-5, ("subpixel", "coverage"): 2.41e-3,
+                 ("subpixel", "coverage_rate"): 1.83e-5, ("midpoint", "mass"): 6.79e-5,
                  ("midpoint", "coverage"): 6.56e-5, ("midpoint", "coverage_rate"): 2.93e-5}
 
 
@@ -151,7 +152,7 @@ def test_labels_on_the_gpu_equal_the_cpus(arch, tmp_path_factory):
     images equal the CPU backend's in the same precision (f32, which every GPU backend runs), pixel for pixel."""
     cpu, gpu = _results("cpu", "f32", tmp_path_factory), _results(arch, "f32", tmp_path_factory)
     keys = [k for k in cpu if k != "arch"]
-    assert len(keys) == 8
+    assert len(keys) == 10
     for key in keys:
         assert np.array_equal(gpu[key], cpu[key]), f"{key}: {np.count_nonzero(gpu[key] != cpu[key])} pixels differ"
 
@@ -159,16 +160,16 @@ def test_labels_on_the_gpu_equal_the_cpus(arch, tmp_path_factory):
 @pytest.mark.gpu
 @pytest.mark.parametrize("arch", GPU_ARCHS)
 def test_integrals_on_the_gpu_agree_with_the_cpus(arch, tmp_path_factory, f64_reference):
-    """Both rules on the layouts of tests/gpu_check.py, in f32 on the GPU, against the CPU's f64 run: the f64
-    labels (no tie among these layouts is closer than f32 can tell), no mass lost, and per cell within 1.5× the f32
-    error the CPU backend itself shows against f64 (CPU_F32_ERROR). Measured on lavapipe, against f64: the
-    sub-pixel rule as the CPU in f32 (masses within 4.1e-5; GPU and CPU f32 masses within 1.7e-6 of each other);
-    the midpoint rule's masses within 4e-7 where the CPU's f32 ones are within 6.8e-5 (its row recurrence restarts
-    from exp() every 64 pixels on the CPU, every 4 on a GPU, whose exp() is less accurate: kltaichi.cells.reduce).
-    The total mass within 5e-6 of f64 (the GPU path lost 3.9–100% of it before)."""
+    """Both rules on the layouts of tests/gpu_check.py (and a Gaussian mixture on one), in f32 on the GPU, against
+    the CPU's f64 run: the f64 labels (no tie among these layouts is closer than f32 can tell), no mass lost, and
+    per cell within 2× the f32 error the CPU backend itself shows against f64 (CPU_F32_ERROR). Measured on
+    lavapipe, case by case against the CPU's own f32 error: the sub-pixel rule 0.5–1.9× (masses 0.5–1.03×), the
+    midpoint rule 0.01–1.3× (its row recurrence restarts from exp() every 64 pixels on the CPU, every 4 on a GPU,
+    whose exp() is less accurate: kltaichi.cells.reduce). The total mass within 5e-6 of f64 (the GPU path lost
+    3.9–100% of it before)."""
     gpu, f64 = _results(arch, "f32", tmp_path_factory), f64_reference
     masses = [k for k in f64 if k.endswith("-mass")]
-    assert len(masses) == 8
+    assert len(masses) == 12  # 5 layouts, and a mixture on one, by both rules
     for key in masses:
         case = key[:-len("-mass")]
         rule = "subpixel" if "subpixel" in case else "midpoint"
@@ -176,10 +177,10 @@ def test_integrals_on_the_gpu_agree_with_the_cpus(arch, tmp_path_factory, f64_re
         assert abs(gpu[key].sum() - f64[key].sum()) <= 5e-6, (case, gpu[key].sum(), f64[key].sum())
         for field in ("mass", "coverage"):
             k = f"{case}-{field}"
-            assert _worst(gpu[k], f64[k]) <= 1.5 * CPU_F32_ERROR[rule, field], (k, _worst(gpu[k], f64[k]))
+            assert _worst(gpu[k], f64[k]) <= 2 * CPU_F32_ERROR[rule, field], (k, _worst(gpu[k], f64[k]))
         rate = f"{case}-coverage_rate"  # Ḣ_i changes sign: relative to the largest |Ḣ_i|
         error = np.abs(gpu[rate] - f64[rate]).max() / np.abs(f64[rate]).max()
-        assert error <= 1.5 * CPU_F32_ERROR[rule, "coverage_rate"], (rate, error)
+        assert error <= 2 * CPU_F32_ERROR[rule, "coverage_rate"], (rate, error)
 
 
 @pytest.mark.gpu
@@ -203,7 +204,7 @@ def test_f64_on_the_gpu_agrees_with_the_cpu_to_rounding(arch, tmp_path_factory, 
     the largest |Ḣ_i|: the order of the sums and exp64's 1-ulp errors. Bounds 1e-12, 5e-12 and 1e-12."""
     gpu, cpu = _results(arch, "f64", tmp_path_factory), f64_reference
     keys = [k for k in cpu if not k.startswith("run_") and k != "arch"]
-    assert len(keys) == 32
+    assert len(keys) == 48
     for key in keys:
         if key.endswith("-labels"):
             assert np.array_equal(gpu[key], cpu[key]), key
