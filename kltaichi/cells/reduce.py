@@ -200,10 +200,10 @@ def reduction_kernels(real, image: bool = False, obstacles: bool = False) -> dic
     # over the n cells (rival lists, combining the blocks) are parallel (one thread per cell on a GPU) or serial, by
     # kernel variant (see make_integrals and choice.reduction_variant).
     BLOCK_DIM = 1 if backend.current().arch == "cpu" else None
-    # the midpoint rule's row recurrence restarts from exp() every RESTART pixels: CHUNK on the CPU, where exp() is
-    # correctly rounded; GPU_CHUNK on a GPU, whose exp() may be off by 3 + 2|x| ulp (SPIR-V's bound; lavapipe's
-    # f32 exp() measured up to 32 ulp at x ∈ [−40, −20], biased by +1e-7 to +5e-7 relative), which the recurrence
-    # would carry over CHUNK pixels (the midpoint sums measured 3.5e-5 below the CPU's in f32)
+    # the midpoint rule's row recurrence (docs/model.md §2.1, "On a GPU") restarts from exp() every RESTART pixels:
+    # CHUNK on the CPU, where exp() is correctly rounded; GPU_CHUNK on a GPU, whose exp() may be off by 3 + 2|x| ulp
+    # (SPIR-V's bound; lavapipe's f32 exp() measured up to 32 ulp at x ∈ [−40, −20], biased by +1e-7 to +5e-7
+    # relative), which the recurrence would carry over CHUNK pixels (the midpoint sums measured 3.5e-5 low in f32)
     RESTART = CHUNK if backend.current().arch == "cpu" else GPU_CHUNK
     t = kernel_types(real)
     ti, ivec, rvec, big, tiny, dist2, bucket_span = t.ti, t.ivec, t.rvec, t.big, t.tiny, t.dist2, t.bucket_span
