@@ -4,8 +4,8 @@ since Taichi initialises once per process.
     python tests/gpu_check.py ARCH PRECISION OUT.npz WHAT [METHODS]
 
 WHAT is one or more of ``labels``, ``integrals``, ``exp64``, ``run`` joined by "+": for each layout of
-:func:`layouts` and labelling method of METHODS (default "brute,jfa"), the label image, or the label image and
-the per-cell integrals of both quadrature rules; (f64) the kernels' exp64 at :func:`exp_points`; the record of
+:func:`layouts`, the label image by each labelling method of METHODS (default "brute,jfa"), or the row sweep's
+label image and the per-cell integrals of both quadrature rules; (f64) the kernels' exp64 at :func:`exp_points`; the record of
 :func:`thesis_run`. One process does them all, so that each kernel is built once.
 """
 
@@ -61,6 +61,25 @@ def thesis_run(steps: int = 25):
     return kltaichi.simulate(scenario_from_dict(d))
 
 
+def image_density():
+    """A two-blob picture on 80 × 64 texels over part of Ω, half-way between two frames 8 texels apart (t = 25)."""
+    from kltaichi.targets import ImageTarget
+
+    yy, xx = np.mgrid[0:64, 0:80]
+    img = np.exp(-((xx - 40) ** 2 / 200 + (yy - 30) ** 2 / 80)) + 0.5 * np.exp(-((xx - 15) ** 2 + (yy - 50) ** 2) / 30)
+    return ImageTarget([img, np.roll(img, 8, axis=1)], (20, 130, 30, 120), EXTENT, times=[0.0, 50.0]).density(25.0)
+
+
+def obstacles():
+    """A rectangle, a disc, a triangle and a non-convex L, one of them past Ω's corner."""
+    from kltaichi.obstacles import Obstacles, disc, polygon
+
+    return Obstacles([polygon([(60, 60), (90, 60), (90, 70), (60, 70)]), disc((50, 100), 8.3),
+                      polygon([(100, 20), (130, 30), (110, 50)]),
+                      polygon([(20, 20), (45, 20), (45, 28), (28, 28), (28, 45), (20, 45)]),
+                      polygon([(140, 140), (160, 140), (160, 160), (140, 160)])], 0.25)
+
+
 def main(arch: str, precision: str, out: str, what: str = "labels", methods: str = "brute,jfa") -> None:
     """``what``: one or more of labels, integrals, exp64, run, joined by "+"."""
     import kltaichi
@@ -82,7 +101,7 @@ def main(arch: str, precision: str, out: str, what: str = "labels", methods: str
             key = f"{name}-{labelling}"
             if "labels" in parts:
                 results[key] = grid.label(p)
-            if "integrals" in parts:
+            if "integrals" in parts and labelling == "brute":  # (JFA's labels are the same: see labels)
                 targets = {"": None, "mixture-": mixture_density()} if name == "300" else {"": None}
                 for prefix, density in targets.items():
                     for rule in ("subpixel", "midpoint"):
@@ -93,6 +112,19 @@ def main(arch: str, precision: str, out: str, what: str = "labels", methods: str
                         results[f"{prefix}{key}-{rule}-labels"] = cells.labels
                         for field in ("mass", "coverage", "coverage_rate"):
                             results[f"{prefix}{key}-{rule}-{field}"] = getattr(cells, field)
+    if "integrals" in parts and (precision == "f32" or used == "cpu"):  # an image target, and obstacles (each its
+        # own kernels: on a GPU in f32 only and for the sub-pixel rule only, to keep the tests' time), 300 agents
+        p, resolution = layouts()["300"]
+        free = p[~obstacles().contains(p)]
+        for prefix, grid, args, kwargs in (
+                ("image-", kltaichi.VoronoiGrid(EXTENT, resolution), (p,), {"density": image_density()}),
+                ("obstacles-", kltaichi.VoronoiGrid(EXTENT, resolution, obstacles=obstacles()), (free, MEAN, COV, *RATES),
+                 {})):
+            for rule in ("subpixel",):
+                cells = grid.integrate(*args, quadrature=rule, **kwargs)
+                results[f"{prefix}300-brute-{rule}-labels"] = cells.labels
+                for field in ("mass", "coverage", "coverage_rate"):
+                    results[f"{prefix}300-brute-{rule}-{field}"] = getattr(cells, field)
     if "run" in parts:
         tr = thesis_run()
         results.update(run_positions=np.asarray(tr.positions), run_H=np.asarray(tr.H), run_D=np.asarray(tr.D))
