@@ -118,8 +118,8 @@ def main(arch: str, precision: str, out: str, what: str = "labels", methods: str
         free = p[~obstacles().contains(p)]
         for prefix, grid, args, kwargs in (
                 ("image-", kltaichi.VoronoiGrid(EXTENT, resolution), (p,), {"density": image_density()}),
-                ("obstacles-", kltaichi.VoronoiGrid(EXTENT, resolution, obstacles=obstacles()), (free, MEAN, COV, *RATES),
-                 {})):
+                ("obstacles-", kltaichi.VoronoiGrid(EXTENT, resolution, obstacles=obstacles()),
+                 (free, MEAN, COV, *RATES), {})):
             for rule in ("subpixel",):
                 cells = grid.integrate(*args, quadrature=rule, **kwargs)
                 results[f"{prefix}300-brute-{rule}-labels"] = cells.labels

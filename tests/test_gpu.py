@@ -161,12 +161,12 @@ def test_labels_on_the_gpu_equal_the_cpus(arch, tmp_path_factory):
 @pytest.mark.parametrize("arch", GPU_ARCHS)
 def test_integrals_on_the_gpu_agree_with_the_cpus(arch, tmp_path_factory, f64_reference):
     """Both rules on the layouts of tests/gpu_check.py and a Gaussian mixture, the sub-pixel rule for an image target
-    and with obstacles, in f32 on the GPU, against the CPU's f64 run: the f64 labels (no tie among these layouts is closer than f32 can tell), no mass lost, and
-    per cell within 2× the f32 error the CPU backend itself shows against f64 (CPU_F32_ERROR). Measured on
-    lavapipe, case by case against the CPU's own f32 error: the sub-pixel rule 0.5–1.9× (masses 0.5–1.03×), the
-    midpoint rule 0.01–1.3× (its row recurrence restarts from exp() every 64 pixels on the CPU, every 4 on a GPU,
-    whose exp() is less accurate: kltaichi.cells.reduce). The total mass within 5e-6 of f64 (the GPU path lost
-    3.9–100% of it before)."""
+    and with obstacles, in f32 on the GPU, against the CPU's f64 run: the f64 labels (no tie among these layouts
+    is closer than f32 can tell), no mass lost, and per cell within 2× the f32 error the CPU backend itself
+    shows against f64 (CPU_F32_ERROR). Measured on lavapipe, case by case against the CPU's own f32 error: the
+    sub-pixel rule 0.5–1.9× (masses 0.5–1.03×), the midpoint rule 0.01–1.3× (its row recurrence restarts from
+    exp() every 64 pixels on the CPU, every 4 on a GPU, whose exp() is less accurate: kltaichi.cells.reduce).
+    The total mass within 5e-6 of f64 (the GPU path lost 3.9–100% of it before)."""
     gpu, f64 = _results(arch, "f32", tmp_path_factory), f64_reference
     masses = [k for k in gpu if k.endswith("-mass")]
     assert len(masses) == 14  # 5 layouts and a mixture by both rules; an image and obstacles by the sub-pixel rule
