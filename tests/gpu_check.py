@@ -113,8 +113,10 @@ def main(arch: str, precision: str, out: str, what: str = "labels", methods: str
                         for field in ("mass", "coverage", "coverage_rate"):
                             results[f"{prefix}{key}-{rule}-{field}"] = getattr(cells, field)
     if "integrals" in parts and (precision == "f32" or used == "cpu"):  # an image target, and obstacles (each its
-        # own kernels: on a GPU in f32 only and for the sub-pixel rule only, to keep the tests' time), 300 agents
+        # own kernels: on a GPU in f32 only and for the sub-pixel rule only, to keep the tests' time), 150 of the 300
+        # agents (on the CPU the kernel variant that tests/warm_kernels.py builds first)
         p, resolution = layouts()["300"]
+        p = p[:150]
         free = p[~obstacles().contains(p)]
         for prefix, grid, args, kwargs in (
                 ("image-", kltaichi.VoronoiGrid(EXTENT, resolution), (p,), {"density": image_density()}),
@@ -122,9 +124,9 @@ def main(arch: str, precision: str, out: str, what: str = "labels", methods: str
                  (free, MEAN, COV, *RATES), {})):
             for rule in ("subpixel",):
                 cells = grid.integrate(*args, quadrature=rule, **kwargs)
-                results[f"{prefix}300-brute-{rule}-labels"] = cells.labels
+                results[f"{prefix}150-brute-{rule}-labels"] = cells.labels
                 for field in ("mass", "coverage", "coverage_rate"):
-                    results[f"{prefix}300-brute-{rule}-{field}"] = getattr(cells, field)
+                    results[f"{prefix}150-brute-{rule}-{field}"] = getattr(cells, field)
     if "run" in parts:
         tr = thesis_run()
         results.update(run_positions=np.asarray(tr.positions), run_H=np.asarray(tr.H), run_D=np.asarray(tr.D))
