@@ -156,7 +156,7 @@ def _try_init(ti, arch_name: str, precision: str, threads: int | None = None) ->
         # pool in tasks of loop_config's block_dim (or Taichi's adaptive default), taken as threads free up.
         extra["make_cpu_multithreading_loop"] = False
         # Taichi's control-flow-graph passes (store-to-load forwarding, dead-store elimination over the whole
-        # kernel) took most of a reduction kernel's build: 13-18 s against 3.5-5 s without them, one such kernel
+        # kernel) took most of a reduction kernel's build: 13-18 s against 3.5-7.5 s without them, one such kernel
         # per target kind, loop variant and rule. LLVM's own optimisation runs either way: ms per call unchanged
         # within this machine's noise (8 to 10^4 agents, 600² to 2048²); the thesis's, the image's and the
         # obstacles' runs bit for bit the same, the pooled and block loops' sums equal to rounding (positions
