@@ -252,6 +252,16 @@ def test_record_every_thins_the_per_agent_series(tmp_path):
     np.testing.assert_array_equal(tr.J, full.J)
     memory = simulate(scenario)
     np.testing.assert_array_equal(memory.positions, tr.positions)
+    # the in-memory record (Simulation.trajectory) is the streamed one, series by series: the same series, which
+    # of them are thinned (agent_step and t_agents with the per-agent ones), their values and dtypes
+    streamed = {key: np.asarray(tr.arrays[key]) for key in tr.arrays}
+    assert sorted(memory.arrays) == sorted(streamed) and {"agent_step", "t_agents"} <= set(streamed)
+    for key, value in streamed.items():
+        mine = np.asarray(memory.arrays[key])
+        assert mine.dtype == value.dtype and mine.shape == value.shape, (key, mine.dtype, value.dtype, mine.shape,
+                                                                         value.shape)
+        np.testing.assert_array_equal(mine, value, err_msg=key)
+    assert memory.arrays["agent_step"].tolist() == steps and len(memory.arrays["J"]) == 51
     from kltaichi.figures import write_figures
     from kltaichi.render import FrameRenderer
 
