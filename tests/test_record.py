@@ -655,3 +655,23 @@ def test_resolved_scenarios_hash_the_same_after_a_round_trip(tmp_path, path):
     back = sim.read_run_scenario(tmp_path)
     assert back == scenario
     assert record.scenario_hash(back) == record.scenario_hash(sim.read_run_scenario(tmp_path))
+
+
+def test_robots_with_the_centralised_filter_resume_bit_for_bit(tmp_path):
+    """robots_50_unicycle (centralised safety filter; 64², 12 steps, a checkpoint every 3): stopped after 5 steps and
+    resumed, the record equals an uninterrupted run's bit for bit; the checkpoint carries the filter's warm start
+    as a list of floats (OSQP's answer depends on it in the last bits: tests/test_robots.py)."""
+    d = scenario_to_dict(load_scenario(SCENARIOS / "robots_50_unicycle.toml"))
+    d["workspace"]["resolution"] = 64
+    d["time"]["t_end"] = 12 * d["time"]["dt"]
+    d["output"].update(video=False, figures=False, checkpoint_every=3)
+    scenario = scenario_from_dict(d, name="robots")
+    run(scenario, tmp_path / "whole")
+    with pytest.raises(sim.RunInterrupted):
+        _interrupt_after(scenario, tmp_path / "resumed", 5)
+    state = record.read_checkpoint(tmp_path / "resumed")
+    warm = state["filter_warm"]
+    assert 3 <= state["step"] <= 5 and isinstance(warm, list) and len(warm) > 0
+    assert all(isinstance(v, float) for v in warm)
+    resume(tmp_path / "resumed")
+    assert_same_record(tmp_path / "resumed", tmp_path / "whole")
