@@ -675,3 +675,50 @@ def test_robots_with_the_centralised_filter_resume_bit_for_bit(tmp_path):
     assert all(isinstance(v, float) for v in warm)
     resume(tmp_path / "resumed")
     assert_same_record(tmp_path / "resumed", tmp_path / "whole")
+
+
+def test_a_new_run_empties_the_old_one_so_that_a_kill_midway_leaves_a_run_directory(tmp_path, monkeypatch):
+    """Replacing a run (its files, a checkpoint and a frames directory): every other file goes first, then
+    scenario.toml, summary.json and checkpoint.npz in that order, directories by rmtree and files by unlink, and
+    the directory is left empty; a kill after any one removal leaves what check_run_directory still takes for a
+    run's, so the next run into it is not refused."""
+    import shutil
+
+    out = tmp_path / "run"
+    run(scenario_from_dict(small(t_end=1.0), name="old"), out)
+    (out / "frames").mkdir()
+    (out / "frames" / "0001.png").write_bytes(b"x")
+    (out / "checkpoint.npz").write_bytes(b"")  # as a stopped run's (a finished one has removed it)
+    names = sorted(p.name for p in out.iterdir())
+    assert {"scenario.toml", "summary.json", "checkpoint.npz", "trajectory.h5", "frames"} <= set(names)
+    removed = []
+    real_unlink, real_rmtree = Path.unlink, shutil.rmtree
+
+    def unlink(self, *args, **kwargs):
+        removed.append(("unlink", self.name))
+        return real_unlink(self, *args, **kwargs)
+
+    def rmtree(path, *args, **kwargs):
+        removed.append(("rmtree", Path(path).name))
+        return real_rmtree(path, *args, **kwargs)
+
+    real_iterdir = Path.iterdir
+
+    def iterdir(self):  # the directory listed in reverse order: the removal order must not depend on it
+        return iter(sorted(real_iterdir(self), reverse=True))
+
+    monkeypatch.setattr(Path, "unlink", unlink)
+    monkeypatch.setattr(shutil, "rmtree", rmtree)
+    monkeypatch.setattr(Path, "iterdir", iterdir)
+    sim._prepare_directory(out)
+    monkeypatch.undo()
+    assert out.is_dir() and not any(out.iterdir())
+    order = [name for _, name in removed]
+    assert sorted(order) == names and order[-3:] == ["scenario.toml", "summary.json", "checkpoint.npz"]
+    assert ("rmtree", "frames") in removed and all(kind == "unlink" for kind, name in removed if name != "frames")
+    for k in range(len(order)):  # killed after k removals: the rest is still a run directory
+        left = tmp_path / f"left{k}"
+        left.mkdir()
+        for name in order[k:]:
+            (left / name).mkdir() if name == "frames" else (left / name).write_bytes(b"")
+        sim.check_run_directory(left)
