@@ -637,3 +637,34 @@ def test_write_figures_formats_directories_and_the_robot_figure(multi, tmp_path)
     assert all(p.read_bytes()[:5] == b"%PDF-" for p in paths)
     with pytest.raises(ValueError, match="figure format must be png or pdf, got 'svg'"):
         write_figures(multi, tmp_path / "s", fmt="svg")
+
+
+def test_robot_record_rows_are_the_filters_results(monkeypatch):
+    """The robots' record (docs/model.md §9), step by step against what the safety filter returned at that step:
+    the mean and largest intervention ‖u_i − u⁰_i‖ and the slack; with no filter, zeros."""
+    from kltaichi import robots
+
+    results = []
+    original = robots.SafetyFilter.apply
+
+    def apply(self, *args, **kwargs):
+        out = original(self, *args, **kwargs)
+        results.append(out)
+        return out
+
+    monkeypatch.setattr(robots.SafetyFilter, "apply", apply)
+    tr = simulate(scenario("robots_50_unicycle", resolution=64, t_end=1.0, agents__count=12, robots__radius=1.5,
+                           robots__lookahead=0.5, safety__filter="centralised"))
+    assert len(results) == len(np.asarray(tr.t)) > 1  # one filter call per recorded row (the control from it)
+    mean = np.asarray(tr.filter_intervention_mean)
+    largest = np.asarray(tr.filter_intervention_max)
+    slack = np.asarray(tr.filter_slack)
+    np.testing.assert_array_equal(mean, [np.mean(r.intervention) for r in results])
+    np.testing.assert_array_equal(largest, [np.max(r.intervention) for r in results])
+    np.testing.assert_array_equal(slack, [r.slack for r in results])
+    assert largest.max() > 0 and np.all(largest >= mean)  # the filter acted
+    monkeypatch.undo()
+    free = simulate(scenario("robots_50_unicycle", resolution=64, t_end=0.4, agents__count=12, robots__radius=1.5,
+                             robots__lookahead=0.5, safety__filter="none"))
+    for key in ("filter_intervention_mean", "filter_intervention_max", "filter_slack"):
+        assert np.all(np.asarray(free.arrays[key]) == 0.0), key
