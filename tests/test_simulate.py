@@ -311,3 +311,31 @@ def test_a_python_callable_can_be_the_target():
     np.testing.assert_allclose(tr.Sigma_d[-1], rotating(4.0)[1])
     with pytest.raises(ValueError, match=r"target\(0\): cov must be symmetric positive definite"):
         simulate(s, target=lambda t: ([75.0, 75.0], [[1.0, 2.0], [2.0, 1.0]]))
+
+
+def test_step_api_uses_the_grid_and_the_target_it_is_given():
+    """simulate(scenario, grid=..., target=...) and Simulation(scenario, grid, target) integrate on the grid passed
+    (every call goes to it) and follow the callable target (the record's μ_d, Σ_d are the callable's), not the
+    scenario's own."""
+    from kltaichi.reference import ReferenceGrid
+    from kltaichi.simulate import Simulation
+
+    s = load_scenario(SCENARIOS / "thesis_5_2_1_multi.toml").with_overrides(resolution=48, t_end=0.8)
+
+    class Counting(ReferenceGrid):
+        calls = 0
+
+        def integrate(self, *args, **kwargs):
+            Counting.calls += 1
+            return super().integrate(*args, **kwargs)
+
+    mean, cov = np.array([60.0, 80.0]), np.array([[150.0, 20.0], [20.0, 90.0]])
+    fixed = lambda t: (mean, cov, np.zeros(2), np.zeros((2, 2)))  # noqa: E731
+    for make in (lambda g: simulate(s, grid=g, target=fixed), lambda g: Simulation(s, g, fixed).run()):
+        Counting.calls = 0
+        grid = Counting(s.workspace.extent, s.workspace.resolution)
+        tr = make(grid)
+        rows = len(np.asarray(tr.t))
+        assert rows == 5 and Counting.calls >= rows - 1
+        np.testing.assert_array_equal(np.asarray(tr.mu_d), np.tile(mean, (rows, 1)))
+        np.testing.assert_array_equal(np.asarray(tr.Sigma_d), np.tile(cov, (rows, 1, 1)))
