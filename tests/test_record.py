@@ -722,3 +722,23 @@ def test_a_new_run_empties_the_old_one_so_that_a_kill_midway_leaves_a_run_direct
         for name in order[k:]:
             (left / name).mkdir() if name == "frames" else (left / name).write_bytes(b"")
         sim.check_run_directory(left)
+
+
+def test_a_thinned_run_stopped_and_resumed_is_bit_identical(tmp_path):
+    """record_every = 3 (per-agent rows every third step) with a checkpoint every 4 steps, stopped after 10 steps:
+    the checkpoint counts the record's rows and per-agent rows apart (as the file holds them) and names the arch
+    and precision it ran on; resumed, the record equals an uninterrupted run's bit for bit."""
+    from kltaichi import backend
+
+    scenario = scenario_from_dict(small(t_end=4.0, record_every=3, checkpoint_every=4), name="thinned")
+    run(scenario, tmp_path / "whole")
+    with pytest.raises(sim.RunInterrupted):
+        _interrupt_after(scenario, tmp_path / "resumed", 10)
+    state = record.read_checkpoint(tmp_path / "resumed")
+    stored = datasets(tmp_path / "resumed")
+    assert state["rows"] == len(stored["t"]) and state["agent_rows"] == len(stored["agent_step"])
+    assert state["rows"] != state["agent_rows"]  # the two counts are kept apart
+    assert state["arch"] == backend.current().arch and state["precision"] == backend.current().precision
+    assert "filter_warm" in state and state["filter_warm"] is None  # no robots
+    resume(tmp_path / "resumed")
+    assert_same_record(tmp_path / "resumed", tmp_path / "whole")
