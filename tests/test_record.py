@@ -742,3 +742,57 @@ def test_a_thinned_run_stopped_and_resumed_is_bit_identical(tmp_path):
     assert "filter_warm" in state and state["filter_warm"] is None  # no robots
     resume(tmp_path / "resumed")
     assert_same_record(tmp_path / "resumed", tmp_path / "whole")
+
+
+def test_read_interrupted_run_says_what_is_wrong_in_one_line(tmp_path, monkeypatch):
+    """Every refusal of read_interrupted_run names the file and the way on: no directory; a finished run; a
+    directory holding no run; a step-0 checkpoint (which carries its scenario) with scenario.toml edited, or
+    missing from a checkpoint that carries none, or carrying a scenario that is not text or does not match its
+    hash."""
+    def refusal(d):
+        with pytest.raises(record.RunFileError) as err:
+            sim.read_interrupted_run(d)
+        text = str(err.value)
+        assert "\n" not in text
+        return text
+
+    assert refusal(tmp_path / "nowhere") == f"{tmp_path / 'nowhere'}: no such run directory"
+    ended = tmp_path / "ended"
+    ended.mkdir()
+    (ended / "summary.json").write_text("{}")
+    assert refusal(ended) == (f"{ended / 'checkpoint.npz'}: missing; the run in {ended} has ended (see its "
+                              f"summary.json), there is nothing to continue")
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert refusal(empty) == (f"{empty / 'checkpoint.npz'}: missing; {empty} holds no interrupted run, start one "
+                              f"with `kltaichi run SCENARIO --out {empty}`")
+
+    def killed(*args, **kwargs):
+        raise _KilledAfterTheScenario
+
+    scenario = scenario_from_dict(small(), name="small")
+    d = tmp_path / "started"
+    with monkeypatch.context() as m:  # a step-0 checkpoint and scenario.toml, then the kill
+        m.setattr(record, "RecordWriter", killed)
+        with pytest.raises(_KilledAfterTheScenario):
+            run(scenario, d)
+    state = record.read_checkpoint(d)
+    assert isinstance(state.get("scenario_toml"), str)
+    assert sim.read_interrupted_run(d)[0] == scenario
+    text = (d / "scenario.toml").read_text()
+    (d / "scenario.toml").write_text(text.replace("gain = 1.0", "gain = 2.0"))
+    assert refusal(d) == (f"{d / 'scenario.toml'}: does not match the checkpoint's scenario (it was edited after "
+                          f"the run started); restore it or start a new run")
+    (d / "scenario.toml").unlink()
+    assert sim.read_interrupted_run(d)[0] == scenario  # the scenario the checkpoint carries
+    damaged = "the checkpoint is damaged, start the run again"
+    for carried, message in ((None, f"{d / 'scenario.toml'}: missing; the checkpoint cannot be continued without "
+                                    f"the run's scenario, start the run again"),
+                             (["not", "text"], f"{d / 'checkpoint.npz'}: its scenario is not text; {damaged}"),
+                             (state["scenario_toml"].replace("gain = 1.0", "gain = 2.0"),
+                              f"{d / 'checkpoint.npz'}: its scenario does not match its hash; {damaged}")):
+        changed = dict(state, scenario_toml=carried)
+        if carried is None:
+            changed.pop("scenario_toml")
+        record.write_checkpoint(d, changed)
+        assert refusal(d) == message
