@@ -725,12 +725,15 @@ def test_a_new_run_empties_the_old_one_so_that_a_kill_midway_leaves_a_run_direct
 
 
 def test_a_thinned_run_stopped_and_resumed_is_bit_identical(tmp_path):
-    """record_every = 3 (per-agent rows every third step) with a checkpoint every 4 steps, stopped after 10 steps:
+    """record_every = 3 (per-agent rows every third step) with a checkpoint every 4 steps (64², 20 steps), stopped
+    after 10 steps:
     the checkpoint counts the record's rows and per-agent rows apart (as the file holds them) and names the arch
     and precision it ran on; resumed, the record equals an uninterrupted run's bit for bit."""
     from kltaichi import backend
 
-    scenario = scenario_from_dict(small(t_end=4.0, record_every=3, checkpoint_every=4), name="thinned")
+    d = small(t_end=4.0, record_every=3, checkpoint_every=4)
+    d["workspace"]["resolution"] = 64
+    scenario = scenario_from_dict(d, name="thinned")
     run(scenario, tmp_path / "whole")
     with pytest.raises(sim.RunInterrupted):
         _interrupt_after(scenario, tmp_path / "resumed", 10)
