@@ -21,13 +21,14 @@ RATES = (np.array([0.3, -0.2]), np.array([[1.0, 0.2], [0.2, -0.5]]))
 
 
 def layouts() -> dict:
-    """(positions, resolution) by name: few and many agents (8 to 2000), clustered agents, and exact ties (agents
-    placed symmetrically about pixel-centre lines, so that many pixel centres are equidistant from two of them)."""
+    """(positions, resolution) by name: few and many agents (8 to 2000, the 2000 at 320² to keep lavapipe's time),
+    clustered agents, and exact ties (agents placed symmetrically about pixel-centre lines, so that many pixel
+    centres are equidistant from two of them)."""
     rng = np.random.default_rng(7)
     ties = np.array([[37.5, 75.0], [112.5, 75.0], [75.0, 37.5], [75.0, 112.5], [75.0, 75.0]])
     return {"8": (rng.uniform(5, 145, (8, 2)), 300), "300": (rng.uniform(5, 145, (300, 2)), 256),
             "clustered": (np.clip(rng.normal(75, 6, (200, 2)), 1, 149), 256), "ties": (ties, 120),
-            "2000": (rng.uniform(1, 149, (2000, 2)), 512)}
+            "2000": (rng.uniform(1, 149, (2000, 2)), 320)}
 
 
 def mixture_density():

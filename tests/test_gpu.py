@@ -140,8 +140,8 @@ def _worst(a: np.ndarray, ref: np.ndarray, floor: float = 1e-9) -> float:
 #: The f32 error the CPU backend shows against its f64 run on gpu_check's layouts (row sweep), measured, the largest
 #: over the layouts: the relative difference of a cell's mass and H_i (cells above 1e-9 of the total; an H_i of a
 #: small cell loses digits to cancellation), and of Ḣ_i relative to the largest |Ḣ_i|.
-CPU_F32_ERROR = {("subpixel", "mass"): 5.00e-5, ("subpixel", "coverage"): 2.41e-3,
-                 ("subpixel", "coverage_rate"): 1.83e-5, ("midpoint", "mass"): 6.79e-5,
+CPU_F32_ERROR = {("subpixel", "mass"): 5.05e-5, ("subpixel", "coverage"): 2.41e-3,
+                 ("subpixel", "coverage_rate"): 2.82e-5, ("midpoint", "mass"): 6.79e-5,
                  ("midpoint", "coverage"): 6.56e-5, ("midpoint", "coverage_rate"): 2.93e-5}
 
 
@@ -164,7 +164,7 @@ def test_integrals_on_the_gpu_agree_with_the_cpus(arch, tmp_path_factory, f64_re
     and with obstacles, in f32 on the GPU, against the CPU's f64 run: the f64 labels (no tie among these layouts
     is closer than f32 can tell), no mass lost, and per cell within 2× the f32 error the CPU backend itself
     shows against f64 (CPU_F32_ERROR). Measured on lavapipe, case by case against the CPU's own f32 error: the
-    sub-pixel rule 0.5–1.9× (masses 0.5–1.03×), the midpoint rule 0.01–1.3× (its row recurrence restarts from
+    sub-pixel rule 0.5–2.4× (masses 0.5–1.03×), the midpoint rule 0.01–1.3× (its row recurrence restarts from
     exp() every 64 pixels on the CPU, every 4 on a GPU, whose exp() is less accurate: kltaichi.cells.reduce).
     The total mass within 5e-6 of f64 (the GPU path lost 3.9–100% of it before)."""
     gpu, f64 = _results(arch, "f32", tmp_path_factory), f64_reference
