@@ -144,6 +144,16 @@ def _memoise_source_positions() -> None:
     ASTTransformerContext.get_pos_info = get_pos_info
 
 
+def _own_cache(name: str) -> dict:
+    """The ti.init setting that puts kernels built with settings the offline cache does not key on in a
+    directory ``name`` of their own inside Taichi's cache (nothing where the user chose the cache's place)."""
+    if os.environ.get("TI_OFFLINE_CACHE_FILE_PATH"):
+        return {}
+    from taichi.lang import impl
+
+    return {"offline_cache_file_path": os.path.join(impl.default_cfg().offline_cache_file_path, name)}
+
+
 def _try_init(ti, arch_name: str, precision: str, threads: int | None = None) -> str | None:
     """Initialise on one arch without fallback; return the arch name in use or None if unavailable."""
     real = ti.f64 if precision == "f64" else ti.f32
@@ -166,11 +176,7 @@ def _try_init(ti, arch_name: str, precision: str, threads: int | None = None) ->
         # without it would be loaded again: they get a directory of their own (unless the user chose the cache's
         # place: a cache shared there with code compiled with the pass on can hand back such kernels, slower but
         # correct)
-        if not os.environ.get("TI_OFFLINE_CACHE_FILE_PATH"):
-            from taichi.lang import impl
-
-            extra["offline_cache_file_path"] = os.path.join(impl.default_cfg().offline_cache_file_path,
-                                                            "kltaichi-pooled-loops")
+        extra.update(_own_cache("kltaichi-pooled-loops"))
     if arch_name == "vulkan":
         # the same control-flow-graph passes as on the CPU (above) dominate the Vulkan build too; the device's
         # compiler optimises the SPIR-V either way
@@ -183,11 +189,7 @@ def _try_init(ti, arch_name: str, precision: str, threads: int | None = None) ->
             # got 0 of 64 rows right with 128 invocations per workgroup, 256 of 300, 96 of 100 with 16; all with 8
             # or 4 (also with lavapipe's vectors 128 bits wide). The reductions lost 13-100% of the mass.
             extra["default_gpu_block_dim"] = SOFTWARE_VULKAN_BLOCK_DIM
-            if not os.environ.get("TI_OFFLINE_CACHE_FILE_PATH"):  # kernels of their own (see above)
-                from taichi.lang import impl
-
-                extra["offline_cache_file_path"] = os.path.join(impl.default_cfg().offline_cache_file_path,
-                                                                f"kltaichi-vulkan-block-{SOFTWARE_VULKAN_BLOCK_DIM}")
+            extra.update(_own_cache(f"kltaichi-vulkan-block-{SOFTWARE_VULKAN_BLOCK_DIM}"))  # (see above)
     try:
         with contextlib.redirect_stdout(io.StringIO()):  # Taichi prints its own banner; we report the arch
             ti.init(arch=target, default_fp=real, default_ip=ti.i32, enable_fallback=False,

@@ -200,9 +200,8 @@ def kernel_types(real) -> SimpleNamespace:
         |r| ≤ ½ ln 2, r from ln 2 in two parts (Cody and Waite; k·LN2_HI is exact for |k| < 2²¹); e^r by its
         Taylor polynomial to r¹³ (remainder below 4e-18 relative) in Horner's form; times 2^k by adding k to its
         exponent bits, or for a result below 2⁻¹⁰⁰⁰ by two powers of two, so that it comes out subnormal as NumPy's
-        does. 0 below −745.2, and the largest
-        finite value's neighbourhood clamped at 709.78 (docs/model.md §2.1, "On a GPU"). Within 1 ulp of NumPy
-        on lavapipe for every normal result (tests/test_gpu.py)."""
+        does. 0 below −745.2, and the largest finite value's neighbourhood clamped at 709.78 (docs/model.md §2.1,
+        "On a GPU"). Within 1 ulp of NumPy on lavapipe for every normal result (tests/test_gpu.py)."""
         v = real(0.0)
         if x > -745.2:
             xc = ti.min(x, 709.78)
